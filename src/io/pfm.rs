@@ -1,0 +1,223 @@
+//! PFM (portable float map), byte-compatible with the numpy readers of the MVSNet family:
+//! `Pf` (1 channel) or `PF` (3 channels), `W H`, scale (< 0 = little endian), rows bottom to top.
+
+use crate::error::{write_atomic, Error, Result};
+use std::io::Write;
+use std::path::Path;
+
+/// A float image, row-major with row 0 at the top (image convention), `channels` interleaved.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FloatImage {
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    pub data: Vec<f32>,
+}
+
+impl FloatImage {
+    pub fn new(width: usize, height: usize, channels: usize) -> Self {
+        FloatImage {
+            width,
+            height,
+            channels,
+            data: vec![0.0; width * height * channels],
+        }
+    }
+
+    pub fn from_vec(width: usize, height: usize, data: Vec<f32>) -> Self {
+        assert_eq!(
+            data.len(),
+            width * height,
+            "FloatImage::from_vec: size mismatch"
+        );
+        FloatImage {
+            width,
+            height,
+            channels: 1,
+            data,
+        }
+    }
+
+    #[inline]
+    pub fn get(&self, x: usize, y: usize) -> f32 {
+        self.data[(y * self.width + x) * self.channels]
+    }
+
+    #[inline]
+    pub fn set(&mut self, x: usize, y: usize, v: f32) {
+        self.data[(y * self.width + x) * self.channels] = v;
+    }
+
+    /// Bilinear sample of channel 0 at (u, v) in pixel-centre coordinates; `None` outside the image
+    /// or where any of the four neighbours is 0 (no depth) when `require_valid` is set.
+    pub fn bilinear(&self, u: f64, v: f64, require_valid: bool) -> Option<f64> {
+        if !(u >= 0.0 && v >= 0.0 && u <= (self.width - 1) as f64 && v <= (self.height - 1) as f64)
+        {
+            return None;
+        }
+        let x0 = (u.floor() as usize).min(self.width.saturating_sub(2));
+        let y0 = (v.floor() as usize).min(self.height.saturating_sub(2));
+        let x1 = (x0 + 1).min(self.width - 1);
+        let y1 = (y0 + 1).min(self.height - 1);
+        let fx = u - x0 as f64;
+        let fy = v - y0 as f64;
+        let a = self.get(x0, y0) as f64;
+        let b = self.get(x1, y0) as f64;
+        let c = self.get(x0, y1) as f64;
+        let d = self.get(x1, y1) as f64;
+        if require_valid && (a <= 0.0 || b <= 0.0 || c <= 0.0 || d <= 0.0) {
+            return None;
+        }
+        Some((a * (1.0 - fx) + b * fx) * (1.0 - fy) + (c * (1.0 - fx) + d * fx) * fy)
+    }
+}
+
+/// Reads a PFM file (either endianness, 1 or 3 channels).
+pub fn read_pfm(path: &Path) -> Result<FloatImage> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    parse_pfm(&bytes).map_err(|msg| Error::format(path, msg))
+}
+
+fn parse_pfm(bytes: &[u8]) -> std::result::Result<FloatImage, String> {
+    // The header is three whitespace-separated tokens after the magic, each ended by one whitespace byte.
+    let mut pos = 0usize;
+    let mut token = || -> std::result::Result<String, String> {
+        while pos < bytes.len() && bytes[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        let start = pos;
+        while pos < bytes.len() && !bytes[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        if start == pos {
+            return Err("truncated PFM header".into());
+        }
+        let t = String::from_utf8_lossy(&bytes[start..pos]).into_owned();
+        pos += 1; // the single whitespace byte that ends the token
+        Ok(t)
+    };
+    let magic = token()?;
+    let channels = match magic.as_str() {
+        "Pf" => 1,
+        "PF" => 3,
+        other => {
+            return Err(format!(
+                "not a PFM file (magic {other:?}, expected Pf or PF)"
+            ))
+        }
+    };
+    let width: usize = token()?
+        .parse()
+        .map_err(|_| "bad width in PFM header".to_string())?;
+    let height: usize = token()?
+        .parse()
+        .map_err(|_| "bad height in PFM header".to_string())?;
+    let scale: f64 = token()?
+        .parse()
+        .map_err(|_| "bad scale in PFM header".to_string())?;
+    if width == 0 || height == 0 || scale == 0.0 || !scale.is_finite() {
+        return Err(format!(
+            "invalid PFM header: {width}x{height}, scale {scale}"
+        ));
+    }
+    let little = scale < 0.0;
+    let n = width
+        .checked_mul(height)
+        .and_then(|x| x.checked_mul(channels))
+        .ok_or("PFM size overflows")?;
+    let payload = &bytes[pos.min(bytes.len())..];
+    if payload.len() < n * 4 {
+        return Err(format!(
+            "truncated PFM: {}x{}x{} needs {} bytes of data, found {}",
+            width,
+            height,
+            channels,
+            n * 4,
+            payload.len()
+        ));
+    }
+    let mut data = vec![0f32; n];
+    let row = width * channels;
+    for y in 0..height {
+        // File rows run bottom to top.
+        let src = &payload[(height - 1 - y) * row * 4..(height - y) * row * 4];
+        for (i, chunk) in src.chunks_exact(4).enumerate() {
+            let b = [chunk[0], chunk[1], chunk[2], chunk[3]];
+            data[y * row + i] = if little {
+                f32::from_le_bytes(b)
+            } else {
+                f32::from_be_bytes(b)
+            };
+        }
+    }
+    Ok(FloatImage {
+        width,
+        height,
+        channels,
+        data,
+    })
+}
+
+/// Writes a little-endian PFM the way the MVSNet tools' `write_pfm` does.
+pub fn write_pfm(path: &Path, img: &FloatImage) -> Result<()> {
+    let bytes = encode_pfm(img);
+    write_atomic(path, |w| w.write_all(&bytes))
+}
+
+pub fn encode_pfm(img: &FloatImage) -> Vec<u8> {
+    let magic = if img.channels == 3 { "PF" } else { "Pf" };
+    let mut out = Vec::with_capacity(img.data.len() * 4 + 32);
+    write!(out, "{magic}\n{} {}\n-1.000000\n", img.width, img.height).expect("write to Vec");
+    let row = img.width * img.channels;
+    for y in (0..img.height).rev() {
+        for v in &img.data[y * row..(y + 1) * row] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_row_order() {
+        let mut img = FloatImage::new(3, 2, 1);
+        for (i, v) in img.data.iter_mut().enumerate() {
+            *v = i as f32 * 1.5 - 2.0;
+        }
+        let bytes = encode_pfm(&img);
+        assert!(bytes.starts_with(b"Pf\n3 2\n-1.000000\n"));
+        // The first row in the file is the bottom image row.
+        let first = f32::from_le_bytes(bytes[17..21].try_into().unwrap());
+        assert_eq!(first, img.get(0, 1));
+        assert_eq!(parse_pfm(&bytes).unwrap(), img);
+    }
+
+    #[test]
+    fn big_endian_and_colour() {
+        let mut bytes = b"PF\n1 1\n1.0\n".to_vec();
+        for v in [1.0f32, 2.0, 3.0] {
+            bytes.extend_from_slice(&v.to_be_bytes());
+        }
+        let img = parse_pfm(&bytes).unwrap();
+        assert_eq!(img.channels, 3);
+        assert_eq!(img.data, vec![1.0, 2.0, 3.0]);
+    }
+
+    #[test]
+    fn truncated_is_an_error() {
+        let img = FloatImage::new(4, 4, 1);
+        let bytes = encode_pfm(&img);
+        let err = parse_pfm(&bytes[..bytes.len() - 3]).unwrap_err();
+        assert!(err.contains("truncated"), "{err}");
+    }
+
+    #[test]
+    fn bilinear_interpolates() {
+        let img = FloatImage::from_vec(2, 2, vec![1.0, 2.0, 3.0, 4.0]);
+        assert!((img.bilinear(0.5, 0.5, true).unwrap() - 2.5).abs() < 1e-12);
+        assert!(img.bilinear(1.5, 0.0, false).is_none());
+    }
+}

@@ -1,0 +1,447 @@
+//! PLY point clouds (and triangle meshes for scoring) through ply-rs-bw.
+//! Written as binary little endian with `float x y z`, `float nx ny nz`, `uchar red green blue`
+//! and optional float extras, which MeshLab, Open3D and CloudCompare open as they are.
+
+use crate::error::{write_atomic, Error, Result};
+use ply_rs_bw::parser::{Parser, Reader};
+use ply_rs_bw::ply::{
+    Addable, DefaultElement, ElementDef, Encoding, Ply, Property, PropertyAccess,
+    PropertyAccessResult, PropertyDef, PropertyType, ScalarType,
+};
+use ply_rs_bw::writer::Writer;
+use std::path::Path;
+
+/// A point cloud with optional normals, colours, named per-point float attributes, and triangles.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PointCloud {
+    pub positions: Vec<[f64; 3]>,
+    pub normals: Option<Vec<[f32; 3]>>,
+    pub colors: Option<Vec<[u8; 3]>>,
+    /// Extra per-point scalar properties (e.g. `views`), written as float.
+    pub extras: Vec<(String, Vec<f32>)>,
+    /// Triangles (polygons are fanned), present when the file was a mesh.
+    pub faces: Vec<[u32; 3]>,
+}
+
+impl PointCloud {
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+
+    pub fn from_positions(positions: Vec<[f64; 3]>) -> Self {
+        PointCloud {
+            positions,
+            ..Default::default()
+        }
+    }
+
+    /// Checks that every attribute has one entry per point and every face index is in range.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let n = self.positions.len();
+        if self.normals.as_ref().is_some_and(|v| v.len() != n) {
+            return Err("normals count differs from point count".into());
+        }
+        if self.colors.as_ref().is_some_and(|v| v.len() != n) {
+            return Err("colours count differs from point count".into());
+        }
+        for (name, v) in &self.extras {
+            if v.len() != n {
+                return Err(format!(
+                    "extra property {name} count differs from point count"
+                ));
+            }
+        }
+        if self.faces.iter().flatten().any(|&i| i as usize >= n) {
+            return Err("face index out of range".into());
+        }
+        Ok(())
+    }
+
+    /// Keeps the points whose flag is set (faces are dropped).
+    pub fn select(&self, keep: &[bool]) -> PointCloud {
+        let pick = |i: usize| keep[i];
+        let idx: Vec<usize> = (0..self.len()).filter(|&i| pick(i)).collect();
+        PointCloud {
+            positions: idx.iter().map(|&i| self.positions[i]).collect(),
+            normals: self
+                .normals
+                .as_ref()
+                .map(|v| idx.iter().map(|&i| v[i]).collect()),
+            colors: self
+                .colors
+                .as_ref()
+                .map(|v| idx.iter().map(|&i| v[i]).collect()),
+            extras: self
+                .extras
+                .iter()
+                .map(|(n, v)| (n.clone(), idx.iter().map(|&i| v[i]).collect()))
+                .collect(),
+            faces: Vec::new(),
+        }
+    }
+}
+
+#[derive(Default)]
+struct Vertex {
+    p: [f64; 3],
+    n: [f32; 3],
+    c: [u8; 3],
+    extras: Vec<f32>,
+    /// Names of the extras in header order, shared by reference when writing.
+    extra_names: std::sync::Arc<Vec<String>>,
+}
+
+fn prop_f64(p: &Property) -> Option<f64> {
+    Some(match *p {
+        Property::Char(v) => v as f64,
+        Property::UChar(v) => v as f64,
+        Property::Short(v) => v as f64,
+        Property::UShort(v) => v as f64,
+        Property::Int(v) => v as f64,
+        Property::UInt(v) => v as f64,
+        Property::Float(v) => v as f64,
+        Property::Double(v) => v,
+        _ => return None,
+    })
+}
+
+/// Colour components stored as float are taken as 0..1 when they are, as some tools write them.
+fn colour_u8(p: &Property) -> Option<u8> {
+    match *p {
+        Property::Float(_) | Property::Double(_) => {
+            let v = prop_f64(p)?;
+            Some(
+                if v <= 1.0 {
+                    (v * 255.0).round()
+                } else {
+                    v.round()
+                }
+                .clamp(0.0, 255.0) as u8,
+            )
+        }
+        _ => prop_f64(p).map(|v| v.round().clamp(0.0, 255.0) as u8),
+    }
+}
+
+impl PropertyAccess for Vertex {
+    fn new() -> Self {
+        Vertex::default()
+    }
+
+    fn set_property(&mut self, name: &str, p: Property) -> PropertyAccessResult {
+        let slot = match name {
+            "x" => &mut self.p[0],
+            "y" => &mut self.p[1],
+            "z" => &mut self.p[2],
+            "nx" | "ny" | "nz" => {
+                let i = (name.as_bytes()[1] - b'x') as usize;
+                self.n[i] = prop_f64(&p).unwrap_or(0.0) as f32;
+                return PropertyAccessResult::Set;
+            }
+            "red" | "r" | "diffuse_red" => {
+                self.c[0] = colour_u8(&p).unwrap_or(0);
+                return PropertyAccessResult::Set;
+            }
+            "green" | "g" | "diffuse_green" => {
+                self.c[1] = colour_u8(&p).unwrap_or(0);
+                return PropertyAccessResult::Set;
+            }
+            "blue" | "b" | "diffuse_blue" => {
+                self.c[2] = colour_u8(&p).unwrap_or(0);
+                return PropertyAccessResult::Set;
+            }
+            "alpha" => return PropertyAccessResult::Ignored,
+            _ => {
+                if let Some(v) = prop_f64(&p) {
+                    self.extras.push(v as f32);
+                }
+                return PropertyAccessResult::Set;
+            }
+        };
+        *slot = prop_f64(&p).unwrap_or(f64::NAN);
+        PropertyAccessResult::Set
+    }
+
+    fn get_float(&self, name: &str) -> Option<f32> {
+        match name {
+            "x" => Some(self.p[0] as f32),
+            "y" => Some(self.p[1] as f32),
+            "z" => Some(self.p[2] as f32),
+            "nx" => Some(self.n[0]),
+            "ny" => Some(self.n[1]),
+            "nz" => Some(self.n[2]),
+            _ => self
+                .extra_names
+                .iter()
+                .position(|n| n == name)
+                .map(|i| self.extras[i]),
+        }
+    }
+
+    fn get_uchar(&self, name: &str) -> Option<u8> {
+        match name {
+            "red" => Some(self.c[0]),
+            "green" => Some(self.c[1]),
+            "blue" => Some(self.c[2]),
+            _ => None,
+        }
+    }
+}
+
+#[derive(Default)]
+struct Face {
+    idx: Vec<u32>,
+}
+
+impl PropertyAccess for Face {
+    fn new() -> Self {
+        Face::default()
+    }
+
+    fn set_property(&mut self, name: &str, p: Property) -> PropertyAccessResult {
+        if name != "vertex_indices" && name != "vertex_index" {
+            return PropertyAccessResult::Ignored;
+        }
+        self.idx = match p {
+            Property::ListInt(v) => v.into_iter().map(|i| i.max(0) as u32).collect(),
+            Property::ListUInt(v) => v,
+            Property::ListUChar(v) => v.into_iter().map(u32::from).collect(),
+            Property::ListShort(v) => v.into_iter().map(|i| i.max(0) as u32).collect(),
+            Property::ListUShort(v) => v.into_iter().map(u32::from).collect(),
+            Property::ListChar(v) => v.into_iter().map(|i| i.max(0) as u32).collect(),
+            _ => return PropertyAccessResult::Ignored,
+        };
+        PropertyAccessResult::Set
+    }
+}
+
+/// Reads a PLY file (ASCII or binary), with or without normals and colours; faces are kept as triangles.
+pub fn read_ply(path: &Path) -> Result<PointCloud> {
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut reader = Reader::new(std::io::BufReader::new(file));
+    let bad = |e: std::io::Error| Error::format(path, format!("not a readable PLY file: {e}"));
+    let vertex_parser = Parser::<Vertex>::new();
+    let header = vertex_parser
+        .read_header(&mut reader)
+        .map_err(|e| bad(e.into()))?;
+    let mut cloud = PointCloud::default();
+    let mut have = (false, false, false);
+    for (name, def) in header.elements.iter() {
+        if name == "vertex" {
+            let names: Vec<&str> = def.properties.iter().map(|(n, _)| n.as_str()).collect();
+            for axis in ["x", "y", "z"] {
+                if !names.contains(&axis) {
+                    return Err(Error::format(
+                        path,
+                        format!("vertex element has no {axis} property"),
+                    ));
+                }
+            }
+            have.1 = ["nx", "ny", "nz"].iter().all(|n| names.contains(n));
+            have.2 = ["red", "green", "blue"].iter().all(|n| names.contains(n))
+                || ["r", "g", "b"].iter().all(|n| names.contains(n))
+                || ["diffuse_red", "diffuse_green", "diffuse_blue"]
+                    .iter()
+                    .all(|n| names.contains(n));
+            let known = [
+                "x",
+                "y",
+                "z",
+                "nx",
+                "ny",
+                "nz",
+                "red",
+                "green",
+                "blue",
+                "r",
+                "g",
+                "b",
+                "diffuse_red",
+                "diffuse_green",
+                "diffuse_blue",
+                "alpha",
+            ];
+            let extra_names: Vec<String> = def
+                .properties
+                .iter()
+                .filter(|(n, p)| {
+                    !known.contains(&n.as_str()) && matches!(p.data_type, PropertyType::Scalar(_))
+                })
+                .map(|(n, _)| n.clone())
+                .collect();
+            let verts = vertex_parser
+                .read_payload_for_element(&mut reader, def, &header)
+                .map_err(|e| bad(e.into()))?;
+            if verts.len() != def.count {
+                return Err(Error::format(
+                    path,
+                    format!("truncated: {} of {} vertices", verts.len(), def.count),
+                ));
+            }
+            let mut extras: Vec<(String, Vec<f32>)> = extra_names
+                .iter()
+                .map(|n| (n.clone(), Vec::with_capacity(verts.len())))
+                .collect();
+            cloud.positions.reserve(verts.len());
+            let mut normals = Vec::new();
+            let mut colors = Vec::new();
+            for v in verts {
+                if v.p.iter().any(|x| !x.is_finite()) {
+                    return Err(Error::format(
+                        path,
+                        format!(
+                            "vertex {} has a non-finite coordinate",
+                            cloud.positions.len()
+                        ),
+                    ));
+                }
+                cloud.positions.push(v.p);
+                if have.1 {
+                    normals.push(v.n);
+                }
+                if have.2 {
+                    colors.push(v.c);
+                }
+                for (k, (_, col)) in extras.iter_mut().enumerate() {
+                    col.push(*v.extras.get(k).unwrap_or(&0.0));
+                }
+            }
+            cloud.normals = have.1.then_some(normals);
+            cloud.colors = have.2.then_some(colors);
+            cloud.extras = extras;
+            have.0 = true;
+        } else if name == "face" {
+            let faces = Parser::<Face>::new()
+                .read_payload_for_element(&mut reader, def, &header)
+                .map_err(|e| bad(e.into()))?;
+            for f in faces {
+                for k in 1..f.idx.len().saturating_sub(1) {
+                    cloud.faces.push([f.idx[0], f.idx[k], f.idx[k + 1]]);
+                }
+            }
+        } else {
+            Parser::<DefaultElement>::new()
+                .read_payload_for_element(&mut reader, def, &header)
+                .map_err(|e| bad(e.into()))?;
+        }
+    }
+    if !have.0 {
+        return Err(Error::format(path, "no vertex element"));
+    }
+    cloud.validate().map_err(|m| Error::format(path, m))?;
+    Ok(cloud)
+}
+
+/// Writes a binary little-endian PLY (atomically).
+pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
+    cloud
+        .validate()
+        .map_err(|m| Error::Other(format!("{}: refusing to write: {m}", path.display())))?;
+    let mut ply = Ply::<Vertex>::new();
+    ply.header.encoding = Encoding::BinaryLittleEndian;
+    ply.header.comments.push("written by msder".to_string());
+    let mut el = ElementDef::new("vertex".to_string());
+    let float = || PropertyType::Scalar(ScalarType::Float);
+    for n in ["x", "y", "z"] {
+        el.properties.add(PropertyDef::new(n.to_string(), float()));
+    }
+    if cloud.normals.is_some() {
+        for n in ["nx", "ny", "nz"] {
+            el.properties.add(PropertyDef::new(n.to_string(), float()));
+        }
+    }
+    if cloud.colors.is_some() {
+        for n in ["red", "green", "blue"] {
+            el.properties.add(PropertyDef::new(
+                n.to_string(),
+                PropertyType::Scalar(ScalarType::UChar),
+            ));
+        }
+    }
+    let extra_names = std::sync::Arc::new(
+        cloud
+            .extras
+            .iter()
+            .map(|(n, _)| n.clone())
+            .collect::<Vec<_>>(),
+    );
+    for n in extra_names.iter() {
+        el.properties.add(PropertyDef::new(n.clone(), float()));
+    }
+    ply.header.elements.add(el);
+    let verts: Vec<Vertex> = (0..cloud.len())
+        .map(|i| Vertex {
+            p: cloud.positions[i],
+            n: cloud.normals.as_ref().map(|v| v[i]).unwrap_or_default(),
+            c: cloud.colors.as_ref().map(|v| v[i]).unwrap_or_default(),
+            extras: cloud.extras.iter().map(|(_, v)| v[i]).collect(),
+            extra_names: extra_names.clone(),
+        })
+        .collect();
+    ply.payload.insert("vertex".to_string(), verts);
+    let writer = Writer::<Vertex>::new();
+    write_atomic(path, |w| {
+        writer
+            .write_ply(w, &mut ply)
+            .map(|_| ())
+            .map_err(std::io::Error::other)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> PointCloud {
+        PointCloud {
+            positions: vec![[0.0, 1.0, 2.0], [-3.5, 4.25, 1e3]],
+            normals: Some(vec![[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
+            colors: Some(vec![[255, 0, 10], [1, 2, 3]]),
+            extras: vec![("views".into(), vec![3.0, 5.0])],
+            faces: vec![],
+        }
+    }
+
+    #[test]
+    fn binary_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.ply");
+        write_ply(&p, &sample()).unwrap();
+        let head = std::fs::read(&p).unwrap();
+        let text = String::from_utf8_lossy(&head[..400.min(head.len())]).to_string();
+        assert!(text.contains("format binary_little_endian 1.0"), "{text}");
+        assert!(text.contains("property uchar red"), "{text}");
+        assert_eq!(read_ply(&p).unwrap(), sample());
+    }
+
+    #[test]
+    fn ascii_mesh_without_attributes() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.ply");
+        std::fs::write(
+            &p,
+            "ply\nformat ascii 1.0\nelement vertex 4\nproperty double x\nproperty double y\nproperty double z\n\
+             element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n",
+        )
+        .unwrap();
+        let c = read_ply(&p).unwrap();
+        assert_eq!(c.len(), 4);
+        assert!(c.normals.is_none() && c.colors.is_none());
+        assert_eq!(c.faces, vec![[0, 1, 2], [0, 2, 3]]);
+    }
+
+    #[test]
+    fn truncated_binary_is_an_error_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.ply");
+        write_ply(&p, &sample()).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &bytes[..bytes.len() - 5]).unwrap();
+        let err = read_ply(&p).unwrap_err().to_string();
+        assert!(err.contains("t.ply"), "{err}");
+    }
+}

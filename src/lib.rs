@@ -1,0 +1,11 @@
+//! msder: calibrated photos to dense coloured point clouds with the MSDER-MVS network, and DTU /
+//! Tanks-and-Temples style scoring. Each pipeline stage is a module usable on its own.
+
+pub mod camera;
+pub mod error;
+pub mod io;
+pub mod nn;
+pub mod scene;
+pub mod synth;
+
+pub use error::{Error, Result};
