@@ -2,10 +2,12 @@
 //! Tanks-and-Temples style scoring. Each pipeline stage is a module usable on its own.
 
 pub mod camera;
+pub mod config;
 pub mod error;
 pub mod io;
 pub mod nn;
 pub mod scene;
+pub mod select;
 pub mod synth;
 
 pub use error::{Error, Result};
