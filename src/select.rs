@@ -345,26 +345,6 @@ pub fn select_views(scene: &Scene, cfg: &SelectConfig) -> Result<Selection> {
     })
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn angle_prior_peaks_at_theta0_and_is_asymmetric() {
-        let c = SelectConfig::default();
-        assert!((c.angle_weight(5.0) - 1.0).abs() < 1e-12);
-        assert!(c.angle_weight(4.0) < c.angle_weight(15.0));
-        assert!((c.angle_weight(15.0) - (-0.5f64).exp()).abs() < 1e-12);
-        assert!(c.angle_weight(0.0) < 1e-5);
-    }
-
-    #[test]
-    fn top_sources_drops_zero_scores_and_sorts() {
-        let t = top_sources(vec![(0, 1.0), (1, 0.0), (2, 3.0), (3, 3.0)], 2);
-        assert_eq!(t, vec![(2, 3.0), (3, 3.0)]);
-    }
-}
-
 /// FNV-1a: a stable content fingerprint (std's hasher may change between Rust versions).
 pub fn fingerprint(bytes: &[u8]) -> u64 {
     bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
@@ -403,4 +383,24 @@ pub fn write_pair_file(path: &std::path::Path, pairs: &[ViewPairs], force: bool)
     let marker = marker_path(path);
     let fp = fingerprint(text.as_bytes()).to_string();
     crate::error::write_atomic(&marker, |w| std::io::Write::write_all(w, fp.as_bytes()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn angle_prior_peaks_at_theta0_and_is_asymmetric() {
+        let c = SelectConfig::default();
+        assert!((c.angle_weight(5.0) - 1.0).abs() < 1e-12);
+        assert!(c.angle_weight(4.0) < c.angle_weight(15.0));
+        assert!((c.angle_weight(15.0) - (-0.5f64).exp()).abs() < 1e-12);
+        assert!(c.angle_weight(0.0) < 1e-5);
+    }
+
+    #[test]
+    fn top_sources_drops_zero_scores_and_sorts() {
+        let t = top_sources(vec![(0, 1.0), (1, 0.0), (2, 3.0), (3, 3.0)], 2);
+        assert_eq!(t, vec![(2, 3.0), (3, 3.0)]);
+    }
 }
