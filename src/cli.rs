@@ -1,5 +1,7 @@
 use clap::{Parser, Subcommand};
 use msder::config::PipelineConfig;
+use msder::mvs::infer::{infer_view, write_view};
+use msder::mvs::model::Weights;
 use msder::scene::Scene;
 use msder::select::{select_views, write_pair_file};
 use msder::synth::{write_scene, Preset, SynthOptions};
@@ -47,7 +49,30 @@ enum Command {
         config: Option<PathBuf>,
     },
     /// Infer depth and confidence maps with the MSDER network.
-    Infer { scene: PathBuf },
+    Infer {
+        scene: PathBuf,
+        /// Weights file (safetensors written by msder).
+        #[arg(long, conflicts_with = "init")]
+        model: Option<PathBuf>,
+        /// Create a model instead of loading one: `random` (default architecture, for tests and benchmarks).
+        #[arg(long, value_parser = ["random"])]
+        init: Option<String>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Save the created model here.
+        #[arg(long)]
+        save_model: Option<PathBuf>,
+        /// Views to infer, `a..b` (end exclusive) or one index; default all.
+        #[arg(long)]
+        views: Option<String>,
+        #[arg(short, long)]
+        out: PathBuf,
+        /// Downsize images whose longer side exceeds this many pixels.
+        #[arg(long)]
+        max_dim: Option<u32>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// Filter depth maps by photometric and geometric consistency and fuse them into a PLY.
     Fuse { scene: PathBuf },
     /// Score a point cloud DTU-style or Tanks-and-Temples-style.
@@ -93,6 +118,45 @@ fn parse_size(s: &str) -> std::result::Result<(u32, u32), String> {
         .parse()
         .map_err(|_| format!("bad height in '{s}'"))?;
     Ok((w, h))
+}
+
+/// Parses `a..b` (end exclusive) or a single index into a range of views.
+fn parse_views(spec: Option<&str>, n: usize) -> Result<std::ops::Range<usize>> {
+    let bad = |s: &str| Error::Config(format!("--views '{s}': expected a..b or an index below {n}"));
+    let r = match spec {
+        None => 0..n,
+        Some(s) => match s.split_once("..") {
+            Some((a, b)) => {
+                let a: usize = if a.is_empty() { 0 } else { a.parse().map_err(|_| bad(s))? };
+                let b: usize = if b.is_empty() { n } else { b.parse().map_err(|_| bad(s))? };
+                a..b
+            }
+            None => {
+                let a: usize = s.parse().map_err(|_| bad(s))?;
+                a..a + 1
+            }
+        },
+    };
+    if r.start >= r.end || r.end > n {
+        return Err(bad(spec.unwrap_or("")));
+    }
+    Ok(r)
+}
+
+/// A progress bar on a terminal, plain log lines otherwise.
+fn progress_bar(len: u64, stage: &str) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    if !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{prefix:>8} [{bar:30}] {pos}/{len} views, {elapsed} elapsed, ETA {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(stage.to_string());
+    bar
 }
 
 fn not_built(name: &str) -> Result<()> {
@@ -193,7 +257,53 @@ pub fn run() -> Result<()> {
             }
             Ok(())
         }
-        Command::Infer { .. } => not_built("infer"),
+        Command::Infer { scene, model, init, seed, save_model, views, out, max_dim, config } => {
+            let mut cfg = PipelineConfig::load_or_default(config.as_deref())?;
+            if let Some(m) = max_dim {
+                cfg.depth.max_dim = m;
+            }
+            let weights = match (&model, &init) {
+                (Some(p), _) => {
+                    let w = Weights::load(p)?;
+                    w.check_architecture(&cfg.depth.architecture, p)?;
+                    w
+                }
+                (None, Some(_)) => Weights::random(&cfg.depth.architecture, seed)?,
+                (None, None) => return Err(Error::Config("give --model FILE or --init random".into())),
+            };
+            if let Some(p) = &save_model {
+                weights.save(p)?;
+                println!("saved the model to {}", p.display());
+            }
+            let loaded = Scene::load(&scene)?;
+            let pairs = match &loaded.pairs {
+                Some(p) => p.clone(),
+                None => {
+                    log::info!("{}: no pair.txt, selecting source views", scene.display());
+                    select_views(&loaded, &cfg.select)?.pairs
+                }
+            };
+            let range = parse_views(views.as_deref(), loaded.len())?;
+            let device = candle_core::Device::Cpu;
+            let net = weights.network(&device)?;
+            let bar = progress_bar(range.len() as u64, "infer");
+            let start = std::time::Instant::now();
+            for v in range.clone() {
+                let sources: Vec<usize> = pairs.iter().find(|p| p.reference == v).map(|p| p.sources.iter().map(|s| s.0).collect()).unwrap_or_default();
+                let r = infer_view(&loaded, &net, &cfg.depth, v, &sources, &device)?;
+                write_view(&out, &loaded, &r)?;
+                bar.inc(1);
+            }
+            bar.finish_and_clear();
+            println!(
+                "inferred {} views in {:.1} s ({:.2} s/view); depth maps in {}",
+                range.len(),
+                start.elapsed().as_secs_f64(),
+                start.elapsed().as_secs_f64() / range.len().max(1) as f64,
+                out.join("depth").display()
+            );
+            Ok(())
+        }
         Command::Fuse { .. } => not_built("fuse"),
         Command::Score => not_built("score"),
         Command::Train => not_built("train"),

@@ -9,6 +9,7 @@ use std::path::Path;
 #[serde(deny_unknown_fields, default)]
 pub struct PipelineConfig {
     pub select: crate::select::SelectConfig,
+    pub depth: crate::mvs::DepthConfig,
 }
 
 impl PipelineConfig {
@@ -38,7 +39,8 @@ impl PipelineConfig {
     }
 
     pub fn validate(&self) -> std::result::Result<(), String> {
-        self.select.validate()
+        self.select.validate()?;
+        self.depth.validate()
     }
 }
 

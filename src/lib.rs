@@ -5,6 +5,7 @@ pub mod camera;
 pub mod config;
 pub mod error;
 pub mod io;
+pub mod mvs;
 pub mod nn;
 pub mod scene;
 pub mod select;

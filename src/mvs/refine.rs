@@ -1,0 +1,222 @@
+//! Parameter-free Gauss-Newton depth refinement (paper eqs. 6-11, as Fast-MVSNet does it). For a reference pixel p
+//! with depth d, the residual of source i is r_i = F_i(pi_i(p, d)) - F_0(p) (one entry per feature channel); its
+//! Jacobian in d is J_i = dF_i/d(u, v) * d(u, v)/dd, with dF_i/d(u, v) from central differences of bilinear samples.
+//! The step is delta = -(J^T r) / (J^T J + eps), clamped to `max_step`, and kept only where the residual falls.
+//!
+//! Two implementations share the sampling code of `warp`: a fused per-pixel loop for inference, and one composed of
+//! differentiable candle ops (through `sample_at`) for training. Tests check that they agree.
+
+use super::warp::{bilinear_taps, sample, sample_at, ViewWarp};
+use candle_core::{Result, Tensor};
+use rayon::prelude::*;
+
+/// Settings of one Gauss-Newton step.
+#[derive(Clone, Copy, Debug)]
+pub struct GnParams {
+    /// Damping added to J^T J.
+    pub eps: f32,
+    /// Largest |delta| per step (depth units).
+    pub max_step: f32,
+}
+
+/// Per-pixel statistics of one step (for tests and diagnostics).
+#[derive(Clone, Debug, Default)]
+pub struct GnStats {
+    pub accepted: usize,
+    pub considered: usize,
+}
+
+fn inside(u: f64, v: f64, h: usize, w: usize) -> bool {
+    u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64
+}
+
+/// Sum over sources and channels of squared residuals at depth `z` for pixel (x, y); None if any source used at the
+/// initial depth leaves the image.
+#[allow(clippy::too_many_arguments)]
+fn residual_energy(
+    z: f64,
+    x: usize,
+    y: usize,
+    used: &[bool],
+    f_ref: &[f32],
+    f_src: &[f32],
+    warps: &[ViewWarp],
+    c: usize,
+    h: usize,
+    w: usize,
+) -> Option<f64> {
+    let hw = h * w;
+    let p = y * w + x;
+    let mut e = 0.0f64;
+    for (k, wp) in warps.iter().enumerate() {
+        if !used[k] {
+            continue;
+        }
+        let (u, v) = wp.project(&wp.ray(x as f64, y as f64), z)?;
+        if !inside(u, v, h, w) {
+            return None;
+        }
+        let taps = bilinear_taps(u, v, h, w);
+        for ch in 0..c {
+            let r = sample(&f_src[(k * c + ch) * hw..(k * c + ch + 1) * hw], &taps) - f_ref[ch * hw + p];
+            e += (r as f64) * (r as f64);
+        }
+    }
+    Some(e)
+}
+
+/// One fused Gauss-Newton step over a whole depth map (H, W) with features f_ref (C, H, W) and f_src (S, C, H, W).
+pub fn gauss_newton_step(
+    depth: &[f32],
+    f_ref: &[f32],
+    f_src: &[f32],
+    warps: &[ViewWarp],
+    (c, h, w): (usize, usize, usize),
+    params: GnParams,
+) -> (Vec<f32>, GnStats) {
+    let hw = h * w;
+    let rows: Vec<(Vec<f32>, usize, usize)> = (0..h)
+        .into_par_iter()
+        .map(|y| {
+            let mut out = depth[y * w..(y + 1) * w].to_vec();
+            let (mut acc, mut cons) = (0, 0);
+            let mut used = vec![false; warps.len()];
+            for x in 0..w {
+                let d = depth[y * w + x] as f64;
+                if d <= 0.0 {
+                    continue;
+                }
+                let p = y * w + x;
+                let (mut a_sum, mut b_sum, mut e0) = (0.0f64, 0.0f64, 0.0f64);
+                for (k, wp) in warps.iter().enumerate() {
+                    used[k] = false;
+                    let a = wp.ray(x as f64, y as f64);
+                    let Some(((u, v), (du, dv))) = wp.project_with_derivative(&a, d) else { continue };
+                    if !inside(u, v, h, w) {
+                        continue;
+                    }
+                    used[k] = true;
+                    let t0 = bilinear_taps(u, v, h, w);
+                    let (tup, tum) = (bilinear_taps(u + 1.0, v, h, w), bilinear_taps(u - 1.0, v, h, w));
+                    let (tvp, tvm) = (bilinear_taps(u, v + 1.0, h, w), bilinear_taps(u, v - 1.0, h, w));
+                    for ch in 0..c {
+                        let plane = &f_src[(k * c + ch) * hw..(k * c + ch + 1) * hw];
+                        let r = (sample(plane, &t0) - f_ref[ch * hw + p]) as f64;
+                        let gu = 0.5 * (sample(plane, &tup) - sample(plane, &tum)) as f64;
+                        let gv = 0.5 * (sample(plane, &tvp) - sample(plane, &tvm)) as f64;
+                        let j = gu * du + gv * dv;
+                        a_sum += j * r;
+                        b_sum += j * j;
+                        e0 += r * r;
+                    }
+                }
+                if !used.iter().any(|&u| u) {
+                    continue;
+                }
+                cons += 1;
+                let delta = (-a_sum / (b_sum + params.eps as f64)).clamp(-params.max_step as f64, params.max_step as f64);
+                let d1 = d + delta;
+                if d1 <= 0.0 {
+                    continue;
+                }
+                if let Some(e1) = residual_energy(d1, x, y, &used, f_ref, f_src, warps, c, h, w) {
+                    if e1 < e0 {
+                        out[x] = d1 as f32;
+                        acc += 1;
+                    }
+                }
+            }
+            (out, acc, cons)
+        })
+        .collect();
+    let mut result = Vec::with_capacity(hw);
+    let mut stats = GnStats::default();
+    for (r, a, c) in rows {
+        result.extend(r);
+        stats.accepted += a;
+        stats.considered += c;
+    }
+    (result, stats)
+}
+
+/// The same step composed of differentiable candle ops: depth (H, W), f_ref (C, H, W), f_src (S, C, H, W) -> (H, W).
+/// Gradients flow to the features and to the input depth (through the residuals and Jacobians).
+pub fn gauss_newton_step_tensor(depth: &Tensor, f_ref: &Tensor, f_src: &Tensor, warps: &[ViewWarp], params: GnParams) -> Result<Tensor> {
+    let (h, w) = depth.dims2()?;
+    let (c, _, _) = f_ref.dims3()?;
+    let hw = h * w;
+    let dev = depth.device();
+    let d = depth.reshape((1, hw))?;
+    let d_host = d.detach().flatten_all()?.to_vec1::<f32>()?;
+    let f0 = f_ref.reshape((c, hw))?;
+    let shift = |du: f32, dv: f32| -> Result<Tensor> { Tensor::from_vec(vec![du, dv], (1, 2), dev) };
+    let (su_p, su_m, sv_p, sv_m) = (shift(1.0, 0.0)?, shift(-1.0, 0.0)?, shift(0.0, 1.0)?, shift(0.0, -1.0)?);
+    let mut a_sum = Tensor::zeros((1, hw), candle_core::DType::F32, dev)?;
+    let mut b_sum = a_sum.clone();
+    let mut e0 = a_sum.clone();
+    let mut per_source = Vec::new();
+    for (k, wp) in warps.iter().enumerate() {
+        let mut rays = vec![vec![0f32; hw]; 3];
+        for y in 0..h {
+            for x in 0..w {
+                let a = wp.ray(x as f64, y as f64);
+                for i in 0..3 {
+                    rays[i][y * w + x] = a[i] as f32;
+                }
+            }
+        }
+        // Which pixels use this source: in front and inside at the (detached) current depth.
+        let mask: Vec<f32> = (0..hw)
+            .map(|p| {
+                let a = [rays[0][p] as f64, rays[1][p] as f64, rays[2][p] as f64];
+                let z = d_host[p] as f64;
+                let ok = z > 0.0 && wp.project(&a, z).is_some_and(|(u, v)| inside(u, v, h, w));
+                ok as u8 as f32
+            })
+            .collect();
+        let a: Vec<Tensor> = rays.into_iter().map(|r| Tensor::from_vec(r, (1, hw), dev)).collect::<Result<_>>()?;
+        let mask = Tensor::from_vec(mask, (1, hw), dev)?;
+        let xs: Vec<Tensor> = (0..3).map(|i| (d.mul(&a[i])? + wp.b[i]).map_err(Into::into)).collect::<Result<_>>()?;
+        let x2 = xs[2].clamp(1e-9f32, f32::MAX)?;
+        let u = xs[0].div(&x2)?;
+        let v = xs[1].div(&x2)?;
+        let x2sq = x2.sqr()?;
+        let du = (a[0].mul(&x2)? - xs[0].mul(&a[2])?)?.div(&x2sq)?;
+        let dv = (a[1].mul(&x2)? - xs[1].mul(&a[2])?)?.div(&x2sq)?;
+        let q = Tensor::stack(&[u.squeeze(0)?, v.squeeze(0)?], 1)?;
+        let fk = f_src.get(k)?;
+        let fq = sample_at(&fk, &q)?;
+        let gu = ((sample_at(&fk, &q.broadcast_add(&su_p)?)? - sample_at(&fk, &q.broadcast_add(&su_m)?)?)? * 0.5)?;
+        let gv = ((sample_at(&fk, &q.broadcast_add(&sv_p)?)? - sample_at(&fk, &q.broadcast_add(&sv_m)?)?)? * 0.5)?;
+        let j = (gu.broadcast_mul(&du)? + gv.broadcast_mul(&dv)?)?;
+        let r = (fq - &f0)?;
+        a_sum = (a_sum + j.mul(&r)?.sum_keepdim(0)?.mul(&mask)?)?;
+        b_sum = (b_sum + j.sqr()?.sum_keepdim(0)?.mul(&mask)?)?;
+        e0 = (e0 + r.sqr()?.sum_keepdim(0)?.mul(&mask)?)?;
+        per_source.push((a, mask, fk));
+    }
+    let delta = (a_sum.neg()? / (b_sum + params.eps as f64)?)?.clamp(-params.max_step, params.max_step)?;
+    let d1 = (&d + delta)?;
+    // Residual at the new depth, from detached values: the accept decision is a constant mask.
+    let d1_host = d1.detach().flatten_all()?.to_vec1::<f32>()?;
+    let e0_host = e0.detach().flatten_all()?.to_vec1::<f32>()?;
+    let f_ref_host = f_ref.detach().flatten_all()?.to_vec1::<f32>()?;
+    let f_src_host = f_src.detach().flatten_all()?.to_vec1::<f32>()?;
+    let masks: Vec<Vec<f32>> = per_source.iter().map(|(_, m, _)| m.flatten_all()?.to_vec1::<f32>()).collect::<Result<_>>()?;
+    let accept: Vec<u8> = (0..hw)
+        .into_par_iter()
+        .map(|p| {
+            let (y, x) = (p / w, p % w);
+            let used: Vec<bool> = masks.iter().map(|m| m[p] > 0.5).collect();
+            if !used.iter().any(|&u| u) || d1_host[p] <= 0.0 {
+                return 0;
+            }
+            match residual_energy(d1_host[p] as f64, x, y, &used, &f_ref_host, &f_src_host, warps, c, h, w) {
+                Some(e1) => (e1 < e0_host[p] as f64) as u8,
+                None => 0,
+            }
+        })
+        .collect();
+    let accept = Tensor::from_vec(accept, (1, hw), dev)?;
+    accept.where_cond(&d1, &d)?.reshape((h, w))
+}
