@@ -122,13 +122,25 @@ fn parse_size(s: &str) -> std::result::Result<(u32, u32), String> {
 
 /// Parses `a..b` (end exclusive) or a single index into a range of views.
 fn parse_views(spec: Option<&str>, n: usize) -> Result<std::ops::Range<usize>> {
-    let bad = |s: &str| Error::Config(format!("--views '{s}': expected a..b or an index below {n}"));
+    let bad = |s: &str| {
+        Error::Config(format!(
+            "--views '{s}': expected a..b or an index below {n}"
+        ))
+    };
     let r = match spec {
         None => 0..n,
         Some(s) => match s.split_once("..") {
             Some((a, b)) => {
-                let a: usize = if a.is_empty() { 0 } else { a.parse().map_err(|_| bad(s))? };
-                let b: usize = if b.is_empty() { n } else { b.parse().map_err(|_| bad(s))? };
+                let a: usize = if a.is_empty() {
+                    0
+                } else {
+                    a.parse().map_err(|_| bad(s))?
+                };
+                let b: usize = if b.is_empty() {
+                    n
+                } else {
+                    b.parse().map_err(|_| bad(s))?
+                };
                 a..b
             }
             None => {
@@ -151,9 +163,11 @@ fn progress_bar(len: u64, stage: &str) -> indicatif::ProgressBar {
     }
     let bar = indicatif::ProgressBar::new(len);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{prefix:>8} [{bar:30}] {pos}/{len} views, {elapsed} elapsed, ETA {eta}")
-            .expect("valid template")
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{prefix:>8} [{bar:30}] {pos}/{len} views, {elapsed} elapsed, ETA {eta}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     bar.set_prefix(stage.to_string());
     bar
@@ -181,6 +195,7 @@ pub fn run() -> Result<()> {
                 height: size.1,
                 seed,
                 gt_spacing,
+                lighting_jitter: 1.0,
             };
             let s = write_scene(&options, &out)?;
             println!(
@@ -257,7 +272,17 @@ pub fn run() -> Result<()> {
             }
             Ok(())
         }
-        Command::Infer { scene, model, init, seed, save_model, views, out, max_dim, config } => {
+        Command::Infer {
+            scene,
+            model,
+            init,
+            seed,
+            save_model,
+            views,
+            out,
+            max_dim,
+            config,
+        } => {
             let mut cfg = PipelineConfig::load_or_default(config.as_deref())?;
             if let Some(m) = max_dim {
                 cfg.depth.max_dim = m;
@@ -269,7 +294,9 @@ pub fn run() -> Result<()> {
                     w
                 }
                 (None, Some(_)) => Weights::random(&cfg.depth.architecture, seed)?,
-                (None, None) => return Err(Error::Config("give --model FILE or --init random".into())),
+                (None, None) => {
+                    return Err(Error::Config("give --model FILE or --init random".into()))
+                }
             };
             if let Some(p) = &save_model {
                 weights.save(p)?;
@@ -289,7 +316,11 @@ pub fn run() -> Result<()> {
             let bar = progress_bar(range.len() as u64, "infer");
             let start = std::time::Instant::now();
             for v in range.clone() {
-                let sources: Vec<usize> = pairs.iter().find(|p| p.reference == v).map(|p| p.sources.iter().map(|s| s.0).collect()).unwrap_or_default();
+                let sources: Vec<usize> = pairs
+                    .iter()
+                    .find(|p| p.reference == v)
+                    .map(|p| p.sources.iter().map(|s| s.0).collect())
+                    .unwrap_or_default();
                 let r = infer_view(&loaded, &net, &cfg.depth, v, &sources, &device)?;
                 write_view(&out, &loaded, &r)?;
                 bar.inc(1);

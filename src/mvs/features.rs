@@ -7,7 +7,17 @@ use candle_core::{Result, Tensor};
 use candle_nn::{conv2d, Conv2d, Conv2dConfig, Module, VarBuilder};
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, vb: VarBuilder) -> Result<Conv2d> {
-    conv2d(cin, cout, k, Conv2dConfig { padding: k / 2, stride, ..Default::default() }, vb)
+    conv2d(
+        cin,
+        cout,
+        k,
+        Conv2dConfig {
+            padding: k / 2,
+            stride,
+            ..Default::default()
+        },
+        vb,
+    )
 }
 
 pub struct FeatureNet {
@@ -24,7 +34,10 @@ impl FeatureNet {
         let (cs, cd) = (a.semantic_channels, a.detail_channels);
         let half = (cs / 2).max(4);
         Ok(FeatureNet {
-            detail: [conv(3, cd, 3, 1, vb.pp("detail0"))?, conv(cd, cd, 3, 1, vb.pp("detail1"))?],
+            detail: [
+                conv(3, cd, 3, 1, vb.pp("detail0"))?,
+                conv(cd, cd, 3, 1, vb.pp("detail1"))?,
+            ],
             semantic: [
                 conv(3, half, 3, 1, vb.pp("semantic0"))?,
                 conv(half, half, 3, 2, vb.pp("semantic1"))?,
@@ -49,7 +62,9 @@ impl FeatureNet {
         let level1 = self.level1_out.forward(&s)?;
         let t = self.transition.forward(&s)?.upsample_nearest2d(h, w)?;
         let t = self.up_conv.forward(&t)?;
-        let d = self.detail[1].forward(&self.detail[0].forward(x)?.relu()?)?.relu()?;
+        let d = self.detail[1]
+            .forward(&self.detail[0].forward(x)?.relu()?)?
+            .relu()?;
         let level2 = self.fuse.forward(&(t + d)?.relu()?)?;
         Ok((level1, level2))
     }

@@ -18,7 +18,10 @@ pub fn working_size(width: u32, height: u32, max_dim: u32) -> (u32, u32) {
         return (width, height);
     }
     let s = max_dim as f64 / long as f64;
-    (((width as f64 * s).round() as u32).max(8), ((height as f64 * s).round() as u32).max(8))
+    (
+        ((width as f64 * s).round() as u32).max(8),
+        ((height as f64 * s).round() as u32).max(8),
+    )
 }
 
 /// One view's result, cropped to its working size.
@@ -34,7 +37,12 @@ pub struct ViewDepth {
 }
 
 /// Loads the reference and source images at working size, pads them to a common multiple of 8 and builds the batch.
-pub fn prepare_batch(scene: &Scene, views: &[usize], max_dim: u32, device: &Device) -> Result<(ViewBatch, (u32, u32))> {
+pub fn prepare_batch(
+    scene: &Scene,
+    views: &[usize],
+    max_dim: u32,
+    device: &Device,
+) -> Result<(ViewBatch, (u32, u32))> {
     let reference = &scene.views[views[0]];
     let range = reference
         .depth_range
@@ -46,7 +54,10 @@ pub fn prepare_batch(scene: &Scene, views: &[usize], max_dim: u32, device: &Devi
         let view = &scene.views[v];
         let img = scene.load_image(v)?;
         if (img.width(), img.height()) != (view.camera.width, view.camera.height) {
-            return Err(Error::format(&view.image_path, "image size changed since the scene was loaded"));
+            return Err(Error::format(
+                &view.image_path,
+                "image size changed since the scene was loaded",
+            ));
         }
         let (w, h) = working_size(img.width(), img.height(), max_dim);
         let img = if (w, h) != (img.width(), img.height()) {
@@ -57,8 +68,20 @@ pub fn prepare_batch(scene: &Scene, views: &[usize], max_dim: u32, device: &Devi
         cams.push(view.camera.scaled(w, h));
         imgs.push(img);
     }
-    let pw = imgs.iter().map(|i| i.width()).max().unwrap_or(8).div_ceil(8) * 8;
-    let ph = imgs.iter().map(|i| i.height()).max().unwrap_or(8).div_ceil(8) * 8;
+    let pw = imgs
+        .iter()
+        .map(|i| i.width())
+        .max()
+        .unwrap_or(8)
+        .div_ceil(8)
+        * 8;
+    let ph = imgs
+        .iter()
+        .map(|i| i.height())
+        .max()
+        .unwrap_or(8)
+        .div_ceil(8)
+        * 8;
     let mut tensors = Vec::with_capacity(imgs.len());
     for img in &imgs {
         let t = image_tensor(img, device).map_err(|e| Error::Other(e.to_string()))?;
@@ -75,20 +98,44 @@ pub fn prepare_batch(scene: &Scene, views: &[usize], max_dim: u32, device: &Devi
     }
     let images = Tensor::stack(&tensors, 0).map_err(|e| Error::Other(e.to_string()))?;
     let size = (imgs[0].width(), imgs[0].height());
-    Ok((ViewBatch { images, cameras: cams, depth_min: range.min, depth_max: range.max }, size))
+    Ok((
+        ViewBatch {
+            images,
+            cameras: cams,
+            depth_min: range.min,
+            depth_max: range.max,
+        },
+        size,
+    ))
 }
 
 /// Runs the network for reference view `v` with the given sources.
-pub fn infer_view(scene: &Scene, net: &MsderNet, cfg: &DepthConfig, v: usize, sources: &[usize], device: &Device) -> Result<ViewDepth> {
+pub fn infer_view(
+    scene: &Scene,
+    net: &MsderNet,
+    cfg: &DepthConfig,
+    v: usize,
+    sources: &[usize],
+    device: &Device,
+) -> Result<ViewDepth> {
     let mut views = vec![v];
     views.extend(sources.iter().copied().take(cfg.num_views - 1));
     if views.len() < 2 {
-        return Err(Error::format(&scene.views[v].image_path, "no source view to infer depth with"));
+        return Err(Error::format(
+            &scene.views[v].image_path,
+            "no source view to infer depth with",
+        ));
     }
     let (batch, (w, h)) = prepare_batch(scene, &views, cfg.max_dim, device)?;
     let pw = batch.cameras[0].width as usize;
-    let out = net.forward(&batch, cfg, false).map_err(|e| Error::Other(format!("view {v}: {e}")))?;
-    let full = out.refined.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|e| Error::Other(e.to_string()))?;
+    let out = net
+        .forward(&batch, cfg, false)
+        .map_err(|e| Error::Other(format!("view {v}: {e}")))?;
+    let full = out
+        .refined
+        .flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .map_err(|e| Error::Other(e.to_string()))?;
     let (w, h) = (w as usize, h as usize);
     let mut depth = Vec::with_capacity(w * h);
     let mut confidence = Vec::with_capacity(w * h);
@@ -96,9 +143,24 @@ pub fn infer_view(scene: &Scene, net: &MsderNet, cfg: &DepthConfig, v: usize, so
         depth.extend_from_slice(&full[y * pw..y * pw + w]);
         confidence.extend_from_slice(&out.confidence[y * pw..y * pw + w]);
     }
-    let (hq, wq) = out.depth1.dims2().map_err(|e| Error::Other(e.to_string()))?;
-    let s1 = out.depth1.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|e| Error::Other(e.to_string()))?;
-    Ok(ViewDepth { view: v, width: w, height: h, depth, confidence, stage1: FloatImage::from_vec(wq, hq, s1), sources: views[1..].to_vec() })
+    let (hq, wq) = out
+        .depth1
+        .dims2()
+        .map_err(|e| Error::Other(e.to_string()))?;
+    let s1 = out
+        .depth1
+        .flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .map_err(|e| Error::Other(e.to_string()))?;
+    Ok(ViewDepth {
+        view: v,
+        width: w,
+        height: h,
+        depth,
+        confidence,
+        stage1: FloatImage::from_vec(wq, hq, s1),
+        sources: views[1..].to_vec(),
+    })
 }
 
 /// Output paths of one view under a run folder.
@@ -126,7 +188,11 @@ pub fn write_view(out: &Path, scene: &Scene, r: &ViewDepth) -> Result<()> {
     let depth = FloatImage::from_vec(r.width, r.height, r.depth.clone());
     let conf = FloatImage::from_vec(r.width, r.height, r.confidence.clone());
     write_pfm(&p.stage1, &r.stage1)?;
-    let (lo, hi) = scene.views[r.view].depth_range.as_ref().map(|d| (d.min, d.max)).unwrap_or((0.0, 1.0));
+    let (lo, hi) = scene.views[r.view]
+        .depth_range
+        .as_ref()
+        .map(|d| (d.min, d.max))
+        .unwrap_or((0.0, 1.0));
     write_preview(&p.depth_preview, &depth, lo, hi, ColorMap::Turbo)?;
     write_preview(&p.confidence_preview, &conf, 0.0, 1.0, ColorMap::Viridis)?;
     write_pfm(&p.confidence, &conf)?;

@@ -34,7 +34,14 @@ pub struct Architecture {
 
 impl Default for Architecture {
     fn default() -> Self {
-        Architecture { semantic_channels: 32, detail_channels: 8, stage1_channels: 16, reg_width: 8, stage1_planes: 48, stage2_planes: 8 }
+        Architecture {
+            semantic_channels: 32,
+            detail_channels: 8,
+            stage1_channels: 16,
+            reg_width: 8,
+            stage1_planes: 48,
+            stage2_planes: 8,
+        }
     }
 }
 
@@ -87,14 +94,27 @@ impl DepthConfig {
         if a.stage1_planes < 2 || a.stage2_planes < 2 {
             return Err("depth.architecture: stage1_planes and stage2_planes must be >= 2".into());
         }
-        if [a.semantic_channels, a.detail_channels, a.stage1_channels, a.reg_width].contains(&0) {
+        if [
+            a.semantic_channels,
+            a.detail_channels,
+            a.stage1_channels,
+            a.reg_width,
+        ]
+        .contains(&0)
+        {
             return Err("depth.architecture: channel counts must be positive".into());
         }
         if self.num_views < 2 {
             return Err("depth.num_views must be >= 2".into());
         }
-        if !(self.stage2_interval_ratio > 0.0 && self.gn_max_step_intervals > 0.0 && self.gn_eps > 0.0) {
-            return Err("depth: stage2_interval_ratio, gn_max_step_intervals and gn_eps must be positive".into());
+        if !(self.stage2_interval_ratio > 0.0
+            && self.gn_max_step_intervals > 0.0
+            && self.gn_eps > 0.0)
+        {
+            return Err(
+                "depth: stage2_interval_ratio, gn_max_step_intervals and gn_eps must be positive"
+                    .into(),
+            );
         }
         Ok(())
     }
@@ -146,9 +166,15 @@ pub fn image_tensor(img: &image::RgbImage, device: &Device) -> candle_core::Resu
     for c in 0..3 {
         let plane = &mut data[c * h * w..(c + 1) * h * w];
         let mean = plane.iter().map(|&v| v as f64).sum::<f64>() / plane.len() as f64;
-        let var = plane.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / plane.len() as f64;
+        let var = plane
+            .iter()
+            .map(|&v| (v as f64 - mean).powi(2))
+            .sum::<f64>()
+            / plane.len() as f64;
         let inv = 1.0 / (var.sqrt() + 1e-3);
-        plane.iter_mut().for_each(|v| *v = ((*v as f64 - mean) * inv) as f32);
+        plane
+            .iter_mut()
+            .for_each(|v| *v = ((*v as f64 - mean) * inv) as f32);
     }
     Tensor::from_vec(data, (3, h, w), device)
 }
@@ -186,8 +212,18 @@ impl MsderNet {
         Ok(MsderNet {
             arch: arch.clone(),
             features: FeatureNet::new(arch, vb.pp("features"))?,
-            reg1: CostRegularizer::new(arch.stage1_channels, arch.reg_width, arch.stage1_planes, vb.pp("reg1"))?,
-            reg2: CostRegularizer::new(arch.stage2_channels(), arch.reg_width, arch.stage2_planes, vb.pp("reg2"))?,
+            reg1: CostRegularizer::new(
+                arch.stage1_channels,
+                arch.reg_width,
+                arch.stage1_planes,
+                vb.pp("reg1"),
+            )?,
+            reg2: CostRegularizer::new(
+                arch.stage2_channels(),
+                arch.reg_width,
+                arch.stage2_planes,
+                vb.pp("reg2"),
+            )?,
         })
     }
 
@@ -227,7 +263,12 @@ impl MsderNet {
 
     /// Runs the cascade and the refinement. `train` keeps the graph for backpropagation (whole batch at once,
     /// differentiable Gauss-Newton); otherwise features are extracted image by image and costs chunk by chunk.
-    pub fn forward(&self, batch: &ViewBatch, cfg: &DepthConfig, train: bool) -> candle_core::Result<NetOutput> {
+    pub fn forward(
+        &self,
+        batch: &ViewBatch,
+        cfg: &DepthConfig,
+        train: bool,
+    ) -> candle_core::Result<NetOutput> {
         let (v, _, hh, ww) = batch.images.dims4()?;
         if v < 2 || batch.cameras.len() != v {
             candle_core::bail!("need a reference and at least one source view with cameras ({v} images, {} cameras)", batch.cameras.len());
@@ -264,10 +305,26 @@ impl MsderNet {
             })
             .collect();
         let interval1 = (hi - lo) / (d1 - 1) as f64;
-        let hyps1 = Tensor::from_vec(planes, (d1, 1, 1), &dev)?.broadcast_as((d1, h, w))?.contiguous()?;
-        let cams1: Vec<Camera> = batch.cameras.iter().map(|c| c.scaled(w as u32, h as u32)).collect();
-        let warps1: Vec<ViewWarp> = cams1[1..].iter().map(|c| ViewWarp::new(&cams1[0], c)).collect();
-        let (prob1, depth1) = self.stage(&self.reg1, &f1.get(0)?, &f1.narrow(0, 1, v - 1)?, &hyps1, &warps1, train)?;
+        let hyps1 = Tensor::from_vec(planes, (d1, 1, 1), &dev)?
+            .broadcast_as((d1, h, w))?
+            .contiguous()?;
+        let cams1: Vec<Camera> = batch
+            .cameras
+            .iter()
+            .map(|c| c.scaled(w as u32, h as u32))
+            .collect();
+        let warps1: Vec<ViewWarp> = cams1[1..]
+            .iter()
+            .map(|c| ViewWarp::new(&cams1[0], c))
+            .collect();
+        let (prob1, depth1) = self.stage(
+            &self.reg1,
+            &f1.get(0)?,
+            &f1.narrow(0, 1, v - 1)?,
+            &hyps1,
+            &warps1,
+            train,
+        )?;
         // Stage 2: planes around the upsampled, detached stage-1 depth.
         let d1_host = depth1.detach().flatten_all()?.to_vec1::<f32>()?;
         let up = upsample4(&d1_host, h, w);
@@ -281,12 +338,18 @@ impl MsderNet {
             }
         }
         let hyps2 = Tensor::from_vec(hyp2, (d2, hh, ww), &dev)?;
-        let warps2: Vec<ViewWarp> = batch.cameras[1..].iter().map(|c| ViewWarp::new(&batch.cameras[0], c)).collect();
+        let warps2: Vec<ViewWarp> = batch.cameras[1..]
+            .iter()
+            .map(|c| ViewWarp::new(&batch.cameras[0], c))
+            .collect();
         let f2_ref = f2.get(0)?;
         let f2_src = f2.narrow(0, 1, v - 1)?;
         let (prob2, depth2) = self.stage(&self.reg2, &f2_ref, &f2_src, &hyps2, &warps2, train)?;
         // Gauss-Newton refinement on the full-resolution features.
-        let params = GnParams { eps: cfg.gn_eps as f32, max_step: (cfg.gn_max_step_intervals * interval2) as f32 };
+        let params = GnParams {
+            eps: cfg.gn_eps as f32,
+            max_step: (cfg.gn_max_step_intervals * interval2) as f32,
+        };
         let mut refined = depth2.clone();
         if train {
             for _ in 0..cfg.gn_steps {
@@ -304,13 +367,29 @@ impl MsderNet {
         }
         let c1 = confidence(&prob1.detach().flatten_all()?.to_vec1::<f32>()?, d1, h * w);
         let c1_up = upsample4(&c1, h, w);
-        let c2 = confidence(&prob2.detach().flatten_all()?.to_vec1::<f32>()?, d2, hh * ww);
-        let conf = c1_up.iter().zip(&c2).map(|(a, b)| (a.max(0.0) * b.max(0.0)).sqrt()).collect();
-        Ok(NetOutput { depth1, depth2, refined, confidence: conf, interval1, interval2 })
+        let c2 = confidence(
+            &prob2.detach().flatten_all()?.to_vec1::<f32>()?,
+            d2,
+            hh * ww,
+        );
+        let conf = c1_up
+            .iter()
+            .zip(&c2)
+            .map(|(a, b)| (a.max(0.0) * b.max(0.0)).sqrt())
+            .collect();
+        Ok(NetOutput {
+            depth1,
+            depth2,
+            refined,
+            confidence: conf,
+            interval1,
+            interval2,
+        })
     }
 }
 
 /// Weights: a VarMap (trainable) or plain tensors (inference, no graph kept).
+#[derive(Debug)]
 pub struct Weights {
     pub arch: Architecture,
     pub metadata: HashMap<String, String>,
@@ -325,7 +404,10 @@ pub fn expected_shapes(arch: &Architecture) -> candle_core::Result<Vec<(String, 
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
     MsderNet::new(arch, vb)?;
     let data = vm.data().lock().expect("varmap lock");
-    let mut v: Vec<(String, Vec<usize>)> = data.iter().map(|(k, t)| (k.clone(), t.dims().to_vec())).collect();
+    let mut v: Vec<(String, Vec<usize>)> = data
+        .iter()
+        .map(|(k, t)| (k.clone(), t.dims().to_vec()))
+        .collect();
     v.sort();
     Ok(v)
 }
@@ -337,15 +419,30 @@ impl Weights {
         let mut tensors = HashMap::new();
         for (name, shape) in expected_shapes(arch).map_err(|e| Error::Other(e.to_string()))? {
             let n: usize = shape.iter().product();
-            let fan_in: usize = if shape.len() == 4 { shape[1] * shape[2] * shape[3] } else { shape.iter().product::<usize>().max(1) };
-            let bound = if name.ends_with(".weight") { (6.0 / fan_in as f64).sqrt() } else { 1.0 / (fan_in as f64).sqrt() * 0.1 };
-            let vals: Vec<f32> = (0..n).map(|_| rng.random_range(-bound..bound) as f32).collect();
-            let t = Tensor::from_vec(vals, shape, &Device::Cpu).map_err(|e| Error::Other(e.to_string()))?;
+            let fan_in: usize = if shape.len() == 4 {
+                shape[1] * shape[2] * shape[3]
+            } else {
+                shape.iter().product::<usize>().max(1)
+            };
+            let bound = if name.ends_with(".weight") {
+                (6.0 / fan_in as f64).sqrt()
+            } else {
+                1.0 / (fan_in as f64).sqrt() * 0.1
+            };
+            let vals: Vec<f32> = (0..n)
+                .map(|_| rng.random_range(-bound..bound) as f32)
+                .collect();
+            let t = Tensor::from_vec(vals, shape, &Device::Cpu)
+                .map_err(|e| Error::Other(e.to_string()))?;
             tensors.insert(name, t);
         }
         let mut metadata = HashMap::new();
         metadata.insert("msder.init".into(), format!("random seed {seed}"));
-        Ok(Weights { arch: arch.clone(), metadata, tensors })
+        Ok(Weights {
+            arch: arch.clone(),
+            metadata,
+            tensors,
+        })
     }
 
     /// Reads a weights file, checking its architecture metadata and every tensor's name and shape.
@@ -354,9 +451,12 @@ impl Weights {
         let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
             .map_err(|e| Error::format(path, format!("not a safetensors file: {e}")))?;
         let metadata = meta.metadata().clone().unwrap_or_default();
-        let arch_json = metadata
-            .get(ARCH_KEY)
-            .ok_or_else(|| Error::format(path, format!("no '{ARCH_KEY}' in the metadata: not an msder model")))?;
+        let arch_json = metadata.get(ARCH_KEY).ok_or_else(|| {
+            Error::format(
+                path,
+                format!("no '{ARCH_KEY}' in the metadata: not an msder model"),
+            )
+        })?;
         let arch: Architecture = serde_json::from_str(arch_json)
             .map_err(|e| Error::format(path, format!("unreadable architecture metadata: {e}")))?;
         let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
@@ -366,16 +466,34 @@ impl Weights {
             match tensors.get(name) {
                 None => return Err(Error::format(path, format!("missing tensor {name}"))),
                 Some(t) if t.dims() != shape.as_slice() => {
-                    return Err(Error::format(path, format!("tensor {name} has shape {:?}, the architecture needs {shape:?}", t.dims())))
+                    return Err(Error::format(
+                        path,
+                        format!(
+                            "tensor {name} has shape {:?}, the architecture needs {shape:?}",
+                            t.dims()
+                        ),
+                    ))
                 }
-                Some(t) if t.dtype() != DType::F32 => return Err(Error::format(path, format!("tensor {name} is not f32"))),
+                Some(t) if t.dtype() != DType::F32 => {
+                    return Err(Error::format(path, format!("tensor {name} is not f32")))
+                }
                 _ => {}
             }
         }
-        if let Some(extra) = tensors.keys().find(|k| !expected.iter().any(|(n, _)| n == *k)) {
-            return Err(Error::format(path, format!("unexpected tensor {extra} for this architecture")));
+        if let Some(extra) = tensors
+            .keys()
+            .find(|k| !expected.iter().any(|(n, _)| n == *k))
+        {
+            return Err(Error::format(
+                path,
+                format!("unexpected tensor {extra} for this architecture"),
+            ));
         }
-        Ok(Weights { arch, metadata, tensors })
+        Ok(Weights {
+            arch,
+            metadata,
+            tensors,
+        })
     }
 
     /// Checks the file's architecture against the configured one.
@@ -396,7 +514,10 @@ impl Weights {
     /// Writes the weights with the architecture (and any other metadata) atomically.
     pub fn save(&self, path: &Path) -> Result<()> {
         let mut meta = self.metadata.clone();
-        meta.insert(ARCH_KEY.into(), serde_json::to_string(&self.arch).expect("architecture serialises"));
+        meta.insert(
+            ARCH_KEY.into(),
+            serde_json::to_string(&self.arch).expect("architecture serialises"),
+        );
         meta.insert("msder.format".into(), "1".into());
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
@@ -429,17 +550,35 @@ impl Weights {
         {
             let data = vm.data().lock().expect("varmap lock");
             for (name, var) in data.iter() {
-                let t = self.tensors.get(name).ok_or_else(|| Error::Other(format!("missing tensor {name}")))?;
-                var.set(&t.to_device(device).map_err(|e| Error::Other(e.to_string()))?).map_err(|e| Error::Other(e.to_string()))?;
+                let t = self
+                    .tensors
+                    .get(name)
+                    .ok_or_else(|| Error::Other(format!("missing tensor {name}")))?;
+                var.set(
+                    &t.to_device(device)
+                        .map_err(|e| Error::Other(e.to_string()))?,
+                )
+                .map_err(|e| Error::Other(e.to_string()))?;
             }
         }
         Ok((vm, net))
     }
 
     /// Copies the current values of a VarMap back into plain tensors.
-    pub fn from_varmap(arch: &Architecture, vm: &VarMap, metadata: HashMap<String, String>) -> Weights {
+    pub fn from_varmap(
+        arch: &Architecture,
+        vm: &VarMap,
+        metadata: HashMap<String, String>,
+    ) -> Weights {
         let data = vm.data().lock().expect("varmap lock");
-        let tensors = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
-        Weights { arch: arch.clone(), metadata, tensors }
+        let tensors = data
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect();
+        Weights {
+            arch: arch.clone(),
+            metadata,
+            tensors,
+        }
     }
 }

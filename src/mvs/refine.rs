@@ -58,7 +58,8 @@ fn residual_energy(
         }
         let taps = bilinear_taps(u, v, h, w);
         for ch in 0..c {
-            let r = sample(&f_src[(k * c + ch) * hw..(k * c + ch + 1) * hw], &taps) - f_ref[ch * hw + p];
+            let r = sample(&f_src[(k * c + ch) * hw..(k * c + ch + 1) * hw], &taps)
+                - f_ref[ch * hw + p];
             e += (r as f64) * (r as f64);
         }
     }
@@ -91,14 +92,22 @@ pub fn gauss_newton_step(
                 for (k, wp) in warps.iter().enumerate() {
                     used[k] = false;
                     let a = wp.ray(x as f64, y as f64);
-                    let Some(((u, v), (du, dv))) = wp.project_with_derivative(&a, d) else { continue };
+                    let Some(((u, v), (du, dv))) = wp.project_with_derivative(&a, d) else {
+                        continue;
+                    };
                     if !inside(u, v, h, w) {
                         continue;
                     }
                     used[k] = true;
                     let t0 = bilinear_taps(u, v, h, w);
-                    let (tup, tum) = (bilinear_taps(u + 1.0, v, h, w), bilinear_taps(u - 1.0, v, h, w));
-                    let (tvp, tvm) = (bilinear_taps(u, v + 1.0, h, w), bilinear_taps(u, v - 1.0, h, w));
+                    let (tup, tum) = (
+                        bilinear_taps(u + 1.0, v, h, w),
+                        bilinear_taps(u - 1.0, v, h, w),
+                    );
+                    let (tvp, tvm) = (
+                        bilinear_taps(u, v + 1.0, h, w),
+                        bilinear_taps(u, v - 1.0, h, w),
+                    );
                     for ch in 0..c {
                         let plane = &f_src[(k * c + ch) * hw..(k * c + ch + 1) * hw];
                         let r = (sample(plane, &t0) - f_ref[ch * hw + p]) as f64;
@@ -114,7 +123,8 @@ pub fn gauss_newton_step(
                     continue;
                 }
                 cons += 1;
-                let delta = (-a_sum / (b_sum + params.eps as f64)).clamp(-params.max_step as f64, params.max_step as f64);
+                let delta = (-a_sum / (b_sum + params.eps as f64))
+                    .clamp(-params.max_step as f64, params.max_step as f64);
                 let d1 = d + delta;
                 if d1 <= 0.0 {
                     continue;
@@ -141,7 +151,13 @@ pub fn gauss_newton_step(
 
 /// The same step composed of differentiable candle ops: depth (H, W), f_ref (C, H, W), f_src (S, C, H, W) -> (H, W).
 /// Gradients flow to the features and to the input depth (through the residuals and Jacobians).
-pub fn gauss_newton_step_tensor(depth: &Tensor, f_ref: &Tensor, f_src: &Tensor, warps: &[ViewWarp], params: GnParams) -> Result<Tensor> {
+pub fn gauss_newton_step_tensor(
+    depth: &Tensor,
+    f_ref: &Tensor,
+    f_src: &Tensor,
+    warps: &[ViewWarp],
+    params: GnParams,
+) -> Result<Tensor> {
     let (h, w) = depth.dims2()?;
     let (c, _, _) = f_ref.dims3()?;
     let hw = h * w;
@@ -149,8 +165,14 @@ pub fn gauss_newton_step_tensor(depth: &Tensor, f_ref: &Tensor, f_src: &Tensor, 
     let d = depth.reshape((1, hw))?;
     let d_host = d.detach().flatten_all()?.to_vec1::<f32>()?;
     let f0 = f_ref.reshape((c, hw))?;
-    let shift = |du: f32, dv: f32| -> Result<Tensor> { Tensor::from_vec(vec![du, dv], (1, 2), dev) };
-    let (su_p, su_m, sv_p, sv_m) = (shift(1.0, 0.0)?, shift(-1.0, 0.0)?, shift(0.0, 1.0)?, shift(0.0, -1.0)?);
+    let shift =
+        |du: f32, dv: f32| -> Result<Tensor> { Tensor::from_vec(vec![du, dv], (1, 2), dev) };
+    let (su_p, su_m, sv_p, sv_m) = (
+        shift(1.0, 0.0)?,
+        shift(-1.0, 0.0)?,
+        shift(0.0, 1.0)?,
+        shift(0.0, -1.0)?,
+    );
     let mut a_sum = Tensor::zeros((1, hw), candle_core::DType::F32, dev)?;
     let mut b_sum = a_sum.clone();
     let mut e0 = a_sum.clone();
@@ -174,9 +196,14 @@ pub fn gauss_newton_step_tensor(depth: &Tensor, f_ref: &Tensor, f_src: &Tensor, 
                 ok as u8 as f32
             })
             .collect();
-        let a: Vec<Tensor> = rays.into_iter().map(|r| Tensor::from_vec(r, (1, hw), dev)).collect::<Result<_>>()?;
+        let a: Vec<Tensor> = rays
+            .into_iter()
+            .map(|r| Tensor::from_vec(r, (1, hw), dev))
+            .collect::<Result<_>>()?;
         let mask = Tensor::from_vec(mask, (1, hw), dev)?;
-        let xs: Vec<Tensor> = (0..3).map(|i| (d.mul(&a[i])? + wp.b[i]).map_err(Into::into)).collect::<Result<_>>()?;
+        let xs: Vec<Tensor> = (0..3)
+            .map(|i| (d.mul(&a[i])? + wp.b[i]).map_err(Into::into))
+            .collect::<Result<_>>()?;
         let x2 = xs[2].clamp(1e-9f32, f32::MAX)?;
         let u = xs[0].div(&x2)?;
         let v = xs[1].div(&x2)?;
@@ -186,8 +213,12 @@ pub fn gauss_newton_step_tensor(depth: &Tensor, f_ref: &Tensor, f_src: &Tensor, 
         let q = Tensor::stack(&[u.squeeze(0)?, v.squeeze(0)?], 1)?;
         let fk = f_src.get(k)?;
         let fq = sample_at(&fk, &q)?;
-        let gu = ((sample_at(&fk, &q.broadcast_add(&su_p)?)? - sample_at(&fk, &q.broadcast_add(&su_m)?)?)? * 0.5)?;
-        let gv = ((sample_at(&fk, &q.broadcast_add(&sv_p)?)? - sample_at(&fk, &q.broadcast_add(&sv_m)?)?)? * 0.5)?;
+        let gu = ((sample_at(&fk, &q.broadcast_add(&su_p)?)?
+            - sample_at(&fk, &q.broadcast_add(&su_m)?)?)?
+            * 0.5)?;
+        let gv = ((sample_at(&fk, &q.broadcast_add(&sv_p)?)?
+            - sample_at(&fk, &q.broadcast_add(&sv_m)?)?)?
+            * 0.5)?;
         let j = (gu.broadcast_mul(&du)? + gv.broadcast_mul(&dv)?)?;
         let r = (fq - &f0)?;
         a_sum = (a_sum + j.mul(&r)?.sum_keepdim(0)?.mul(&mask)?)?;
@@ -195,14 +226,18 @@ pub fn gauss_newton_step_tensor(depth: &Tensor, f_ref: &Tensor, f_src: &Tensor, 
         e0 = (e0 + r.sqr()?.sum_keepdim(0)?.mul(&mask)?)?;
         per_source.push((a, mask, fk));
     }
-    let delta = (a_sum.neg()? / (b_sum + params.eps as f64)?)?.clamp(-params.max_step, params.max_step)?;
+    let delta =
+        (a_sum.neg()? / (b_sum + params.eps as f64)?)?.clamp(-params.max_step, params.max_step)?;
     let d1 = (&d + delta)?;
     // Residual at the new depth, from detached values: the accept decision is a constant mask.
     let d1_host = d1.detach().flatten_all()?.to_vec1::<f32>()?;
     let e0_host = e0.detach().flatten_all()?.to_vec1::<f32>()?;
     let f_ref_host = f_ref.detach().flatten_all()?.to_vec1::<f32>()?;
     let f_src_host = f_src.detach().flatten_all()?.to_vec1::<f32>()?;
-    let masks: Vec<Vec<f32>> = per_source.iter().map(|(_, m, _)| m.flatten_all()?.to_vec1::<f32>()).collect::<Result<_>>()?;
+    let masks: Vec<Vec<f32>> = per_source
+        .iter()
+        .map(|(_, m, _)| m.flatten_all()?.to_vec1::<f32>())
+        .collect::<Result<_>>()?;
     let accept: Vec<u8> = (0..hw)
         .into_par_iter()
         .map(|p| {
@@ -211,7 +246,18 @@ pub fn gauss_newton_step_tensor(depth: &Tensor, f_ref: &Tensor, f_src: &Tensor, 
             if !used.iter().any(|&u| u) || d1_host[p] <= 0.0 {
                 return 0;
             }
-            match residual_energy(d1_host[p] as f64, x, y, &used, &f_ref_host, &f_src_host, warps, c, h, w) {
+            match residual_energy(
+                d1_host[p] as f64,
+                x,
+                y,
+                &used,
+                &f_ref_host,
+                &f_src_host,
+                warps,
+                c,
+                h,
+                w,
+            ) {
                 Some(e1) => (e1 < e0_host[p] as f64) as u8,
                 None => 0,
             }

@@ -6,7 +6,17 @@ use candle_core::{Result, Tensor};
 use candle_nn::{conv2d, Conv2d, Conv2dConfig, Module, VarBuilder};
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, vb: VarBuilder) -> Result<Conv2d> {
-    conv2d(cin, cout, k, Conv2dConfig { padding: k / 2, stride, ..Default::default() }, vb)
+    conv2d(
+        cin,
+        cout,
+        k,
+        Conv2dConfig {
+            padding: k / 2,
+            stride,
+            ..Default::default()
+        },
+        vb,
+    )
 }
 
 pub struct CostRegularizer {
@@ -30,7 +40,10 @@ impl CostRegularizer {
             s_up: conv(2 * width, width, 3, 1, vb.pp("s_up"))?,
             s_out: conv(width, 1, 3, 1, vb.pp("s_out"))?,
             c_reduce: conv(channels, 1, 1, 1, vb.pp("c_reduce"))?,
-            c_mix: [conv(planes, planes, 3, 1, vb.pp("c_mix0"))?, conv(planes, planes, 3, 1, vb.pp("c_mix1"))?],
+            c_mix: [
+                conv(planes, planes, 3, 1, vb.pp("c_mix0"))?,
+                conv(planes, planes, 3, 1, vb.pp("c_mix1"))?,
+            ],
             planes,
         })
     }
@@ -39,7 +52,10 @@ impl CostRegularizer {
     pub fn planes_forward(&self, cost: &Tensor) -> Result<(Tensor, Tensor)> {
         let (d, _, h, w) = cost.dims4()?;
         let x0 = self.s_in.forward(cost)?.relu()?;
-        let x1 = self.s_mid.forward(&self.s_down.forward(&x0)?.relu()?)?.relu()?;
+        let x1 = self
+            .s_mid
+            .forward(&self.s_down.forward(&x0)?.relu()?)?
+            .relu()?;
         let up = self.s_up.forward(&x1.upsample_nearest2d(h, w)?)?.relu()?;
         let spatial = self.s_out.forward(&(up + x0)?)?.reshape((d, h, w))?;
         let reduced = self.c_reduce.forward(cost)?.reshape((d, h, w))?;
@@ -53,7 +69,9 @@ impl CostRegularizer {
             candle_core::bail!("regulariser built for {} planes, got {d}", self.planes);
         }
         let r = reduced.reshape((1, d, h, w))?;
-        let ctx = self.c_mix[1].forward(&self.c_mix[0].forward(&r)?.relu()?)?.reshape((d, h, w))?;
+        let ctx = self.c_mix[1]
+            .forward(&self.c_mix[0].forward(&r)?.relu()?)?
+            .reshape((d, h, w))?;
         spatial + ctx
     }
 

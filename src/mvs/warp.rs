@@ -18,16 +18,28 @@ impl ViewWarp {
     /// The warp from `reference` pixels to `source` pixels (both cameras at the feature resolution).
     pub fn new(reference: &Camera, source: &Camera) -> Self {
         let rel_r = source.r * reference.r.transpose();
-        let m = source.k * rel_r * reference.k.try_inverse().expect("intrinsics are invertible");
+        let m = source.k
+            * rel_r
+            * reference
+                .k
+                .try_inverse()
+                .expect("intrinsics are invertible");
         let b = source.k * (source.t - rel_r * reference.t);
-        ViewWarp { m: m.transpose().as_slice().try_into().expect("3x3"), b: [b.x, b.y, b.z] }
+        ViewWarp {
+            m: m.transpose().as_slice().try_into().expect("3x3"),
+            b: [b.x, b.y, b.z],
+        }
     }
 
     /// `a = m [u v 1]^T`, the per-pixel direction part of the warp.
     #[inline]
     pub fn ray(&self, u: f64, v: f64) -> [f64; 3] {
         let m = &self.m;
-        [m[0] * u + m[1] * v + m[2], m[3] * u + m[4] * v + m[5], m[6] * u + m[7] * v + m[8]]
+        [
+            m[0] * u + m[1] * v + m[2],
+            m[3] * u + m[4] * v + m[5],
+            m[6] * u + m[7] * v + m[8],
+        ]
     }
 
     /// Source pixel of reference pixel (u, v) at depth z, or None behind the source camera.
@@ -42,8 +54,16 @@ impl ViewWarp {
 
     /// Source pixel and its derivative with respect to z.
     #[inline]
-    pub fn project_with_derivative(&self, a: &[f64; 3], z: f64) -> Option<((f64, f64), (f64, f64))> {
-        let x = [a[0] * z + self.b[0], a[1] * z + self.b[1], a[2] * z + self.b[2]];
+    pub fn project_with_derivative(
+        &self,
+        a: &[f64; 3],
+        z: f64,
+    ) -> Option<((f64, f64), (f64, f64))> {
+        let x = [
+            a[0] * z + self.b[0],
+            a[1] * z + self.b[1],
+            a[2] * z + self.b[2],
+        ];
         if x[2] <= 1e-9 {
             return None;
         }
@@ -99,8 +119,16 @@ pub fn sample_grad(plane: &[f32], u: f64, v: f64, h: usize, w: usize) -> (f32, f
             0.0
         }
     };
-    let (a, b, c, d) = (at(x0, y0), at(x0 + 1, y0), at(x0, y0 + 1), at(x0 + 1, y0 + 1));
-    ((1.0 - fy) * (b - a) + fy * (d - c), (1.0 - fx) * (c - a) + fx * (d - b))
+    let (a, b, c, d) = (
+        at(x0, y0),
+        at(x0 + 1, y0),
+        at(x0, y0 + 1),
+        at(x0 + 1, y0 + 1),
+    );
+    (
+        (1.0 - fy) * (b - a) + fy * (d - c),
+        (1.0 - fx) * (c - a) + fx * (d - b),
+    )
 }
 
 fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
@@ -144,13 +172,21 @@ impl VarianceCost {
     }
 
     /// Per (plane, pixel): each source's taps (or None outside / behind).
-    fn source_taps(&self, hyp: &[f32], dims: &Dims, plane: usize, y: usize, x: usize) -> Vec<Option<[(usize, f32); 4]>> {
+    fn source_taps(
+        &self,
+        hyp: &[f32],
+        dims: &Dims,
+        plane: usize,
+        y: usize,
+        x: usize,
+    ) -> Vec<Option<[(usize, f32); 4]>> {
         let z = hyp[(plane * dims.h + y) * dims.w + x] as f64;
         self.warps
             .iter()
             .map(|wp| {
                 let a = wp.ray(x as f64, y as f64);
-                wp.project(&a, z).map(|(u, v)| bilinear_taps(u, v, dims.h, dims.w))
+                wp.project(&a, z)
+                    .map(|(u, v)| bilinear_taps(u, v, dims.h, dims.w))
             })
             .collect()
     }
@@ -171,37 +207,44 @@ impl CustomOp3 for VarianceCost {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let dims = self.dims(l1, l2, l3)?;
-        let (fr, fs, hyp) = (slice_of(s1, l1, "reference")?, slice_of(s2, l2, "sources")?, slice_of(s3, l3, "hypotheses")?);
+        let (fr, fs, hyp) = (
+            slice_of(s1, l1, "reference")?,
+            slice_of(s2, l2, "sources")?,
+            slice_of(s3, l3, "hypotheses")?,
+        );
         let Dims { c, h, w, s, d } = dims;
         let hw = h * w;
         let n = (s + 1) as f32;
         let mut out = vec![0f32; d * c * hw];
-        out.par_chunks_mut(c * hw).enumerate().for_each(|(plane, o)| {
-            let mut taps = vec![None; s];
-            for y in 0..h {
-                for x in 0..w {
-                    let z = hyp[(plane * h + y) * w + x] as f64;
-                    for (k, wp) in self.warps.iter().enumerate() {
-                        let a = wp.ray(x as f64, y as f64);
-                        taps[k] = wp.project(&a, z).map(|(u, v)| bilinear_taps(u, v, h, w));
-                    }
-                    let p = y * w + x;
-                    for ch in 0..c {
-                        let f0 = fr[ch * hw + p];
-                        let (mut sum, mut sq) = (f0, f0 * f0);
-                        for (k, t) in taps.iter().enumerate() {
-                            if let Some(t) = t {
-                                let f = sample(&fs[(k * c + ch) * hw..(k * c + ch + 1) * hw], t);
-                                sum += f;
-                                sq += f * f;
-                            }
+        out.par_chunks_mut(c * hw)
+            .enumerate()
+            .for_each(|(plane, o)| {
+                let mut taps = vec![None; s];
+                for y in 0..h {
+                    for x in 0..w {
+                        let z = hyp[(plane * h + y) * w + x] as f64;
+                        for (k, wp) in self.warps.iter().enumerate() {
+                            let a = wp.ray(x as f64, y as f64);
+                            taps[k] = wp.project(&a, z).map(|(u, v)| bilinear_taps(u, v, h, w));
                         }
-                        let mean = sum / n;
-                        o[ch * hw + p] = (sq / n - mean * mean).max(0.0);
+                        let p = y * w + x;
+                        for ch in 0..c {
+                            let f0 = fr[ch * hw + p];
+                            let (mut sum, mut sq) = (f0, f0 * f0);
+                            for (k, t) in taps.iter().enumerate() {
+                                if let Some(t) = t {
+                                    let f =
+                                        sample(&fs[(k * c + ch) * hw..(k * c + ch + 1) * hw], t);
+                                    sum += f;
+                                    sq += f * f;
+                                }
+                            }
+                            let mean = sum / n;
+                            o[ch * hw + p] = (sq / n - mean * mean).max(0.0);
+                        }
                     }
                 }
-            }
-        });
+            });
         Ok((CpuStorage::F32(out), Shape::from((d, c, h, w))))
     }
 
@@ -245,7 +288,9 @@ impl CustomOp3 for VarianceCost {
                         let f0 = fr[ch * hw + p];
                         let mut sum = f0;
                         for k in 0..s {
-                            vals[k] = t[k].as_ref().map_or(0.0, |t| sample(&fs[(k * c + ch) * hw..(k * c + ch + 1) * hw], t));
+                            vals[k] = t[k].as_ref().map_or(0.0, |t| {
+                                sample(&fs[(k * c + ch) * hw..(k * c + ch + 1) * hw], t)
+                            });
                             sum += vals[k];
                         }
                         let mean = sum / n;
@@ -269,7 +314,8 @@ impl CustomOp3 for VarianceCost {
         for (ch, (gr, gs)) in per_channel.into_iter().enumerate() {
             grad_ref[ch * hw..(ch + 1) * hw].copy_from_slice(&gr);
             for k in 0..s {
-                grad_src[(k * c + ch) * hw..(k * c + ch + 1) * hw].copy_from_slice(&gs[k * hw..(k + 1) * hw]);
+                grad_src[(k * c + ch) * hw..(k * c + ch + 1) * hw]
+                    .copy_from_slice(&gs[k * hw..(k + 1) * hw]);
             }
         }
         let dev = fref.device();
@@ -283,13 +329,25 @@ impl CustomOp3 for VarianceCost {
 
 /// Variance cost of `reference` (C, H, W) and `sources` (S, C, H, W) over `hypotheses` (D, H, W) -> (D, C, H, W).
 /// Runs on the CPU (inputs on another device are copied there and the result copied back).
-pub fn variance_cost(reference: &Tensor, sources: &Tensor, hypotheses: &Tensor, warps: &[ViewWarp]) -> candle_core::Result<Tensor> {
+pub fn variance_cost(
+    reference: &Tensor,
+    sources: &Tensor,
+    hypotheses: &Tensor,
+    warps: &[ViewWarp],
+) -> candle_core::Result<Tensor> {
     let dev = reference.device().clone();
     let cpu = candle_core::Device::Cpu;
     let r = reference.to_device(&cpu)?.contiguous()?;
     let s = sources.to_device(&cpu)?.contiguous()?;
     let h = hypotheses.to_device(&cpu)?.detach().contiguous()?;
-    r.apply_op3(&s, &h, VarianceCost { warps: warps.to_vec() })?.to_device(&dev)
+    r.apply_op3(
+        &s,
+        &h,
+        VarianceCost {
+            warps: warps.to_vec(),
+        },
+    )?
+    .to_device(&dev)
 }
 
 /// Bilinear sampling of features (C, H, W) at points (K, 2) given as (u, v) pixel coordinates -> (C, K), with
@@ -302,7 +360,13 @@ impl CustomOp2 for SampleAt {
         "msder-sample-at"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (c, h, w) = l1.shape().dims3()?;
         let (k, two) = l2.shape().dims2()?;
         if two != 2 {
@@ -316,13 +380,23 @@ impl CustomOp2 for SampleAt {
             let plane = &f[ch * hw..(ch + 1) * hw];
             for (i, oi) in o.iter_mut().enumerate() {
                 let (u, v) = (q[2 * i] as f64, q[2 * i + 1] as f64);
-                *oi = if u.is_finite() && v.is_finite() { sample(plane, &bilinear_taps(u, v, h, w)) } else { 0.0 };
+                *oi = if u.is_finite() && v.is_finite() {
+                    sample(plane, &bilinear_taps(u, v, h, w))
+                } else {
+                    0.0
+                };
             }
         });
         Ok((CpuStorage::F32(out), Shape::from((c, k))))
     }
 
-    fn bwd(&self, feat: &Tensor, coords: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        feat: &Tensor,
+        coords: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (c, h, w) = feat.dims3()?;
         let k = coords.dim(0)?;
         let f = feat.flatten_all()?.to_vec1::<f32>()?;
@@ -360,11 +434,292 @@ impl CustomOp2 for SampleAt {
             }
         }
         let dev = feat.device();
-        Ok((Some(Tensor::from_vec(gfeat, (c, h, w), dev)?), Some(Tensor::from_vec(gcoord, (k, 2), dev)?)))
+        Ok((
+            Some(Tensor::from_vec(gfeat, (c, h, w), dev)?),
+            Some(Tensor::from_vec(gcoord, (k, 2), dev)?),
+        ))
     }
 }
 
 /// Differentiable bilinear sampling of `features` (C, H, W) at `coords` (K, 2) -> (C, K).
 pub fn sample_at(features: &Tensor, coords: &Tensor) -> candle_core::Result<Tensor> {
-    features.contiguous()?.apply_op2(&coords.contiguous()?, SampleAt)
+    features
+        .contiguous()?
+        .apply_op2(&coords.contiguous()?, SampleAt)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use nalgebra::{Matrix3, Vector3};
+    use rand::{Rng, SeedableRng};
+
+    fn cams() -> Vec<Camera> {
+        let k = Matrix3::new(6.0, 0.0, 3.2, 0.0, 6.5, 2.7, 0.0, 0.0, 1.0);
+        let mk = |rx: f64, ry: f64, t: Vector3<f64>| {
+            let r = nalgebra::Rotation3::from_euler_angles(rx, ry, 0.02).into_inner();
+            Camera::new(k, r, t, 7, 6)
+        };
+        vec![
+            mk(0.0, 0.0, Vector3::zeros()),
+            mk(0.05, -0.08, Vector3::new(0.4, 0.05, 0.1)),
+            mk(-0.03, 0.1, Vector3::new(-0.5, 0.1, -0.05)),
+        ]
+    }
+
+    /// Slow reference: plain loops in f64 with an explicit bilinear sample, zero outside.
+    fn reference_cost(
+        fr: &[f32],
+        fs: &[f32],
+        hyp: &[f32],
+        c: usize,
+        h: usize,
+        w: usize,
+        d: usize,
+        cams: &[Camera],
+    ) -> Vec<f64> {
+        let s = cams.len() - 1;
+        let at = |k: usize, ch: usize, x: i64, y: i64| -> f64 {
+            if x < 0 || y < 0 || x >= w as i64 || y >= h as i64 {
+                0.0
+            } else {
+                fs[((k * c + ch) * h + y as usize) * w + x as usize] as f64
+            }
+        };
+        let mut out = vec![0.0; d * c * h * w];
+        for plane in 0..d {
+            for y in 0..h {
+                for x in 0..w {
+                    let z = hyp[(plane * h + y) * w + x] as f64;
+                    let world = cams[0].back_project(x as f64, y as f64, z);
+                    for ch in 0..c {
+                        let mut vals = vec![fr[(ch * h + y) * w + x] as f64];
+                        for k in 0..s {
+                            let v = match cams[k + 1].project(&world) {
+                                Some((u, v, _)) => {
+                                    let (x0, y0) = (u.floor(), v.floor());
+                                    let (fx, fy) = (u - x0, v - y0);
+                                    let (x0, y0) = (x0 as i64, y0 as i64);
+                                    at(k, ch, x0, y0) * (1.0 - fx) * (1.0 - fy)
+                                        + at(k, ch, x0 + 1, y0) * fx * (1.0 - fy)
+                                        + at(k, ch, x0, y0 + 1) * (1.0 - fx) * fy
+                                        + at(k, ch, x0 + 1, y0 + 1) * fx * fy
+                                }
+                                None => 0.0,
+                            };
+                            vals.push(v);
+                        }
+                        let n = vals.len() as f64;
+                        let mean = vals.iter().sum::<f64>() / n;
+                        out[((plane * c + ch) * h + y) * w + x] =
+                            vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn random_inputs(seed: u64) -> (Vec<f32>, Vec<f32>, Vec<f32>, (usize, usize, usize, usize)) {
+        let (c, h, w, d) = (3, 6, 7, 4);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let fr = (0..c * h * w)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let fs = (0..2 * c * h * w)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let hyp = (0..d * h * w).map(|_| rng.random_range(2.0..6.0)).collect();
+        (fr, fs, hyp, (c, h, w, d))
+    }
+
+    #[test]
+    fn forward_matches_slow_reference() {
+        let cams = cams();
+        let warps: Vec<ViewWarp> = cams[1..]
+            .iter()
+            .map(|c| ViewWarp::new(&cams[0], c))
+            .collect();
+        let (fr, fs, hyp, (c, h, w, d)) = random_inputs(1);
+        let dev = Device::Cpu;
+        let tr = Tensor::from_vec(fr.clone(), (c, h, w), &dev).unwrap();
+        let ts = Tensor::from_vec(fs.clone(), (2, c, h, w), &dev).unwrap();
+        let th = Tensor::from_vec(hyp.clone(), (d, h, w), &dev).unwrap();
+        let got = variance_cost(&tr, &ts, &th, &warps)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let want = reference_cost(&fr, &fs, &hyp, c, h, w, d, &cams);
+        let worst = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (*a as f64 - b).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-5, "worst abs difference {worst}");
+        assert!(want.iter().any(|&v| v > 0.1), "test data too tame");
+    }
+
+    #[test]
+    fn backward_matches_finite_differences() {
+        let cams = cams();
+        let warps: Vec<ViewWarp> = cams[1..]
+            .iter()
+            .map(|c| ViewWarp::new(&cams[0], c))
+            .collect();
+        let (fr, fs, hyp, (c, h, w, d)) = random_inputs(2);
+        let dev = Device::Cpu;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let g: Vec<f32> = (0..d * c * h * w)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let gt = Tensor::from_vec(g.clone(), (d, c, h, w), &dev).unwrap();
+        let th = Tensor::from_vec(hyp.clone(), (d, h, w), &dev).unwrap();
+        let vr = Var::from_vec(fr.clone(), (c, h, w), &dev).unwrap();
+        let vs = Var::from_vec(fs.clone(), (2, c, h, w), &dev).unwrap();
+        let loss = variance_cost(vr.as_tensor(), vs.as_tensor(), &th, &warps)
+            .unwrap()
+            .mul(&gt)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        let gr = grads
+            .get(vr.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let gs = grads
+            .get(vs.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        // The cost is quadratic in the features: central differences in f64 are exact up to rounding.
+        let loss_at = |fr: &[f32], fs: &[f32]| -> f64 {
+            reference_cost(fr, fs, &hyp, c, h, w, d, &cams)
+                .iter()
+                .zip(&g)
+                .map(|(a, b)| a * *b as f64)
+                .sum()
+        };
+        let eps = 1e-2f32;
+        for i in (0..fr.len()).step_by(5) {
+            let (mut a, mut b) = (fr.clone(), fr.clone());
+            a[i] += eps;
+            b[i] -= eps;
+            let fd = (loss_at(&a, &fs) - loss_at(&b, &fs)) / (2.0 * eps as f64);
+            assert!(
+                (fd - gr[i] as f64).abs() < 1e-3 * (1.0 + fd.abs()),
+                "ref grad {i}: fd {fd} vs {}",
+                gr[i]
+            );
+        }
+        let mut nonzero = 0;
+        for i in (0..fs.len()).step_by(3) {
+            let (mut a, mut b) = (fs.clone(), fs.clone());
+            a[i] += eps;
+            b[i] -= eps;
+            let fd = (loss_at(&fr, &a) - loss_at(&fr, &b)) / (2.0 * eps as f64);
+            assert!(
+                (fd - gs[i] as f64).abs() < 1e-3 * (1.0 + fd.abs()),
+                "src grad {i}: fd {fd} vs {}",
+                gs[i]
+            );
+            nonzero += (fd.abs() > 1e-3) as usize;
+        }
+        assert!(
+            nonzero > 10,
+            "too few source features receive gradient: {nonzero}"
+        );
+    }
+
+    #[test]
+    fn fronto_parallel_plane_follows_the_closed_form_homography() {
+        // Same K and R, source centre moved by b along x: a plane at depth z shifts by f b / z pixels.
+        let k = Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0);
+        let r0 = Camera::new(k, Matrix3::identity(), Vector3::zeros(), 640, 480);
+        let b = 0.2;
+        let r1 = Camera::new(k, Matrix3::identity(), Vector3::new(-b, 0.0, 0.0), 640, 480);
+        let wp = ViewWarp::new(&r0, &r1);
+        for (u, v, z) in [(10.0, 20.0, 2.0), (400.0, 300.0, 5.0), (320.0, 240.0, 1.0)] {
+            // H = K (R - t n^T / z) K^-1 with n = (0, 0, 1): a pure shift by -f b / z in u.
+            let (u1, v1) = wp.project(&wp.ray(u, v), z).unwrap();
+            assert!(
+                (u1 - (u - 500.0 * b / z)).abs() < 1e-9 && (v1 - v).abs() < 1e-9,
+                "{u1} {v1}"
+            );
+        }
+    }
+
+    #[test]
+    fn sample_at_gradients_match_finite_differences() {
+        let dev = Device::Cpu;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let (c, h, w) = (2, 5, 6);
+        let f: Vec<f32> = (0..c * h * w)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let q: Vec<f32> = (0..8)
+            .map(|i| {
+                if i % 2 == 0 {
+                    rng.random_range(-0.7..5.7)
+                } else {
+                    rng.random_range(-0.7..4.7)
+                }
+            })
+            .collect();
+        let vf = Var::from_vec(f.clone(), (c, h, w), &dev).unwrap();
+        let vq = Var::from_vec(q.clone(), (4, 2), &dev).unwrap();
+        let out = sample_at(vf.as_tensor(), vq.as_tensor()).unwrap();
+        let wts = Tensor::from_vec(
+            (0..c * 4).map(|i| i as f32 * 0.3 - 1.0).collect::<Vec<_>>(),
+            (c, 4),
+            &dev,
+        )
+        .unwrap();
+        let grads = out
+            .mul(&wts)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gq = grads
+            .get(vq.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let loss = |q: &[f32]| -> f64 {
+            let t = sample_at(
+                &Tensor::from_vec(f.clone(), (c, h, w), &dev).unwrap(),
+                &Tensor::from_vec(q.to_vec(), (4, 2), &dev).unwrap(),
+            )
+            .unwrap();
+            t.mul(&wts)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap() as f64
+        };
+        for i in 0..8 {
+            let (mut a, mut b) = (q.clone(), q.clone());
+            a[i] += 1e-3;
+            b[i] -= 1e-3;
+            let fd = (loss(&a) - loss(&b)) / 2e-3;
+            assert!(
+                (fd - gq[i] as f64).abs() < 2e-2 * (1.0 + fd.abs()),
+                "coord {i}: fd {fd} vs {}",
+                gq[i]
+            );
+        }
+    }
 }

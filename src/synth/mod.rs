@@ -42,6 +42,8 @@ pub struct SynthOptions {
     pub seed: u64,
     /// Spacing of `gt_points.ply` surface samples (mm): one point per spacing^2 of visible area.
     pub gt_spacing: f64,
+    /// Scale of the per-view lighting change (1 = the default jitter, 0 = identical lighting in every view).
+    pub lighting_jitter: f64,
 }
 
 impl Default for SynthOptions {
@@ -53,6 +55,7 @@ impl Default for SynthOptions {
             height: 512,
             seed: 0,
             gt_spacing: 1.0,
+            lighting_jitter: 1.0,
         }
     }
 }
@@ -214,8 +217,8 @@ impl SynthScene {
                     rng.random_range(-0.1..0.1),
                 );
                 (
-                    (base_light + jitter).normalize(),
-                    rng.random_range(0.95..1.05),
+                    (base_light + jitter * options.lighting_jitter).normalize(),
+                    1.0 + rng.random_range(-0.05..0.05) * options.lighting_jitter,
                 )
             })
             .collect();

@@ -12,6 +12,7 @@ pub fn small_options(preset: Preset, views: usize, seed: u64) -> SynthOptions {
         height: 256,
         seed,
         gt_spacing: 2.0,
+        lighting_jitter: 1.0,
     }
 }
 
