@@ -2,6 +2,7 @@ use clap::{Parser, Subcommand};
 use msder::config::PipelineConfig;
 use msder::mvs::infer::{infer_view, write_view};
 use msder::mvs::model::Weights;
+use msder::mvs::train::{train, TrainOptions};
 use msder::scene::Scene;
 use msder::select::{select_views, write_pair_file};
 use msder::synth::{write_scene, Preset, SynthOptions};
@@ -78,7 +79,37 @@ enum Command {
     /// Score a point cloud DTU-style or Tanks-and-Temples-style.
     Score,
     /// Train the MSDER network.
-    Train,
+    Train {
+        /// `synthetic` (scenes generated on the fly).
+        #[arg(long, default_value = "synthetic")]
+        data: String,
+        /// The model file to write (a checkpoint with optimizer state goes beside it).
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue from a checkpoint (OUT.ckpt.safetensors).
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        #[arg(long, default_value_t = 16)]
+        epochs: usize,
+        #[arg(long, default_value_t = 100)]
+        steps_per_epoch: usize,
+        /// Training image size, WIDTHxHEIGHT (multiples of 8).
+        #[arg(long, default_value = "160x128", value_parser = parse_size)]
+        size: (u32, u32),
+        /// Views per sample (reference + sources).
+        #[arg(long, default_value_t = 3)]
+        views: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        #[arg(long, default_value_t = 50)]
+        checkpoint_every: usize,
+        #[arg(long, default_value_t = 4)]
+        validation_samples: usize,
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// Generate a synthetic scene with exact ground truth (MVSNet layout + gt_depth, masks, gt_points.ply).
     Synth {
         /// Output folder.
@@ -337,7 +368,52 @@ pub fn run() -> Result<()> {
         }
         Command::Fuse { .. } => not_built("fuse"),
         Command::Score => not_built("score"),
-        Command::Train => not_built("train"),
+        Command::Train {
+            data,
+            out,
+            resume,
+            epochs,
+            steps_per_epoch,
+            size,
+            views,
+            seed,
+            lr,
+            checkpoint_every,
+            validation_samples,
+            config,
+        } => {
+            let cfg = PipelineConfig::load_or_default(config.as_deref())?;
+            let opts = TrainOptions {
+                data,
+                out: out.clone(),
+                resume,
+                epochs,
+                steps_per_epoch,
+                width: size.0,
+                height: size.1,
+                views,
+                seed,
+                lr,
+                checkpoint_every: checkpoint_every.max(1),
+                validation_samples,
+                command: std::env::args().collect::<Vec<_>>().join(" "),
+            };
+            let bar = progress_bar((epochs * steps_per_epoch) as u64, "train");
+            let start = std::time::Instant::now();
+            let (err, within) = train(&opts, &cfg.depth, |step, total, loss, lr| {
+                bar.set_position(step as u64);
+                bar.set_message(format!("loss {loss:.4}"));
+                if bar.is_hidden() && (step % 10 == 0 || step == total) {
+                    log::info!(
+                        "step {step}/{total} loss {loss:.4} lr {lr:.2e} ({:.2} s/step)",
+                        start.elapsed().as_secs_f64() / step as f64
+                    );
+                }
+            })?;
+            bar.finish_and_clear();
+            println!("trained {} steps in {:.0} s; validation error {err:.3} intervals, {:.1}% within 1%; model {}", epochs * steps_per_epoch, start.elapsed().as_secs_f64(), 100.0 * within, out.display());
+            Ok(())
+        }
         Command::Demo { .. } => not_built("demo"),
     }
 }

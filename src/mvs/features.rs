@@ -2,22 +2,13 @@
 //! detail branch at full resolution; a 1x1 transition conv matches channels, the semantic map is upsampled
 //! (nearest + 3x3 conv) and fused with the detail branch into FPN level 2 (stage-2 features).
 
+use super::conv::Conv2d;
 use super::Architecture;
 use candle_core::{Result, Tensor};
-use candle_nn::{conv2d, Conv2d, Conv2dConfig, Module, VarBuilder};
+use candle_nn::{Module, VarBuilder};
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, vb: VarBuilder) -> Result<Conv2d> {
-    conv2d(
-        cin,
-        cout,
-        k,
-        Conv2dConfig {
-            padding: k / 2,
-            stride,
-            ..Default::default()
-        },
-        vb,
-    )
+    Conv2d::load(cin, cout, k, stride, vb)
 }
 
 pub struct FeatureNet {

@@ -2,12 +2,15 @@
 //! warp + variance cost, 2D-only cost regularisation, soft-argmin depth with MVSNet-style confidence, and the
 //! parameter-free Gauss-Newton refinement.
 
+pub mod conv;
 pub mod features;
 pub mod infer;
+pub mod loss;
 pub mod model;
 pub mod refine;
 pub mod regress;
 pub mod regularize;
+pub mod train;
 pub mod warp;
 
 pub use model::{Architecture, DepthConfig, MsderNet, NetOutput, ViewBatch};

@@ -2,21 +2,12 @@
 //! encoder-decoder applied to every depth plane with shared weights) and a depth-context branch (a per-plane 1x1
 //! reduction, then 2D convs across the D plane channels). Their logits are summed.
 
+use super::conv::Conv2d;
 use candle_core::{Result, Tensor};
-use candle_nn::{conv2d, Conv2d, Conv2dConfig, Module, VarBuilder};
+use candle_nn::{Module, VarBuilder};
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, vb: VarBuilder) -> Result<Conv2d> {
-    conv2d(
-        cin,
-        cout,
-        k,
-        Conv2dConfig {
-            padding: k / 2,
-            stride,
-            ..Default::default()
-        },
-        vb,
-    )
+    Conv2d::load(cin, cout, k, stride, vb)
 }
 
 pub struct CostRegularizer {

@@ -1,0 +1,74 @@
+//! The paper's multi-stage loss (eqs. 12-14): per stage, smooth-L1 between the predicted and true depth over
+//! valid pixels, normalised by that stage's plane interval; weighted sum over stages plus lambda x the same for
+//! the refined depth.
+
+use candle_core::{Result, Tensor};
+
+/// Loss weights.
+#[derive(Clone, Copy, Debug)]
+pub struct LossWeights {
+    pub stage1: f64,
+    pub stage2: f64,
+    /// lambda for the refined depth (1.0 in the paper).
+    pub refined: f64,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        LossWeights {
+            stage1: 0.5,
+            stage2: 1.0,
+            refined: 1.0,
+        }
+    }
+}
+
+/// Mean smooth-L1 of (pred - gt) / interval over the pixels where `mask` is 1; pred, gt, mask have one shape.
+pub fn smooth_l1(pred: &Tensor, gt: &Tensor, mask: &Tensor, interval: f64) -> Result<Tensor> {
+    let n = mask.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
+    let a = ((pred - gt)? / interval)?.abs()?;
+    let q = a.clamp(0f32, 1f32)?;
+    // 0.5 a^2 below 1, a - 0.5 above, written so both branches keep their gradient.
+    let l = q.mul(&(&a - (&q * 0.5)?)?)?;
+    l.mul(mask)?.sum_all()? / n
+}
+
+/// Ground truth at 1/4 resolution: the mean of the central 2x2 full-resolution pixels of each 4x4 block when all
+/// four are valid (the quarter-resolution pixel centre lies between them), else 0.
+pub fn downsample_gt(gt: &[f32], h: usize, w: usize) -> Vec<f32> {
+    let (hq, wq) = (h / 4, w / 4);
+    let mut out = vec![0f32; hq * wq];
+    for y in 0..hq {
+        for x in 0..wq {
+            let v = [
+                gt[(4 * y + 1) * w + 4 * x + 1],
+                gt[(4 * y + 1) * w + 4 * x + 2],
+                gt[(4 * y + 2) * w + 4 * x + 1],
+                gt[(4 * y + 2) * w + 4 * x + 2],
+            ];
+            if v.iter().all(|&d| d > 0.0) {
+                out[y * wq + x] = v.iter().sum::<f32>() / 4.0;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn smooth_l1_values() {
+        let dev = Device::Cpu;
+        let p = Tensor::new(&[0.5f32, 3.0, 10.0], &dev).unwrap();
+        let g = Tensor::new(&[0.0f32, 0.0, 0.0], &dev).unwrap();
+        let m = Tensor::new(&[1.0f32, 1.0, 0.0], &dev).unwrap();
+        let l = smooth_l1(&p, &g, &m, 1.0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!((l - (0.125 + 2.5) / 2.0).abs() < 1e-6, "{l}");
+    }
+}
