@@ -1,5 +1,7 @@
 use clap::{Parser, Subcommand};
 use msder::config::PipelineConfig;
+use msder::fusion::fuse;
+use msder::io::write_ply;
 use msder::mvs::infer::{infer_view, write_view};
 use msder::mvs::model::Weights;
 use msder::mvs::train::{train, TrainOptions};
@@ -75,7 +77,20 @@ enum Command {
         config: Option<PathBuf>,
     },
     /// Filter depth maps by photometric and geometric consistency and fuse them into a PLY.
-    Fuse { scene: PathBuf },
+    Fuse {
+        scene: PathBuf,
+        /// The run folder with depth/ and confidence/ (what `msder infer -o RUN` wrote).
+        #[arg(long)]
+        depths: PathBuf,
+        /// Output PLY (default RUN/fused.ply).
+        #[arg(short, long)]
+        out: Option<PathBuf>,
+        /// Reference views to fuse, `a..b` or one index; default all.
+        #[arg(long)]
+        views: Option<String>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// Score a point cloud DTU-style or Tanks-and-Temples-style.
     Score,
     /// Train the MSDER network.
@@ -149,6 +164,28 @@ fn parse_size(s: &str) -> std::result::Result<(u32, u32), String> {
         .parse()
         .map_err(|_| format!("bad height in '{s}'"))?;
     Ok((w, h))
+}
+
+/// Source views: RUN/pair.txt, else the scene's pair.txt, else view selection.
+fn scene_pairs(
+    scene: &Scene,
+    run: &std::path::Path,
+    cfg: &PipelineConfig,
+) -> Result<Vec<msder::scene::ViewPairs>> {
+    let run_pairs = run.join("pair.txt");
+    if run_pairs.is_file() {
+        return msder::scene::mvsnet::read_pairs(&run_pairs, Some(scene.len()));
+    }
+    match &scene.pairs {
+        Some(p) => Ok(p.clone()),
+        None => {
+            log::info!(
+                "{}: no pair.txt, selecting source views",
+                scene.root.display()
+            );
+            Ok(select_views(scene, &cfg.select)?.pairs)
+        }
+    }
 }
 
 /// Parses `a..b` (end exclusive) or a single index into a range of views.
@@ -366,7 +403,44 @@ pub fn run() -> Result<()> {
             );
             Ok(())
         }
-        Command::Fuse { .. } => not_built("fuse"),
+        Command::Fuse {
+            scene,
+            depths,
+            out,
+            views,
+            config,
+        } => {
+            let cfg = PipelineConfig::load_or_default(config.as_deref())?;
+            let loaded = Scene::load(&scene)?;
+            let pairs = scene_pairs(&loaded, &depths, &cfg)?;
+            let range: Vec<usize> = parse_views(views.as_deref(), loaded.len())?.collect();
+            let bar = progress_bar(range.len() as u64, "fuse");
+            let start = std::time::Instant::now();
+            let fused = fuse(&loaded, &pairs, &depths, &cfg.fusion, Some(&range), &|| {
+                bar.inc(1)
+            })?;
+            bar.finish_and_clear();
+            let out = out.unwrap_or_else(|| depths.join("fused.ply"));
+            write_ply(&out, &fused.cloud)?;
+            let kept: usize = fused.stats.iter().map(|s| s.kept).sum();
+            let valid: usize = fused.stats.iter().map(|s| s.valid).sum();
+            if fused.cloud.is_empty() {
+                log::warn!(
+                    "no pixel passed the filters: {} is an empty cloud",
+                    out.display()
+                );
+            }
+            println!(
+                "fused {} views in {:.1} s: {} points ({:.1}% of the {} depth pixels) -> {}",
+                range.len(),
+                start.elapsed().as_secs_f64(),
+                fused.cloud.len(),
+                100.0 * kept as f64 / valid.max(1) as f64,
+                valid,
+                out.display()
+            );
+            Ok(())
+        }
         Command::Score => not_built("score"),
         Command::Train {
             data,

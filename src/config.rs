@@ -10,6 +10,7 @@ use std::path::Path;
 pub struct PipelineConfig {
     pub select: crate::select::SelectConfig,
     pub depth: crate::mvs::DepthConfig,
+    pub fusion: crate::fusion::FusionConfig,
 }
 
 impl PipelineConfig {
@@ -40,7 +41,8 @@ impl PipelineConfig {
 
     pub fn validate(&self) -> std::result::Result<(), String> {
         self.select.validate()?;
-        self.depth.validate()
+        self.depth.validate()?;
+        self.fusion.validate()
     }
 }
 

@@ -4,6 +4,7 @@
 pub mod camera;
 pub mod config;
 pub mod error;
+pub mod fusion;
 pub mod io;
 pub mod mvs;
 pub mod nn;

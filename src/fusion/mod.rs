@@ -1,0 +1,337 @@
+//! Consistency filtering and fusion (`msder fuse`): per reference view, a photometric filter (confidence) and the
+//! geometric filter of the reference MVS implementations (project into each source, sample its depth, back-project,
+//! reproject; consistent below a pixel and a relative depth error), then fused points with colours averaged over the
+//! consistent views, normals from the depth map's local surface, and the count of supporting views.
+
+pub mod filter;
+pub mod normals;
+
+use crate::camera::Camera;
+use crate::error::{Error, Result};
+use crate::io::{read_pfm, FloatImage, PointCloud};
+use crate::scene::Scene;
+use filter::{check_view, ViewMaps};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::{HashMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+/// `[fusion]` in pipeline.toml.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FusionConfig {
+    /// Photometric filter: keep pixels with confidence above this (0.8 is the usual DTU setting).
+    pub conf_threshold: f32,
+    /// Geometric filter: reprojection error below this many pixels ...
+    pub pix_threshold: f64,
+    /// ... and relative depth error below this ...
+    pub depth_threshold: f64,
+    /// ... in at least this many source views.
+    pub min_views: usize,
+    /// Use the "dynamic" consistency instead: levels i = 2..10, error < i/4 px and < i/1300 relative, kept when
+    /// some level has at least i views agreeing.
+    pub dynamic: bool,
+    /// Source views checked per reference view (the best of pair.txt).
+    pub num_sources: usize,
+    /// Average the output points in voxels of this size (0 = keep every point).
+    pub voxel_size: f64,
+    /// Depth maps (with their images) kept in memory at once.
+    pub cache_views: usize,
+}
+
+impl Default for FusionConfig {
+    fn default() -> Self {
+        FusionConfig {
+            conf_threshold: 0.5,
+            pix_threshold: 1.0,
+            depth_threshold: 0.01,
+            min_views: 3,
+            dynamic: false,
+            num_sources: 10,
+            voxel_size: 0.0,
+            cache_views: 24,
+        }
+    }
+}
+
+impl FusionConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if !(self.pix_threshold > 0.0 && self.depth_threshold > 0.0) {
+            return Err("fusion.pix_threshold and fusion.depth_threshold must be positive".into());
+        }
+        if self.num_sources == 0 || self.cache_views < 2 {
+            return Err("fusion.num_sources must be >= 1 and fusion.cache_views >= 2".into());
+        }
+        if self.voxel_size < 0.0 {
+            return Err("fusion.voxel_size must be >= 0".into());
+        }
+        Ok(())
+    }
+}
+
+/// Where a run keeps its per-view maps.
+pub fn depth_path(run: &Path, v: usize) -> PathBuf {
+    run.join("depth").join(format!("{v:08}.pfm"))
+}
+
+pub fn confidence_path(run: &Path, v: usize) -> PathBuf {
+    run.join("confidence").join(format!("{v:08}.pfm"))
+}
+
+/// A bounded cache of per-view depth maps, images (at depth-map resolution) and cameras, loaded on demand.
+pub struct MapCache<'a> {
+    scene: &'a Scene,
+    run: PathBuf,
+    cap: usize,
+    inner: Mutex<(HashMap<usize, Arc<ViewMaps>>, VecDeque<usize>)>,
+}
+
+impl<'a> MapCache<'a> {
+    pub fn new(scene: &'a Scene, run: &Path, cap: usize) -> Self {
+        MapCache {
+            scene,
+            run: run.to_path_buf(),
+            cap,
+            inner: Mutex::new((HashMap::new(), VecDeque::new())),
+        }
+    }
+
+    pub fn get(&self, v: usize) -> Result<Arc<ViewMaps>> {
+        if let Some(m) = self.inner.lock().expect("cache lock").0.get(&v) {
+            return Ok(m.clone());
+        }
+        let maps = Arc::new(self.load(v)?);
+        let mut guard = self.inner.lock().expect("cache lock");
+        let (map, order) = &mut *guard;
+        if !map.contains_key(&v) {
+            map.insert(v, maps.clone());
+            order.push_back(v);
+            while order.len() > self.cap {
+                if let Some(old) = order.pop_front() {
+                    map.remove(&old);
+                }
+            }
+        }
+        Ok(maps)
+    }
+
+    fn load(&self, v: usize) -> Result<ViewMaps> {
+        let path = depth_path(&self.run, v);
+        if !path.is_file() {
+            return Err(Error::format(
+                &path,
+                format!("depth map of view {v} is missing (run `msder infer` for it first)"),
+            ));
+        }
+        let depth = read_pfm(&path)?;
+        if depth.channels != 1 {
+            return Err(Error::format(&path, "depth map must have one channel"));
+        }
+        let view = &self.scene.views[v];
+        let cam = &view.camera;
+        // A map at another resolution than the image must keep its aspect ratio (max-dim downsizing does).
+        let sx = depth.width as f64 / cam.width as f64;
+        let sy = depth.height as f64 / cam.height as f64;
+        if (sx - sy).abs() > 0.02 * sx.max(sy) {
+            return Err(Error::format(
+                &path,
+                format!(
+                    "depth map is {}x{} but image {} is {}x{}: aspect ratios differ",
+                    depth.width,
+                    depth.height,
+                    view.image_path.display(),
+                    cam.width,
+                    cam.height
+                ),
+            ));
+        }
+        let camera = cam.scaled(depth.width as u32, depth.height as u32);
+        let img = self.scene.load_image(v)?;
+        let img = if (img.width(), img.height()) != (depth.width as u32, depth.height as u32) {
+            image::imageops::resize(
+                &img,
+                depth.width as u32,
+                depth.height as u32,
+                image::imageops::FilterType::Triangle,
+            )
+        } else {
+            img
+        };
+        Ok(ViewMaps {
+            depth,
+            image: img,
+            camera,
+        })
+    }
+}
+
+/// Per-view fusion statistics.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ViewStats {
+    pub view: usize,
+    pub valid: usize,
+    pub photometric: usize,
+    pub geometric: usize,
+    pub kept: usize,
+}
+
+/// The fused cloud and what each view contributed.
+pub struct Fused {
+    pub cloud: PointCloud,
+    pub stats: Vec<ViewStats>,
+}
+
+/// Fuses the depth maps of `views` (default all) of a run.
+pub fn fuse(
+    scene: &Scene,
+    pairs: &[crate::scene::ViewPairs],
+    run: &Path,
+    cfg: &FusionConfig,
+    views: Option<&[usize]>,
+    on_view: &(dyn Fn() + Sync),
+) -> Result<Fused> {
+    cfg.validate().map_err(Error::Config)?;
+    let all: Vec<usize> = (0..scene.len()).collect();
+    let views = views.unwrap_or(&all);
+    let cache = MapCache::new(scene, run, cfg.cache_views.max(cfg.num_sources + 2));
+    let results: Vec<Result<(PointCloud, ViewStats)>> = views
+        .par_iter()
+        .map(|&r| {
+            let sources: Vec<usize> = pairs
+                .iter()
+                .find(|p| p.reference == r)
+                .map(|p| {
+                    p.sources
+                        .iter()
+                        .map(|s| s.0)
+                        .filter(|&s| s != r && s < scene.len())
+                        .take(cfg.num_sources)
+                        .collect()
+                })
+                .unwrap_or_default();
+            let conf_path = confidence_path(run, r);
+            let conf = if conf_path.is_file() {
+                Some(read_pfm(&conf_path)?)
+            } else {
+                None
+            };
+            let reference = cache.get(r)?;
+            if let Some(c) = &conf {
+                if (c.width, c.height) != (reference.depth.width, reference.depth.height) {
+                    return Err(Error::format(
+                        &conf_path,
+                        "confidence map size differs from the depth map's",
+                    ));
+                }
+            } else if cfg.conf_threshold > 0.0 {
+                return Err(Error::format(
+                    &conf_path,
+                    "confidence map is missing (set fusion.conf_threshold = 0 to fuse without it)",
+                ));
+            }
+            let src: Vec<Arc<ViewMaps>> = sources
+                .iter()
+                .map(|&s| cache.get(s))
+                .collect::<Result<_>>()?;
+            let out = check_view(r, &reference, conf.as_ref(), &src, cfg);
+            on_view();
+            Ok(out)
+        })
+        .collect();
+    let mut cloud = PointCloud {
+        normals: Some(Vec::new()),
+        colors: Some(Vec::new()),
+        extras: vec![("views".into(), Vec::new())],
+        ..Default::default()
+    };
+    let mut stats = Vec::new();
+    for r in results {
+        let (c, s) = r?;
+        cloud.positions.extend(c.positions);
+        cloud
+            .normals
+            .as_mut()
+            .expect("normals")
+            .extend(c.normals.unwrap_or_default());
+        cloud
+            .colors
+            .as_mut()
+            .expect("colours")
+            .extend(c.colors.unwrap_or_default());
+        cloud.extras[0]
+            .1
+            .extend(c.extras.into_iter().next().map(|e| e.1).unwrap_or_default());
+        stats.push(s);
+    }
+    if cfg.voxel_size > 0.0 {
+        cloud = voxel_average(&cloud, cfg.voxel_size);
+    }
+    Ok(Fused { cloud, stats })
+}
+
+/// Averages points (positions, normals renormalised, colours, extras) that fall into the same voxel.
+pub fn voxel_average(cloud: &PointCloud, size: f64) -> PointCloud {
+    let mut cells: HashMap<(i64, i64, i64), Vec<usize>> = HashMap::new();
+    for (i, p) in cloud.positions.iter().enumerate() {
+        let key = (
+            (p[0] / size).floor() as i64,
+            (p[1] / size).floor() as i64,
+            (p[2] / size).floor() as i64,
+        );
+        cells.entry(key).or_default().push(i);
+    }
+    let mut keys: Vec<_> = cells.keys().copied().collect();
+    keys.sort_unstable();
+    let mut out = PointCloud {
+        normals: cloud.normals.as_ref().map(|_| Vec::new()),
+        colors: cloud.colors.as_ref().map(|_| Vec::new()),
+        extras: cloud
+            .extras
+            .iter()
+            .map(|(n, _)| (n.clone(), Vec::new()))
+            .collect(),
+        ..Default::default()
+    };
+    for k in keys {
+        let idx = &cells[&k];
+        let n = idx.len() as f64;
+        let mut p = [0.0; 3];
+        for &i in idx {
+            for a in 0..3 {
+                p[a] += cloud.positions[i][a] / n;
+            }
+        }
+        out.positions.push(p);
+        if let (Some(src), Some(dst)) = (&cloud.normals, out.normals.as_mut()) {
+            let mut s = [0f32; 3];
+            for &i in idx {
+                for a in 0..3 {
+                    s[a] += src[i][a];
+                }
+            }
+            let len = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt().max(1e-12);
+            dst.push([s[0] / len, s[1] / len, s[2] / len]);
+        }
+        if let (Some(src), Some(dst)) = (&cloud.colors, out.colors.as_mut()) {
+            let mut s = [0f64; 3];
+            for &i in idx {
+                for a in 0..3 {
+                    s[a] += src[i][a] as f64 / n;
+                }
+            }
+            dst.push(s.map(|v| v.round().clamp(0.0, 255.0) as u8));
+        }
+        for (e, (_, src)) in out.extras.iter_mut().zip(&cloud.extras) {
+            e.1.push(idx.iter().map(|&i| src[i]).sum::<f32>() / n as f32);
+        }
+    }
+    out
+}
+
+/// Cameras of the maps (for tests and tools).
+pub fn map_camera(scene: &Scene, v: usize, map: &FloatImage) -> Camera {
+    scene.views[v]
+        .camera
+        .scaled(map.width as u32, map.height as u32)
+}

@@ -1,0 +1,239 @@
+//! Fusion on the exact ground truth of generated scenes: kept surface and accuracy, the geometric filter
+//! against noise and outliers, and bad input.
+
+mod common;
+
+use msder::fusion::{fuse, FusionConfig};
+use msder::io::{read_pfm, read_ply, write_pfm, write_ply, FloatImage};
+use msder::nn::PointIndex;
+use msder::scene::Scene;
+use msder::select::{select_views, SelectConfig};
+use msder::synth::{Preset, SynthScene};
+use rand::{Rng, SeedableRng};
+use std::path::Path;
+
+/// Writes GT depth (optionally perturbed) and confidence 1 as a run folder; returns per view which pixels are outliers.
+fn write_run(
+    root: &Path,
+    run: &Path,
+    n: usize,
+    perturb: Option<(f64, f64, u64)>,
+) -> Vec<Vec<bool>> {
+    let mut outliers = Vec::new();
+    for v in 0..n {
+        let mut d = read_pfm(&root.join(format!("gt_depth/{v:08}.pfm"))).unwrap();
+        let mut out = vec![false; d.data.len()];
+        if let Some((sigma_rel, share, seed)) = perturb {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed + v as u64);
+            let valid: Vec<f32> = d.data.iter().copied().filter(|&x| x > 0.0).collect();
+            let (lo, hi) = (
+                valid.iter().copied().fold(f32::INFINITY, f32::min),
+                valid.iter().copied().fold(0.0f32, f32::max),
+            );
+            for (i, x) in d.data.iter_mut().enumerate() {
+                if *x <= 0.0 {
+                    continue;
+                }
+                if rng.random_bool(share) {
+                    *x = rng.random_range(lo..hi);
+                    out[i] = true;
+                } else {
+                    // Box-Muller normal noise.
+                    let (a, b): (f64, f64) =
+                        (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
+                    let g = (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos();
+                    *x = (*x as f64 * (1.0 + sigma_rel * g)) as f32;
+                }
+            }
+        }
+        write_pfm(&run.join(format!("depth/{v:08}.pfm")), &d).unwrap();
+        write_pfm(
+            &run.join(format!("confidence/{v:08}.pfm")),
+            &FloatImage::from_vec(d.width, d.height, vec![1.0; d.data.len()]),
+        )
+        .unwrap();
+        outliers.push(out);
+    }
+    outliers
+}
+
+#[test]
+fn fusing_ground_truth_keeps_the_surface_accurately() {
+    let (dir, root, opts) = common::generated_scene(Preset::Dtu, 8, 31);
+    let scene = Scene::load(&root).unwrap();
+    let run = dir.path().join("run");
+    write_run(&root, &run, scene.len(), None);
+    let pairs = select_views(&scene, &SelectConfig::default())
+        .unwrap()
+        .pairs;
+    let fused = fuse(&scene, &pairs, &run, &FusionConfig::default(), None, &|| {}).unwrap();
+    let cloud = &fused.cloud;
+    assert!(cloud.len() > 50_000, "{} points", cloud.len());
+    let synth = SynthScene::build(&opts).unwrap();
+    let gt = read_ply(&root.join("gt_points.ply")).unwrap();
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in &gt.positions {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let scale =
+        ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt();
+    let worst = cloud
+        .positions
+        .iter()
+        .map(|p| synth.surface_distance(&nalgebra::Vector3::new(p[0], p[1], p[2])))
+        .fold(0.0, f64::max);
+    // Completeness over the surface fusion can keep: GT samples seen by at least min_views + 1 views (the reference
+    // and min_views consistent sources), each with a fused point within 2 GT spacings.
+    let normals = gt.normals.as_ref().unwrap();
+    let seen: Vec<[f64; 3]> = gt
+        .positions
+        .iter()
+        .zip(normals)
+        .filter(|(p, n)| {
+            let sp = msder::synth::geometry::SurfacePoint {
+                p: nalgebra::Vector3::new(p[0], p[1], p[2]),
+                n: nalgebra::Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64),
+            };
+            (0..scene.len()).filter(|&v| synth.visible(v, &sp)).count()
+                > FusionConfig::default().min_views
+        })
+        .map(|(p, _)| *p)
+        .collect();
+    let index = PointIndex::new(&cloud.positions);
+    let covered = index
+        .distances(&seen)
+        .iter()
+        .filter(|&&d| d < 2.0 * opts.gt_spacing)
+        .count();
+    let share = covered as f64 / seen.len() as f64;
+    println!(
+        "{} of {} GT samples are seen by more than min_views views",
+        seen.len(),
+        gt.len()
+    );
+    println!(
+        "{} fused points; worst distance to the surface {worst:.4} mm = {:.4}% of the scene scale {scale:.0} mm; {:.2}% of the GT surface kept",
+        cloud.len(),
+        100.0 * worst / scale,
+        100.0 * share
+    );
+    assert!(worst < 1e-3 * scale, "worst {worst} vs scale {scale}");
+    assert!(share > 0.95, "kept {share}");
+    let views = &cloud.extras[0].1;
+    assert!(
+        views.iter().all(|&v| v >= 4.0),
+        "every point has the reference plus >= 3 sources"
+    );
+}
+
+/// Pixels of view `v` that fusion keeps (each fused point projects back onto its pixel).
+fn kept_pixels(
+    scene: &Scene,
+    pairs: &[msder::scene::ViewPairs],
+    run: &Path,
+    v: usize,
+) -> Vec<bool> {
+    let fused = fuse(
+        scene,
+        pairs,
+        run,
+        &FusionConfig::default(),
+        Some(&[v]),
+        &|| {},
+    )
+    .unwrap();
+    let cam = &scene.views[v].camera;
+    let mut kept = vec![false; (cam.width * cam.height) as usize];
+    for p in &fused.cloud.positions {
+        let (u, vv, _) = cam
+            .project(&nalgebra::Vector3::new(p[0], p[1], p[2]))
+            .unwrap();
+        kept[vv.round() as usize * cam.width as usize + u.round() as usize] = true;
+    }
+    kept
+}
+
+#[test]
+fn geometric_filter_removes_outliers_and_keeps_inliers() {
+    let (dir, root, _) = common::generated_scene(Preset::Dtu, 8, 32);
+    let scene = Scene::load(&root).unwrap();
+    let run = dir.path().join("run");
+    let pairs = select_views(&scene, &SelectConfig::default())
+        .unwrap()
+        .pairs;
+    // Which pixels fusion keeps from exact depth: an inlier can only be kept where enough views see its surface.
+    write_run(&root, &run, scene.len(), None);
+    let keepable: Vec<Vec<bool>> = (0..scene.len())
+        .map(|v| kept_pixels(&scene, &pairs, &run, v))
+        .collect();
+    let outliers = write_run(&root, &run, scene.len(), Some((0.001, 0.05, 9)));
+    // Fuse each view alone so that kept pixels can be traced back to inliers and outliers.
+    let (mut out_total, mut out_kept, mut in_total, mut in_kept) = (0usize, 0usize, 0usize, 0usize);
+    for v in 0..scene.len() {
+        let kept = kept_pixels(&scene, &pairs, &run, v);
+        let d = read_pfm(&run.join(format!("depth/{v:08}.pfm"))).unwrap();
+        for (i, &x) in d.data.iter().enumerate() {
+            if x <= 0.0 || !keepable[v][i] {
+                continue;
+            }
+            if outliers[v][i] {
+                out_total += 1;
+                out_kept += kept[i] as usize;
+            } else {
+                in_total += 1;
+                in_kept += kept[i] as usize;
+            }
+        }
+    }
+    let removed = 1.0 - out_kept as f64 / out_total as f64;
+    let kept = in_kept as f64 / in_total as f64;
+    println!(
+        "over the pixels exact depth keeps: outliers removed {:.2}% ({out_kept} of {out_total} kept); inliers kept {:.2}% ({in_kept} of {in_total})",
+        100.0 * removed,
+        100.0 * kept
+    );
+    assert!(removed > 0.95 && kept > 0.8);
+}
+
+#[test]
+fn bad_input_and_empty_results() {
+    let (dir, root, _) = common::generated_scene(Preset::Ring, 5, 33);
+    let scene = Scene::load(&root).unwrap();
+    let run = dir.path().join("run");
+    write_run(&root, &run, scene.len(), None);
+    let pairs = select_views(&scene, &SelectConfig::default())
+        .unwrap()
+        .pairs;
+    // Missing map.
+    std::fs::remove_file(run.join("depth/00000003.pfm")).unwrap();
+    let e = fuse(&scene, &pairs, &run, &FusionConfig::default(), None, &|| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("00000003.pfm") && e.contains("missing"), "{e}");
+    // A map of another aspect ratio.
+    write_pfm(
+        &run.join("depth/00000003.pfm"),
+        &FloatImage::new(100, 20, 1),
+    )
+    .unwrap();
+    let e = fuse(&scene, &pairs, &run, &FusionConfig::default(), None, &|| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("00000003.pfm") && e.contains("aspect"), "{e}");
+    // Nothing passes: an empty cloud, still a valid PLY.
+    write_run(&root, &run, scene.len(), None);
+    let cfg = FusionConfig {
+        conf_threshold: 2.0,
+        ..Default::default()
+    };
+    let fused = fuse(&scene, &pairs, &run, &cfg, None, &|| {}).unwrap();
+    assert!(fused.cloud.is_empty());
+    let ply = run.join("empty.ply");
+    write_ply(&ply, &fused.cloud).unwrap();
+    assert_eq!(read_ply(&ply).unwrap().len(), 0);
+}
