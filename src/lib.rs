@@ -9,6 +9,7 @@ pub mod io;
 pub mod mvs;
 pub mod nn;
 pub mod scene;
+pub mod score;
 pub mod select;
 pub mod synth;
 

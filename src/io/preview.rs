@@ -91,7 +91,7 @@ pub fn write_preview(
     write_atomic(path, |w| w.write_all(&bytes))
 }
 
-fn format_value(v: f64) -> String {
+pub(crate) fn format_value(v: f64) -> String {
     let a = v.abs();
     if a != 0.0 && !(0.01..100000.0).contains(&a) {
         format!("{v:.2e}")
@@ -123,7 +123,7 @@ fn glyph(c: char) -> Option<[u8; 5]> {
     })
 }
 
-fn draw_text(img: &mut RgbImage, x0: u32, y0: u32, text: &str, scale: u32) {
+pub(crate) fn draw_text(img: &mut RgbImage, x0: u32, y0: u32, text: &str, scale: u32) {
     let mut x = x0;
     for ch in text.chars() {
         if let Some(g) = glyph(ch) {

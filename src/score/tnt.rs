@@ -1,0 +1,278 @@
+//! The Tanks-and-Temples protocol: optional alignment (matrix, then point-to-point ICP with scale in three passes
+//! as the official script), crop to the official volume (axis range + polygon, even-odd), voxel downsample both
+//! clouds at tau/2 (cell mean, grid origin at each cloud's min corner - v/2), precision / recall = share of
+//! nearest-neighbour distances below tau, F = 2PR / (P + R), cumulative curves up to 5 tau.
+
+use crate::error::{Error, Result};
+use crate::nn::PointIndex;
+use nalgebra::{Matrix3, Matrix4, Vector3};
+use serde::Serialize;
+use std::collections::HashMap;
+use std::path::Path;
+
+/// The official crop volume (open3d's SelectionPolygonVolume json).
+#[derive(Clone, Debug, serde::Deserialize)]
+pub struct CropVolume {
+    pub axis_max: f64,
+    pub axis_min: f64,
+    pub bounding_polygon: Vec<[f64; 3]>,
+    pub orthogonal_axis: String,
+}
+
+impl CropVolume {
+    pub fn load(path: &Path) -> Result<CropVolume> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let v: CropVolume = serde_json::from_str(&text).map_err(|e| Error::format(path, format!("not a crop volume: {e}")))?;
+        if v.bounding_polygon.len() < 3 {
+            return Err(Error::format(path, "bounding_polygon needs at least 3 points"));
+        }
+        v.axis().ok_or_else(|| Error::format(path, format!("orthogonal_axis '{}' is not X, Y or Z", v.orthogonal_axis)))?;
+        Ok(v)
+    }
+
+    fn axis(&self) -> Option<usize> {
+        match self.orthogonal_axis.to_ascii_uppercase().as_str() {
+            "X" => Some(0),
+            "Y" => Some(1),
+            "Z" => Some(2),
+            _ => None,
+        }
+    }
+
+    /// Inside the axis range and the polygon (even-odd crossings in the two other axes).
+    pub fn contains(&self, p: &[f64; 3]) -> bool {
+        let ax = self.axis().unwrap_or(2);
+        if p[ax] < self.axis_min || p[ax] > self.axis_max {
+            return false;
+        }
+        let (a, b) = match ax {
+            0 => (1, 2),
+            1 => (0, 2),
+            _ => (0, 1),
+        };
+        let poly = &self.bounding_polygon;
+        let mut inside = false;
+        let mut j = poly.len() - 1;
+        for i in 0..poly.len() {
+            let (xi, yi, xj, yj) = (poly[i][a], poly[i][b], poly[j][a], poly[j][b]);
+            if (yi > p[b]) != (yj > p[b]) && p[a] < (xj - xi) * (p[b] - yi) / (yj - yi) + xi {
+                inside = !inside;
+            }
+            j = i;
+        }
+        inside
+    }
+}
+
+/// Reads a 4x4 matrix written as 16 numbers (row by row).
+pub fn read_matrix(path: &Path) -> Result<Matrix4<f64>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(|t| t.parse::<f64>().map_err(|_| Error::format(path, format!("'{t}' is not a number"))))
+        .collect::<Result<_>>()?;
+    if v.len() != 16 || v.iter().any(|x| !x.is_finite()) {
+        return Err(Error::format(path, format!("expected 16 finite numbers (a 4x4 matrix), found {}", v.len())));
+    }
+    Ok(Matrix4::from_row_slice(&v))
+}
+
+pub fn transform(points: &[[f64; 3]], m: &Matrix4<f64>) -> Vec<[f64; 3]> {
+    points
+        .iter()
+        .map(|p| {
+            let q = m * nalgebra::Vector4::new(p[0], p[1], p[2], 1.0);
+            [q.x / q.w, q.y / q.w, q.z / q.w]
+        })
+        .collect()
+}
+
+/// open3d's VoxelDownSample: cells of size `v` from (min corner - v/2), each replaced by the mean of its points.
+pub fn voxel_downsample(points: &[[f64; 3]], v: f64) -> Vec<[f64; 3]> {
+    if points.is_empty() || v <= 0.0 {
+        return points.to_vec();
+    }
+    let mut lo = [f64::INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+        }
+    }
+    let origin = lo.map(|x| x - 0.5 * v);
+    let mut cells: HashMap<[i64; 3], ([f64; 3], usize)> = HashMap::new();
+    for p in points {
+        let key = [0, 1, 2].map(|a| ((p[a] - origin[a]) / v).floor() as i64);
+        let e = cells.entry(key).or_insert(([0.0; 3], 0));
+        for a in 0..3 {
+            e.0[a] += p[a];
+        }
+        e.1 += 1;
+    }
+    let mut out: Vec<([i64; 3], [f64; 3])> = cells.into_iter().map(|(k, (s, n))| (k, s.map(|x| x / n as f64))).collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out.into_iter().map(|(_, p)| p).collect()
+}
+
+/// Point-to-point ICP with scale (Umeyama): returns the transform that maps `src` onto `dst`.
+pub fn icp_with_scale(src: &[[f64; 3]], dst: &[[f64; 3]], max_dist: f64, iterations: usize) -> Matrix4<f64> {
+    let index = PointIndex::new(dst);
+    let mut total = Matrix4::identity();
+    let mut cur = src.to_vec();
+    let mut last_rmse = f64::INFINITY;
+    for _ in 0..iterations {
+        let pairs: Vec<(Vector3<f64>, Vector3<f64>)> = cur
+            .iter()
+            .filter_map(|p| {
+                let (d, i) = index.nearest(p);
+                (d < max_dist).then(|| (Vector3::from(*p), Vector3::from(dst[i])))
+            })
+            .collect();
+        if pairs.len() < 3 {
+            break;
+        }
+        let n = pairs.len() as f64;
+        let ms = pairs.iter().map(|p| p.0).sum::<Vector3<f64>>() / n;
+        let md = pairs.iter().map(|p| p.1).sum::<Vector3<f64>>() / n;
+        let mut cov = Matrix3::zeros();
+        let mut var_s = 0.0;
+        for (s, d) in &pairs {
+            cov += (d - md) * (s - ms).transpose();
+            var_s += (s - ms).norm_squared();
+        }
+        cov /= n;
+        var_s /= n;
+        let svd = cov.svd(true, true);
+        let (u, vt) = (svd.u.expect("u"), svd.v_t.expect("v_t"));
+        let mut sgn = Matrix3::identity();
+        if (u * vt).determinant() < 0.0 {
+            sgn[(2, 2)] = -1.0;
+        }
+        let r = u * sgn * vt;
+        let scale = (svd.singular_values.component_mul(&sgn.diagonal())).sum() / var_s.max(1e-300);
+        let t = md - r * ms * scale;
+        let mut step = Matrix4::identity();
+        step.fixed_view_mut::<3, 3>(0, 0).copy_from(&(r * scale));
+        step.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
+        total = step * total;
+        cur = transform(src, &total);
+        let rmse = (pairs.iter().map(|(s, d)| (scale * r * s + t - d).norm_squared()).sum::<f64>() / n).sqrt();
+        if (last_rmse - rmse).abs() < 1e-6 * rmse.max(1e-12) {
+            break;
+        }
+        last_rmse = rmse;
+    }
+    total
+}
+
+/// The official script's refinement: ICP at 80 tau, then 20 tau (both on tau voxels), then 2 tau (on 2 tau voxels).
+pub fn refine_alignment(pred: &[[f64; 3]], gt: &[[f64; 3]], init: &Matrix4<f64>, tau: f64) -> Matrix4<f64> {
+    let mut m = *init;
+    for (voxel, thr) in [(tau, 80.0 * tau), (tau, 20.0 * tau), (2.0 * tau, 2.0 * tau)] {
+        let s = voxel_downsample(&transform(pred, &m), voxel);
+        let t = voxel_downsample(gt, voxel);
+        m = icp_with_scale(&s, &t, thr, 20) * m;
+    }
+    m
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TntScores {
+    pub tau: f64,
+    pub precision: f64,
+    pub recall: f64,
+    pub fscore: f64,
+    pub pred_points: usize,
+    pub gt_points: usize,
+    pub pred_evaluated: usize,
+    pub gt_evaluated: usize,
+    /// Thresholds 0..5 tau and the cumulative precision / recall at each.
+    pub curve_thresholds: Vec<f64>,
+    pub precision_curve: Vec<f64>,
+    pub recall_curve: Vec<f64>,
+}
+
+pub struct TntDetail {
+    pub scores: TntScores,
+    pub pred: Vec<[f64; 3]>,
+    pub pred_dist: Vec<f64>,
+    pub gt: Vec<[f64; 3]>,
+    pub gt_dist: Vec<f64>,
+}
+
+/// Scores an aligned prediction; `downsample` turns the tau/2 voxel step on or off.
+pub fn score(pred: &[[f64; 3]], gt: &[[f64; 3]], tau: f64, crop: Option<&CropVolume>, downsample: bool) -> TntDetail {
+    let cut = |pts: &[[f64; 3]]| -> Vec<[f64; 3]> {
+        match crop {
+            Some(c) => pts.iter().filter(|p| c.contains(p)).copied().collect(),
+            None => pts.to_vec(),
+        }
+    };
+    let (p, g) = (cut(pred), cut(gt));
+    let (p, g) = if downsample { (voxel_downsample(&p, tau / 2.0), voxel_downsample(&g, tau / 2.0)) } else { (p, g) };
+    let d_pred = PointIndex::new(&g).distances(&p);
+    let d_gt = PointIndex::new(&p).distances(&g);
+    let share = |d: &[f64], t: f64| if d.is_empty() { 0.0 } else { d.iter().filter(|&&x| x < t).count() as f64 / d.len() as f64 };
+    let (precision, recall) = (share(&d_pred, tau), share(&d_gt, tau));
+    let fscore = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
+    let thresholds: Vec<f64> = (0..=100).map(|i| 5.0 * tau * i as f64 / 100.0).collect();
+    TntDetail {
+        scores: TntScores {
+            tau,
+            precision,
+            recall,
+            fscore,
+            pred_points: pred.len(),
+            gt_points: gt.len(),
+            pred_evaluated: p.len(),
+            gt_evaluated: g.len(),
+            precision_curve: thresholds.iter().map(|&t| share(&d_pred, t)).collect(),
+            recall_curve: thresholds.iter().map(|&t| share(&d_gt, t)).collect(),
+            curve_thresholds: thresholds,
+        },
+        pred: p,
+        pred_dist: d_pred,
+        gt: g,
+        gt_dist: d_gt,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn polygon_crop_is_even_odd() {
+        let c = CropVolume {
+            axis_max: 1.0,
+            axis_min: -1.0,
+            bounding_polygon: vec![[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [4.0, 4.0, 0.0], [0.0, 4.0, 0.0]],
+            orthogonal_axis: "Z".into(),
+        };
+        assert!(c.contains(&[1.0, 1.0, 0.5]));
+        assert!(!c.contains(&[5.0, 1.0, 0.5]));
+        assert!(!c.contains(&[1.0, 1.0, 1.5]));
+    }
+
+    #[test]
+    fn voxel_downsample_means_cells() {
+        let pts = [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [1.0, 0.0, 0.0]];
+        let d = voxel_downsample(&pts, 0.5);
+        assert_eq!(d.len(), 2);
+        assert!((d[0][0] - 0.05).abs() < 1e-12);
+    }
+
+    #[test]
+    fn icp_recovers_a_similarity() {
+        let src: Vec<[f64; 3]> = (0..600).map(|i| {
+            let f = i as f64;
+            [(f * 0.37).sin() * 3.0, (f * 0.11).cos() * 2.0, (f * 0.05).sin() * 1.5 + (f * 0.71).cos()]
+        }).collect();
+        let r = nalgebra::Rotation3::from_euler_angles(0.05, -0.03, 0.04).into_inner();
+        let mut m = Matrix4::identity();
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(&(r * 1.05));
+        m.fixed_view_mut::<3, 1>(0, 3).copy_from(&Vector3::new(0.05, -0.02, 0.03));
+        let dst = transform(&src, &m);
+        let est = icp_with_scale(&src, &dst, 1.0, 50);
+        assert!((est - m).abs().max() < 1e-3, "{est} vs {m}");
+    }
+}
