@@ -5,6 +5,7 @@ use msder::io::{read_ply, write_ply};
 use msder::mvs::infer::{infer_view, write_view};
 use msder::mvs::model::Weights;
 use msder::mvs::train::{train, TrainOptions};
+use msder::pipeline::{reconstruct, ModelSource, ReconstructOptions};
 use msder::scene::Scene;
 use msder::select::{select_views, write_pair_file};
 use msder::synth::{write_scene, Preset, SynthOptions};
@@ -24,11 +25,28 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the whole pipeline on a scene folder: select views, infer depth, fuse.
+    /// Run the whole pipeline on a scene folder: select views, infer depth, fuse (resumable).
     Reconstruct {
         scene: PathBuf,
         #[arg(short, long)]
         out: PathBuf,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Weights file (default: the model shipped inside msder).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Only these reference views, `a..b` or one index (several processes can share a scene).
+        #[arg(long)]
+        views: Option<String>,
+        /// Downsize images whose longer side exceeds this many pixels.
+        #[arg(long)]
+        max_dim: Option<u32>,
+        /// Recompute every view and redo view selection.
+        #[arg(long)]
+        force: bool,
+        /// No progress output.
+        #[arg(long)]
+        quiet: bool,
     },
     /// Choose source views per reference view and write pair.txt.
     SelectViews {
@@ -151,6 +169,15 @@ enum Command {
     Demo {
         #[arg(short, long, default_value = "msder-demo")]
         out: PathBuf,
+        /// Weights file (default: the shipped model).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long, default_value_t = 8)]
+        views: usize,
+        #[arg(long, default_value = "480x384", value_parser = parse_size)]
+        size: (u32, u32),
+        #[arg(long, default_value_t = 2026)]
+        seed: u64,
     },
 }
 
@@ -305,7 +332,19 @@ fn progress_bar(len: u64, stage: &str) -> indicatif::ProgressBar {
 fn score_command(kind: ScoreKind) -> Result<()> {
     use msder::score::{check_cloud, dtu, mat, report, tnt};
     match kind {
-        ScoreKind::Dtu { pred, dtu_root, scan, gt, obs_mask, plane, bbox, downsample, max_dist, seed, out } => {
+        ScoreKind::Dtu {
+            pred,
+            dtu_root,
+            scan,
+            gt,
+            obs_mask,
+            plane,
+            bbox,
+            downsample,
+            max_dist,
+            seed,
+            out,
+        } => {
             let start = std::time::Instant::now();
             let pred_cloud = read_ply(&pred)?;
             check_cloud(&pred_cloud, &pred, "predicted")?;
@@ -316,15 +355,27 @@ fn score_command(kind: ScoreKind) -> Result<()> {
                     Some(root.join(format!("ObsMask/Plane{n}.mat"))),
                 ),
                 (None, _, Some(g)) => (g.clone(), obs_mask.clone(), plane.clone()),
-                _ => return Err(Error::Config("give --dtu-root DIR --scan N, or --gt G.ply".into())),
+                _ => {
+                    return Err(Error::Config(
+                        "give --dtu-root DIR --scan N, or --gt G.ply".into(),
+                    ))
+                }
             };
             let gt_cloud = read_ply(&gt_path)?;
             check_cloud(&gt_cloud, &gt_path, "ground-truth")?;
             let bbox = match bbox {
                 Some(s) => {
-                    let v: Vec<f64> = s.split(',').map(|t| t.trim().parse::<f64>()).collect::<std::result::Result<_, _>>().map_err(|_| Error::Config(format!("--bbox '{s}': six numbers, comma-separated")))?;
+                    let v: Vec<f64> = s
+                        .split(',')
+                        .map(|t| t.trim().parse::<f64>())
+                        .collect::<std::result::Result<_, _>>()
+                        .map_err(|_| {
+                            Error::Config(format!("--bbox '{s}': six numbers, comma-separated"))
+                        })?;
                     if v.len() != 6 {
-                        return Err(Error::Config(format!("--bbox '{s}': six numbers, comma-separated")));
+                        return Err(Error::Config(format!(
+                            "--bbox '{s}': six numbers, comma-separated"
+                        )));
                     }
                     Some([[v[0], v[1], v[2]], [v[3], v[4], v[5]]])
                 }
@@ -335,18 +386,30 @@ fn score_command(kind: ScoreKind) -> Result<()> {
                 bbox,
                 plane: plane_path.as_deref().map(mat::read_plane).transpose()?,
             };
-            let points = if pred_cloud.faces.is_empty() { pred_cloud.positions.clone() } else { dtu::sample_mesh(&pred_cloud, downsample.max(1e-6)) };
-            let params = dtu::DtuParams { downsample, max_dist, seed, ..Default::default() };
+            let points = if pred_cloud.faces.is_empty() {
+                pred_cloud.positions.clone()
+            } else {
+                dtu::sample_mesh(&pred_cloud, downsample.max(1e-6))
+            };
+            let params = dtu::DtuParams {
+                downsample,
+                max_dist,
+                seed,
+                ..Default::default()
+            };
             let d = dtu::score(&points, &gt_cloud.positions, &masks, &params);
             if d.scores.accuracy_points == 0 {
-                log::warn!("no predicted point lies inside the mask/box: accuracy is undefined (NaN)");
+                log::warn!(
+                    "no predicted point lies inside the mask/box: accuracy is undefined (NaN)"
+                );
             }
             std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
             report::write_dtu_clouds(&out, &d, 10.0, max_dist)?;
             let s = &d.scores;
             let mut json = serde_json::to_value(s).map_err(|e| Error::Other(e.to_string()))?;
             json["benchmark"] = "dtu".into();
-            json["parameters"] = serde_json::to_value(&params).map_err(|e| Error::Other(e.to_string()))?;
+            json["parameters"] =
+                serde_json::to_value(&params).map_err(|e| Error::Other(e.to_string()))?;
             json["pred"] = pred.display().to_string().into();
             json["gt"] = gt_path.display().to_string().into();
             json["seconds"] = start.elapsed().as_secs_f64().into();
@@ -356,10 +419,23 @@ fn score_command(kind: ScoreKind) -> Result<()> {
                 "  prediction {} points -> {} after downsampling, {} in the box, {} in the mask ({} under {max_dist}); GT {} points, {} above the plane ({} under {max_dist})",
                 s.pred_points, s.pred_downsampled, s.pred_in_box, s.pred_in_mask, s.accuracy_points, s.gt_points, s.gt_above_plane, s.completeness_points
             );
-            println!("  scores, error clouds in {} ({:.1} s)", out.display(), start.elapsed().as_secs_f64());
+            println!(
+                "  scores, error clouds in {} ({:.1} s)",
+                out.display(),
+                start.elapsed().as_secs_f64()
+            );
             Ok(())
         }
-        ScoreKind::Tnt { pred, gt, tau, crop, trans, icp, no_downsample, out } => {
+        ScoreKind::Tnt {
+            pred,
+            gt,
+            tau,
+            crop,
+            trans,
+            icp,
+            no_downsample,
+            out,
+        } => {
             let start = std::time::Instant::now();
             if !(tau > 0.0) {
                 return Err(Error::Config("--tau must be positive".into()));
@@ -381,22 +457,162 @@ fn score_command(kind: ScoreKind) -> Result<()> {
             std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
             report::write_tnt_clouds(&out, &d)?;
             let s = &d.scores;
-            report::write_plot(&out.join("curves.png"), &report::curve_plot(&s.curve_thresholds, &s.precision_curve, &s.recall_curve, tau))?;
+            report::write_plot(
+                &out.join("curves.png"),
+                &report::curve_plot(
+                    &s.curve_thresholds,
+                    &s.precision_curve,
+                    &s.recall_curve,
+                    tau,
+                ),
+            )?;
             let mut json = serde_json::to_value(s).map_err(|e| Error::Other(e.to_string()))?;
             json["benchmark"] = "tnt".into();
             json["parameters"] = serde_json::json!({"tau": tau, "downsample": !no_downsample, "icp": icp, "crop": crop.is_some(), "trans": trans.as_ref().map(|t| t.display().to_string())});
-            json["alignment"] = serde_json::to_value(m.transpose().as_slice()).map_err(|e| Error::Other(e.to_string()))?;
+            json["alignment"] = serde_json::to_value(m.transpose().as_slice())
+                .map_err(|e| Error::Other(e.to_string()))?;
             json["seconds"] = start.elapsed().as_secs_f64().into();
             report::write_json(&out.join("scores.json"), &json)?;
-            println!("T&T at tau {tau}: precision {:.4}, recall {:.4}, F-score {:.4}", s.precision, s.recall, s.fscore);
+            println!(
+                "T&T at tau {tau}: precision {:.4}, recall {:.4}, F-score {:.4}",
+                s.precision, s.recall, s.fscore
+            );
             println!("  {} of {} predicted and {} of {} GT points evaluated; curves, clouds and scores in {} ({:.1} s)", s.pred_evaluated, s.pred_points, s.gt_evaluated, s.gt_points, out.display(), start.elapsed().as_secs_f64());
             Ok(())
         }
     }
 }
 
-fn not_built(name: &str) -> Result<()> {
-    Err(Error::Other(format!("`msder {name}` is not built yet")))
+fn run_reconstruct(opts: &ReconstructOptions, quiet: bool) -> Result<msder::pipeline::RunReport> {
+    use std::io::IsTerminal;
+    let tty = std::io::stderr().is_terminal() && !quiet;
+    let bars: std::sync::Mutex<Option<(String, indicatif::ProgressBar)>> =
+        std::sync::Mutex::new(None);
+    let report = reconstruct(opts, &|stage, done, total| {
+        if quiet {
+            return;
+        }
+        if !tty {
+            eprintln!("{stage}: {done}/{total}");
+            return;
+        }
+        let mut g = bars.lock().expect("progress lock");
+        if g.as_ref().is_none_or(|(s, _)| s != stage) {
+            if let Some((_, b)) = g.take() {
+                b.finish_and_clear();
+            }
+            *g = Some((stage.to_string(), progress_bar(total as u64, stage)));
+        }
+        if let Some((_, b)) = g.as_ref() {
+            b.set_position(done as u64);
+        }
+    })?;
+    if let Some((_, b)) = bars.lock().expect("progress lock").take() {
+        b.finish_and_clear();
+    }
+    Ok(report)
+}
+
+fn print_report(r: &msder::pipeline::RunReport, out: &std::path::Path) {
+    for w in &r.warnings {
+        log::warn!("{w}");
+    }
+    let times: Vec<String> = r
+        .stages
+        .iter()
+        .map(|s| format!("{} {:.1} s", s.stage, s.seconds))
+        .collect();
+    println!(
+        "{} views ({} inferred, {} reused) with {}; {}; peak memory {:.0} MB",
+        r.views_total,
+        r.views_inferred.len(),
+        r.views_reused.len(),
+        r.model,
+        times.join(", "),
+        r.peak_rss_mb.unwrap_or(f64::NAN)
+    );
+    match (&r.fused_ply, r.points) {
+        (Some(p), Some(n)) => println!(
+            "fused cloud: {p} ({n} points); depth previews in {}",
+            out.join("previews").display()
+        ),
+        _ => println!(
+            "no fused cloud yet; depth maps in {}",
+            out.join("depth").display()
+        ),
+    }
+}
+
+fn demo(
+    out: &std::path::Path,
+    model: Option<PathBuf>,
+    views: usize,
+    size: (u32, u32),
+    seed: u64,
+) -> Result<()> {
+    use msder::score::dtu;
+    let start = std::time::Instant::now();
+    let scene_dir = out.join("scene");
+    let options = SynthOptions {
+        preset: Preset::Dtu,
+        views,
+        width: size.0,
+        height: size.1,
+        seed,
+        gt_spacing: 1.0,
+        lighting_jitter: 1.0,
+    };
+    let s = write_scene(&options, &scene_dir)?;
+    println!(
+        "generated a DTU-like scene: {} views at {}x{}, {} ground-truth points ({:.1} s)",
+        s.views, size.0, size.1, s.gt_points, s.seconds
+    );
+    let run = out.join("run");
+    let opts = ReconstructOptions {
+        scene: scene_dir.clone(),
+        out: run.clone(),
+        config: PipelineConfig::default(),
+        model: model.map(ModelSource::File).unwrap_or(ModelSource::Shipped),
+        views: None,
+        force: false,
+    };
+    let report = run_reconstruct(&opts, false)?;
+    print_report(&report, &run);
+    let fused = read_ply(&run.join("fused.ply"))?;
+    let gt = read_ply(&scene_dir.join("gt_points.ply"))?;
+    if fused.is_empty() {
+        return Err(Error::Other(
+            "the fused cloud is empty: nothing to score".into(),
+        ));
+    }
+    let masks = dtu::DtuMasks {
+        obs: None,
+        bbox: None,
+        plane: None,
+    };
+    let params = dtu::DtuParams {
+        downsample: 0.2,
+        ..Default::default()
+    };
+    let d = dtu::score(&fused.positions, &gt.positions, &masks, &params);
+    let sc = out.join("score");
+    std::fs::create_dir_all(&sc).map_err(|e| Error::io(&sc, e))?;
+    msder::score::report::write_dtu_clouds(&sc, &d, 10.0, params.max_dist)?;
+    let mut json = serde_json::to_value(&d.scores).map_err(|e| Error::Other(e.to_string()))?;
+    json["benchmark"] = "dtu (generated scene, mm)".into();
+    msder::score::report::write_json(&sc.join("scores.json"), &json)?;
+    println!(
+        "DTU-style score against the scene's ground truth (mm): accuracy {:.3}, completeness {:.3}, overall {:.3}",
+        d.scores.accuracy, d.scores.completeness, d.scores.overall
+    );
+    println!(
+        "open {} in MeshLab; previews in {}; error clouds in {} (total {:.0} s)",
+        run.join("fused.ply").display(),
+        run.join("previews").display(),
+        sc.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 pub fn run() -> Result<()> {
@@ -430,7 +646,39 @@ pub fn run() -> Result<()> {
             );
             Ok(())
         }
-        Command::Reconstruct { .. } => not_built("reconstruct"),
+        Command::Reconstruct {
+            scene,
+            out,
+            config,
+            model,
+            views,
+            max_dim,
+            force,
+            quiet,
+        } => {
+            let mut cfg = PipelineConfig::load_or_default(config.as_deref())?;
+            if let Some(m) = max_dim {
+                cfg.depth.max_dim = m;
+            }
+            let n = Scene::load(&scene)?.len();
+            let views = views
+                .as_deref()
+                .map(|v| parse_views(Some(v), n))
+                .transpose()?;
+            let opts = ReconstructOptions {
+                scene,
+                out,
+                config: cfg,
+                model: model.map(ModelSource::File).unwrap_or(ModelSource::Shipped),
+                views,
+                force,
+            };
+            let report = run_reconstruct(&opts, quiet)?;
+            if !quiet {
+                print_report(&report, &opts.out);
+            }
+            Ok(())
+        }
         Command::SelectViews {
             scene,
             out,
@@ -642,6 +890,12 @@ pub fn run() -> Result<()> {
             println!("trained {} steps in {:.0} s; validation error {err:.3} intervals, {:.1}% within 1%; model {}", epochs * steps_per_epoch, start.elapsed().as_secs_f64(), 100.0 * within, out.display());
             Ok(())
         }
-        Command::Demo { .. } => not_built("demo"),
+        Command::Demo {
+            out,
+            model,
+            views,
+            size,
+            seed,
+        } => demo(&out, model, views, size, seed),
     }
 }

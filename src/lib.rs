@@ -8,6 +8,7 @@ pub mod fusion;
 pub mod io;
 pub mod mvs;
 pub mod nn;
+pub mod pipeline;
 pub mod scene;
 pub mod score;
 pub mod select;

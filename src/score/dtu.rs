@@ -24,7 +24,12 @@ pub struct DtuParams {
 
 impl Default for DtuParams {
     fn default() -> Self {
-        DtuParams { downsample: 0.2, max_dist: 20.0, patch: 60.0, seed: 0 }
+        DtuParams {
+            downsample: 0.2,
+            max_dist: 20.0,
+            patch: 60.0,
+            seed: 0,
+        }
     }
 }
 
@@ -82,7 +87,10 @@ pub fn sample_mesh(cloud: &PointCloud, step: f64) -> Vec<[f64; 3]> {
             let mut pts = Vec::new();
             for i in 0..=(n1 as usize) {
                 for j in 0..=(n2 as usize) {
-                    let (ki, kj) = ((i as f64 + 0.5) / n1.max(1e-7), (j as f64 + 0.5) / n2.max(1e-7));
+                    let (ki, kj) = (
+                        (i as f64 + 0.5) / n1.max(1e-7),
+                        (j as f64 + 0.5) / n2.max(1e-7),
+                    );
                     if ki + kj < 1.0 {
                         let q = a + v1 * ki + v2 * kj;
                         pts.push([q.x, q.y, q.z]);
@@ -114,7 +122,12 @@ pub fn radius_downsample(points: &[[f64; 3]], r: f64, seed: u64) -> Vec<[f64; 3]
             keep[i] = true;
         }
     }
-    shuffled.into_iter().zip(keep).filter(|(_, k)| *k).map(|(p, _)| p).collect()
+    shuffled
+        .into_iter()
+        .zip(keep)
+        .filter(|(_, k)| *k)
+        .map(|(p, _)| p)
+        .collect()
 }
 
 /// Round half to even, as numpy's around.
@@ -133,11 +146,18 @@ pub fn score(pred: &[[f64; 3]], gt: &[[f64; 3]], masks: &DtuMasks, p: &DtuParams
     let in_box: Vec<bool> = down
         .iter()
         .map(|q| match bb {
-            Some(bb) => (0..3).all(|a| q[a] >= bb[0][a] - p.patch && q[a] < bb[1][a] + 2.0 * p.patch),
+            Some(bb) => {
+                (0..3).all(|a| q[a] >= bb[0][a] - p.patch && q[a] < bb[1][a] + 2.0 * p.patch)
+            }
             None => true,
         })
         .collect();
-    let data_in: Vec<[f64; 3]> = down.iter().zip(&in_box).filter(|(_, &k)| k).map(|(q, _)| *q).collect();
+    let data_in: Vec<[f64; 3]> = down
+        .iter()
+        .zip(&in_box)
+        .filter(|(_, &k)| k)
+        .map(|(q, _)| *q)
+        .collect();
     let in_obs: Vec<bool> = data_in
         .iter()
         .map(|q| match &masks.obs {
@@ -148,9 +168,18 @@ pub fn score(pred: &[[f64; 3]], gt: &[[f64; 3]], masks: &DtuMasks, p: &DtuParams
             None => true,
         })
         .collect();
-    let data_obs: Vec<[f64; 3]> = data_in.iter().zip(&in_obs).filter(|(_, &k)| k).map(|(q, _)| *q).collect();
+    let data_obs: Vec<[f64; 3]> = data_in
+        .iter()
+        .zip(&in_obs)
+        .filter(|(_, &k)| k)
+        .map(|(q, _)| *q)
+        .collect();
     let gt_above: Vec<[f64; 3]> = match masks.plane {
-        Some(pl) => gt.iter().filter(|q| pl[0] * q[0] + pl[1] * q[1] + pl[2] * q[2] + pl[3] > 0.0).copied().collect(),
+        Some(pl) => gt
+            .iter()
+            .filter(|q| pl[0] * q[0] + pl[1] * q[1] + pl[2] * q[2] + pl[3] > 0.0)
+            .copied()
+            .collect(),
         None => gt.to_vec(),
     };
     let gt_index = PointIndex::new(gt);
@@ -209,7 +238,9 @@ mod tests {
 
     #[test]
     fn downsample_keeps_points_at_least_r_apart() {
-        let pts: Vec<[f64; 3]> = (0..2000).map(|i| [(i % 50) as f64 * 0.05, (i / 50) as f64 * 0.05, 0.0]).collect();
+        let pts: Vec<[f64; 3]> = (0..2000)
+            .map(|i| [(i % 50) as f64 * 0.05, (i / 50) as f64 * 0.05, 0.0])
+            .collect();
         let d = radius_downsample(&pts, 0.2, 3);
         let idx = PointIndex::new(&d);
         for p in &d {
@@ -220,9 +251,24 @@ mod tests {
 
     #[test]
     fn a_perfect_prediction_scores_zero() {
-        let gt: Vec<[f64; 3]> = (0..400).map(|i| [(i % 20) as f64, (i / 20) as f64, 0.0]).collect();
-        let m = DtuMasks { obs: None, bbox: None, plane: None };
-        let s = score(&gt, &gt, &m, &DtuParams { downsample: 0.0, ..Default::default() }).scores;
+        let gt: Vec<[f64; 3]> = (0..400)
+            .map(|i| [(i % 20) as f64, (i / 20) as f64, 0.0])
+            .collect();
+        let m = DtuMasks {
+            obs: None,
+            bbox: None,
+            plane: None,
+        };
+        let s = score(
+            &gt,
+            &gt,
+            &m,
+            &DtuParams {
+                downsample: 0.0,
+                ..Default::default()
+            },
+        )
+        .scores;
         assert_eq!((s.accuracy, s.completeness, s.overall), (0.0, 0.0, 0.0));
     }
 }

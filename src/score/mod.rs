@@ -13,10 +13,20 @@ use std::path::Path;
 /// Rejects clouds the metrics are undefined on: empty, or with non-finite coordinates.
 pub fn check_cloud(cloud: &PointCloud, path: &Path, what: &str) -> Result<()> {
     if cloud.is_empty() {
-        return Err(Error::format(path, format!("the {what} cloud is empty: nothing to score")));
+        return Err(Error::format(
+            path,
+            format!("the {what} cloud is empty: nothing to score"),
+        ));
     }
-    if let Some(i) = cloud.positions.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
-        return Err(Error::format(path, format!("{what} point {i} has a non-finite coordinate")));
+    if let Some(i) = cloud
+        .positions
+        .iter()
+        .position(|p| p.iter().any(|v| !v.is_finite()))
+    {
+        return Err(Error::format(
+            path,
+            format!("{what} point {i} has a non-finite coordinate"),
+        ));
     }
     Ok(())
 }

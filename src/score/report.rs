@@ -24,26 +24,69 @@ pub fn hot_r(t: f64) -> [u8; 3] {
 }
 
 fn cloud(points: &[[f64; 3]], colors: Vec<[u8; 3]>, dist: Vec<f32>) -> PointCloud {
-    PointCloud { positions: points.to_vec(), colors: Some(colors), extras: vec![("distance".into(), dist)], ..Default::default() }
+    PointCloud {
+        positions: points.to_vec(),
+        colors: Some(colors),
+        extras: vec![("distance".into(), dist)],
+        ..Default::default()
+    }
 }
 
 /// DTU clouds: accuracy (prediction: blue = masked out, white to red up to `vis_dist`, green >= max_dist) and
 /// completeness (GT above the plane, same colours).
 pub fn write_dtu_clouds(dir: &Path, d: &DtuDetail, vis_dist: f64, max_dist: f64) -> Result<()> {
-    let colour = |x: f64| if x >= max_dist { [0u8, 255, 0] } else { lerp([1.0, 1.0, 1.0], [1.0, 0.0, 0.0], x / vis_dist) };
-    let acc_colors = d.pred_dist.iter().map(|x| x.map_or([0, 0, 255], colour)).collect();
-    let acc_dist = d.pred_dist.iter().map(|x| x.map_or(-1.0, |v| v as f32)).collect();
-    write_ply(&dir.join("accuracy_errors.ply"), &cloud(&d.pred_down, acc_colors, acc_dist))?;
+    let colour = |x: f64| {
+        if x >= max_dist {
+            [0u8, 255, 0]
+        } else {
+            lerp([1.0, 1.0, 1.0], [1.0, 0.0, 0.0], x / vis_dist)
+        }
+    };
+    let acc_colors = d
+        .pred_dist
+        .iter()
+        .map(|x| x.map_or([0, 0, 255], colour))
+        .collect();
+    let acc_dist = d
+        .pred_dist
+        .iter()
+        .map(|x| x.map_or(-1.0, |v| v as f32))
+        .collect();
+    write_ply(
+        &dir.join("accuracy_errors.ply"),
+        &cloud(&d.pred_down, acc_colors, acc_dist),
+    )?;
     let comp_colors = d.gt_dist.iter().map(|&x| colour(x)).collect();
-    write_ply(&dir.join("completeness_errors.ply"), &cloud(&d.gt_above, comp_colors, d.gt_dist.iter().map(|&v| v as f32).collect()))
+    write_ply(
+        &dir.join("completeness_errors.ply"),
+        &cloud(
+            &d.gt_above,
+            comp_colors,
+            d.gt_dist.iter().map(|&v| v as f32).collect(),
+        ),
+    )
 }
 
 /// T&T clouds: precision (prediction) and recall (GT) coloured by hot_r of min(d, 3 tau) / (3 tau).
 pub fn write_tnt_clouds(dir: &Path, d: &TntDetail) -> Result<()> {
     let tau = d.scores.tau;
     let c = |x: &f64| hot_r(x.min(3.0 * tau) / (3.0 * tau));
-    write_ply(&dir.join("precision_errors.ply"), &cloud(&d.pred, d.pred_dist.iter().map(c).collect(), d.pred_dist.iter().map(|&v| v as f32).collect()))?;
-    write_ply(&dir.join("recall_errors.ply"), &cloud(&d.gt, d.gt_dist.iter().map(c).collect(), d.gt_dist.iter().map(|&v| v as f32).collect()))
+    write_ply(
+        &dir.join("precision_errors.ply"),
+        &cloud(
+            &d.pred,
+            d.pred_dist.iter().map(c).collect(),
+            d.pred_dist.iter().map(|&v| v as f32).collect(),
+        ),
+    )?;
+    write_ply(
+        &dir.join("recall_errors.ply"),
+        &cloud(
+            &d.gt,
+            d.gt_dist.iter().map(c).collect(),
+            d.gt_dist.iter().map(|&v| v as f32).collect(),
+        ),
+    )
 }
 
 /// Cumulative curves: precision in red, recall in blue, x from 0 to the last threshold, y from 0 to 1, a grey
@@ -69,7 +112,12 @@ pub fn curve_plot(thresholds: &[f64], precision: &[f64], recall: &[f64], tau: f6
     }
     for (curve, c) in [(precision, [220u8, 30, 30]), (recall, [30, 60, 220])] {
         for k in 1..curve.len().min(thresholds.len()) {
-            let (xa, ya, xb, yb) = (px(thresholds[k - 1]), py(curve[k - 1]), px(thresholds[k]), py(curve[k]));
+            let (xa, ya, xb, yb) = (
+                px(thresholds[k - 1]),
+                py(curve[k - 1]),
+                px(thresholds[k]),
+                py(curve[k]),
+            );
             let steps = (xb - xa).abs().max((yb - ya).abs()).max(1);
             for s in 0..=steps {
                 let (x, y) = (xa + (xb - xa) * s / steps, ya + (yb - ya) * s / steps);
@@ -81,8 +129,20 @@ pub fn curve_plot(thresholds: &[f64], precision: &[f64], recall: &[f64], tau: f6
     }
     for i in 0..=5 {
         let v = xmax * i as f64 / 5.0;
-        draw_text(&mut img, (px(v) - 10).max(0) as u32, (y1 + 8) as u32, &format_value(v), 2);
-        draw_text(&mut img, 4, (py(i as f64 / 5.0) - 5).max(0) as u32, &format!("{:.1}", i as f64 / 5.0), 2);
+        draw_text(
+            &mut img,
+            (px(v) - 10).max(0) as u32,
+            (y1 + 8) as u32,
+            &format_value(v),
+            2,
+        );
+        draw_text(
+            &mut img,
+            4,
+            (py(i as f64 / 5.0) - 5).max(0) as u32,
+            &format!("{:.1}", i as f64 / 5.0),
+            2,
+        );
     }
     img
 }
@@ -93,6 +153,7 @@ pub fn write_plot(path: &Path, img: &RgbImage) -> Result<()> {
 
 /// Writes `scores.json` (flat keys) atomically.
 pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| crate::error::Error::Other(e.to_string()))?;
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| crate::error::Error::Other(e.to_string()))?;
     crate::error::write_atomic(path, |w| std::io::Write::write_all(w, text.as_bytes()))
 }

@@ -22,11 +22,20 @@ pub struct CropVolume {
 impl CropVolume {
     pub fn load(path: &Path) -> Result<CropVolume> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let v: CropVolume = serde_json::from_str(&text).map_err(|e| Error::format(path, format!("not a crop volume: {e}")))?;
+        let v: CropVolume = serde_json::from_str(&text)
+            .map_err(|e| Error::format(path, format!("not a crop volume: {e}")))?;
         if v.bounding_polygon.len() < 3 {
-            return Err(Error::format(path, "bounding_polygon needs at least 3 points"));
+            return Err(Error::format(
+                path,
+                "bounding_polygon needs at least 3 points",
+            ));
         }
-        v.axis().ok_or_else(|| Error::format(path, format!("orthogonal_axis '{}' is not X, Y or Z", v.orthogonal_axis)))?;
+        v.axis().ok_or_else(|| {
+            Error::format(
+                path,
+                format!("orthogonal_axis '{}' is not X, Y or Z", v.orthogonal_axis),
+            )
+        })?;
         Ok(v)
     }
 
@@ -69,10 +78,19 @@ pub fn read_matrix(path: &Path) -> Result<Matrix4<f64>> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let v: Vec<f64> = text
         .split_whitespace()
-        .map(|t| t.parse::<f64>().map_err(|_| Error::format(path, format!("'{t}' is not a number"))))
+        .map(|t| {
+            t.parse::<f64>()
+                .map_err(|_| Error::format(path, format!("'{t}' is not a number")))
+        })
         .collect::<Result<_>>()?;
     if v.len() != 16 || v.iter().any(|x| !x.is_finite()) {
-        return Err(Error::format(path, format!("expected 16 finite numbers (a 4x4 matrix), found {}", v.len())));
+        return Err(Error::format(
+            path,
+            format!(
+                "expected 16 finite numbers (a 4x4 matrix), found {}",
+                v.len()
+            ),
+        ));
     }
     Ok(Matrix4::from_row_slice(&v))
 }
@@ -108,13 +126,21 @@ pub fn voxel_downsample(points: &[[f64; 3]], v: f64) -> Vec<[f64; 3]> {
         }
         e.1 += 1;
     }
-    let mut out: Vec<([i64; 3], [f64; 3])> = cells.into_iter().map(|(k, (s, n))| (k, s.map(|x| x / n as f64))).collect();
+    let mut out: Vec<([i64; 3], [f64; 3])> = cells
+        .into_iter()
+        .map(|(k, (s, n))| (k, s.map(|x| x / n as f64)))
+        .collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
     out.into_iter().map(|(_, p)| p).collect()
 }
 
 /// Point-to-point ICP with scale (Umeyama): returns the transform that maps `src` onto `dst`.
-pub fn icp_with_scale(src: &[[f64; 3]], dst: &[[f64; 3]], max_dist: f64, iterations: usize) -> Matrix4<f64> {
+pub fn icp_with_scale(
+    src: &[[f64; 3]],
+    dst: &[[f64; 3]],
+    max_dist: f64,
+    iterations: usize,
+) -> Matrix4<f64> {
     let index = PointIndex::new(dst);
     let mut total = Matrix4::identity();
     let mut cur = src.to_vec();
@@ -155,7 +181,12 @@ pub fn icp_with_scale(src: &[[f64; 3]], dst: &[[f64; 3]], max_dist: f64, iterati
         step.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
         total = step * total;
         cur = transform(src, &total);
-        let rmse = (pairs.iter().map(|(s, d)| (scale * r * s + t - d).norm_squared()).sum::<f64>() / n).sqrt();
+        let rmse = (pairs
+            .iter()
+            .map(|(s, d)| (scale * r * s + t - d).norm_squared())
+            .sum::<f64>()
+            / n)
+            .sqrt();
         if (last_rmse - rmse).abs() < 1e-6 * rmse.max(1e-12) {
             break;
         }
@@ -165,7 +196,12 @@ pub fn icp_with_scale(src: &[[f64; 3]], dst: &[[f64; 3]], max_dist: f64, iterati
 }
 
 /// The official script's refinement: ICP at 80 tau, then 20 tau (both on tau voxels), then 2 tau (on 2 tau voxels).
-pub fn refine_alignment(pred: &[[f64; 3]], gt: &[[f64; 3]], init: &Matrix4<f64>, tau: f64) -> Matrix4<f64> {
+pub fn refine_alignment(
+    pred: &[[f64; 3]],
+    gt: &[[f64; 3]],
+    init: &Matrix4<f64>,
+    tau: f64,
+) -> Matrix4<f64> {
     let mut m = *init;
     for (voxel, thr) in [(tau, 80.0 * tau), (tau, 20.0 * tau), (2.0 * tau, 2.0 * tau)] {
         let s = voxel_downsample(&transform(pred, &m), voxel);
@@ -200,7 +236,13 @@ pub struct TntDetail {
 }
 
 /// Scores an aligned prediction; `downsample` turns the tau/2 voxel step on or off.
-pub fn score(pred: &[[f64; 3]], gt: &[[f64; 3]], tau: f64, crop: Option<&CropVolume>, downsample: bool) -> TntDetail {
+pub fn score(
+    pred: &[[f64; 3]],
+    gt: &[[f64; 3]],
+    tau: f64,
+    crop: Option<&CropVolume>,
+    downsample: bool,
+) -> TntDetail {
     let cut = |pts: &[[f64; 3]]| -> Vec<[f64; 3]> {
         match crop {
             Some(c) => pts.iter().filter(|p| c.contains(p)).copied().collect(),
@@ -208,12 +250,29 @@ pub fn score(pred: &[[f64; 3]], gt: &[[f64; 3]], tau: f64, crop: Option<&CropVol
         }
     };
     let (p, g) = (cut(pred), cut(gt));
-    let (p, g) = if downsample { (voxel_downsample(&p, tau / 2.0), voxel_downsample(&g, tau / 2.0)) } else { (p, g) };
+    let (p, g) = if downsample {
+        (
+            voxel_downsample(&p, tau / 2.0),
+            voxel_downsample(&g, tau / 2.0),
+        )
+    } else {
+        (p, g)
+    };
     let d_pred = PointIndex::new(&g).distances(&p);
     let d_gt = PointIndex::new(&p).distances(&g);
-    let share = |d: &[f64], t: f64| if d.is_empty() { 0.0 } else { d.iter().filter(|&&x| x < t).count() as f64 / d.len() as f64 };
+    let share = |d: &[f64], t: f64| {
+        if d.is_empty() {
+            0.0
+        } else {
+            d.iter().filter(|&&x| x < t).count() as f64 / d.len() as f64
+        }
+    };
     let (precision, recall) = (share(&d_pred, tau), share(&d_gt, tau));
-    let fscore = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
+    let fscore = if precision + recall > 0.0 {
+        2.0 * precision * recall / (precision + recall)
+    } else {
+        0.0
+    };
     let thresholds: Vec<f64> = (0..=100).map(|i| 5.0 * tau * i as f64 / 100.0).collect();
     TntDetail {
         scores: TntScores {
@@ -245,7 +304,12 @@ mod tests {
         let c = CropVolume {
             axis_max: 1.0,
             axis_min: -1.0,
-            bounding_polygon: vec![[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [4.0, 4.0, 0.0], [0.0, 4.0, 0.0]],
+            bounding_polygon: vec![
+                [0.0, 0.0, 0.0],
+                [4.0, 0.0, 0.0],
+                [4.0, 4.0, 0.0],
+                [0.0, 4.0, 0.0],
+            ],
             orthogonal_axis: "Z".into(),
         };
         assert!(c.contains(&[1.0, 1.0, 0.5]));
@@ -263,14 +327,21 @@ mod tests {
 
     #[test]
     fn icp_recovers_a_similarity() {
-        let src: Vec<[f64; 3]> = (0..600).map(|i| {
-            let f = i as f64;
-            [(f * 0.37).sin() * 3.0, (f * 0.11).cos() * 2.0, (f * 0.05).sin() * 1.5 + (f * 0.71).cos()]
-        }).collect();
+        let src: Vec<[f64; 3]> = (0..600)
+            .map(|i| {
+                let f = i as f64;
+                [
+                    (f * 0.37).sin() * 3.0,
+                    (f * 0.11).cos() * 2.0,
+                    (f * 0.05).sin() * 1.5 + (f * 0.71).cos(),
+                ]
+            })
+            .collect();
         let r = nalgebra::Rotation3::from_euler_angles(0.05, -0.03, 0.04).into_inner();
         let mut m = Matrix4::identity();
         m.fixed_view_mut::<3, 3>(0, 0).copy_from(&(r * 1.05));
-        m.fixed_view_mut::<3, 1>(0, 3).copy_from(&Vector3::new(0.05, -0.02, 0.03));
+        m.fixed_view_mut::<3, 1>(0, 3)
+            .copy_from(&Vector3::new(0.05, -0.02, 0.03));
         let dst = transform(&src, &m);
         let est = icp_with_scale(&src, &dst, 1.0, 50);
         assert!((est - m).abs().max() < 1e-3, "{est} vs {m}");

@@ -1,0 +1,265 @@
+//! `msder reconstruct`: the whole pipeline on a scene folder (load, select views, infer every view, fuse), resumable.
+//! Every output is written to a temporary name and renamed; a view whose depth and confidence exist with a
+//! matching config and model fingerprint is not recomputed, so rerunning an interrupted command finishes the job
+//! and `--views` lets several processes share one scene.
+
+use crate::config::PipelineConfig;
+use crate::error::{write_atomic, Error, Result};
+use crate::fusion::{confidence_path, depth_path, fuse};
+use crate::io::write_ply;
+use crate::mvs::infer::{infer_view, write_view};
+use crate::mvs::model::Weights;
+use crate::scene::{mvsnet, Scene, ViewPairs};
+use crate::select::{fingerprint, select_views};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The model shipped with msder (trained by `msder train`, see models/README.md), embedded in the binary.
+pub const SHIPPED_MODEL: &[u8] = include_bytes!("../models/msder-synth.safetensors");
+
+/// Where the model comes from.
+#[derive(Clone, Debug)]
+pub enum ModelSource {
+    Shipped,
+    File(PathBuf),
+}
+
+impl ModelSource {
+    /// The weights, their fingerprint and a name for reports.
+    pub fn load(&self) -> Result<(Weights, u64, String)> {
+        match self {
+            ModelSource::Shipped => {
+                let dir =
+                    std::env::temp_dir().join(format!("msder-shipped-{}", std::process::id()));
+                std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+                let path = dir.join("msder-synth.safetensors");
+                std::fs::write(&path, SHIPPED_MODEL).map_err(|e| Error::io(&path, e))?;
+                let w = Weights::load(&path);
+                let _ = std::fs::remove_dir_all(&dir);
+                Ok((w?, fingerprint(SHIPPED_MODEL), "shipped msder-synth".into()))
+            }
+            ModelSource::File(p) => {
+                let bytes = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+                Ok((
+                    Weights::load(p)?,
+                    fingerprint(&bytes),
+                    p.display().to_string(),
+                ))
+            }
+        }
+    }
+}
+
+pub struct ReconstructOptions {
+    pub scene: PathBuf,
+    pub out: PathBuf,
+    pub config: PipelineConfig,
+    pub model: ModelSource,
+    pub views: Option<std::ops::Range<usize>>,
+    pub force: bool,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct StageTime {
+    pub stage: String,
+    pub seconds: f64,
+}
+
+/// `run.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunReport {
+    pub scene: String,
+    pub format: String,
+    pub views_total: usize,
+    pub views_inferred: Vec<usize>,
+    pub views_reused: Vec<usize>,
+    pub model: String,
+    pub model_fingerprint: String,
+    pub config_fingerprint: String,
+    pub config: PipelineConfig,
+    pub stages: Vec<StageTime>,
+    pub peak_rss_mb: Option<f64>,
+    pub points: Option<usize>,
+    pub fused_ply: Option<String>,
+    pub warnings: Vec<String>,
+}
+
+/// Peak resident memory of this process (Linux), in MB.
+pub fn peak_rss_mb() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// The fingerprint a view's outputs are stamped with: depth-related config and model.
+fn view_stamp(cfg: &PipelineConfig, model_fp: u64) -> String {
+    let relevant = serde_json::json!({ "depth": cfg.depth, "select": cfg.select });
+    format!(
+        "{:016x}-{:016x}",
+        fingerprint(relevant.to_string().as_bytes()),
+        model_fp
+    )
+}
+
+fn stamp_path(out: &Path, v: usize) -> PathBuf {
+    out.join("depth").join(format!("{v:08}.stamp"))
+}
+
+/// Whether view `v` is already done with this stamp.
+pub fn view_done(out: &Path, v: usize, stamp: &str) -> bool {
+    depth_path(out, v).is_file()
+        && confidence_path(out, v).is_file()
+        && std::fs::read_to_string(stamp_path(out, v)).is_ok_and(|s| s.trim() == stamp)
+}
+
+fn check_writable(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let probe = dir.join(format!(".msder-write-test-{}", std::process::id()));
+    std::fs::write(&probe, b"").map_err(|e| {
+        Error::io(
+            dir,
+            std::io::Error::new(e.kind(), format!("output folder is not writable: {e}")),
+        )
+    })?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
+/// Runs the pipeline; `progress(stage, done, total)` is called as views finish.
+pub fn reconstruct(
+    opts: &ReconstructOptions,
+    progress: &(dyn Fn(&str, usize, usize) + Sync),
+) -> Result<RunReport> {
+    let mut stages = Vec::new();
+    let mut warnings = Vec::new();
+    let t = Instant::now();
+    let scene = Scene::load(&opts.scene)?;
+    check_writable(&opts.out)?;
+    let (weights, model_fp, model_name) = opts.model.load()?;
+    let model_path = match &opts.model {
+        ModelSource::File(p) => p.clone(),
+        ModelSource::Shipped => PathBuf::from("shipped model"),
+    };
+    weights.check_architecture(&opts.config.depth.architecture, &model_path)?;
+    stages.push(StageTime {
+        stage: "load".into(),
+        seconds: t.elapsed().as_secs_f64(),
+    });
+    // View selection: the scene's pair.txt, else ours (kept in OUT/pair.txt).
+    let t = Instant::now();
+    let pairs: Vec<ViewPairs> = match &scene.pairs {
+        Some(p) if !opts.force => p.clone(),
+        _ => {
+            let sel = select_views(&scene, &opts.config.select)?;
+            warnings.extend(sel.warnings.iter().cloned());
+            sel.pairs
+        }
+    };
+    mvsnet::write_pairs(&opts.out.join("pair.txt"), &pairs)?;
+    stages.push(StageTime {
+        stage: "select".into(),
+        seconds: t.elapsed().as_secs_f64(),
+    });
+    // Depth per view, skipping views done with the same config and model.
+    let t = Instant::now();
+    let range = opts.views.clone().unwrap_or(0..scene.len());
+    if range.end > scene.len() || range.is_empty() {
+        return Err(Error::Config(format!(
+            "--views {range:?}: the scene has {} views",
+            scene.len()
+        )));
+    }
+    let stamp = view_stamp(&opts.config, model_fp);
+    let device = candle_core::Device::Cpu;
+    let net = weights.network(&device)?;
+    let (mut inferred, mut reused) = (Vec::new(), Vec::new());
+    for (k, v) in range.clone().enumerate() {
+        if !opts.force && view_done(&opts.out, v, &stamp) {
+            reused.push(v);
+        } else {
+            let sources: Vec<usize> = pairs
+                .iter()
+                .find(|p| p.reference == v)
+                .map(|p| p.sources.iter().map(|s| s.0).collect())
+                .unwrap_or_default();
+            if sources.is_empty() {
+                warnings.push(format!("view {v}: no source view, skipped"));
+                continue;
+            }
+            let r = infer_view(&scene, &net, &opts.config.depth, v, &sources, &device)?;
+            write_view(&opts.out, &scene, &r)?;
+            write_atomic(&stamp_path(&opts.out, v), |w| {
+                std::io::Write::write_all(w, stamp.as_bytes())
+            })?;
+            inferred.push(v);
+        }
+        progress("infer", k + 1, range.len());
+    }
+    stages.push(StageTime {
+        stage: "infer".into(),
+        seconds: t.elapsed().as_secs_f64(),
+    });
+    // Fusion once every view has its maps.
+    let missing: Vec<usize> = (0..scene.len())
+        .filter(|&v| !view_done(&opts.out, v, &stamp))
+        .collect();
+    let (mut points, mut fused_ply) = (None, None);
+    if missing.is_empty() {
+        let t = Instant::now();
+        let done = std::sync::atomic::AtomicUsize::new(0);
+        let n = scene.len();
+        let fused = fuse(
+            &scene,
+            &pairs,
+            &opts.out,
+            &opts.config.fusion,
+            None,
+            &|| {
+                let k = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                progress("fuse", k, n);
+            },
+        )?;
+        let ply = opts.out.join("fused.ply");
+        write_ply(&ply, &fused.cloud)?;
+        if fused.cloud.is_empty() {
+            warnings.push("no pixel passed the fusion filters: fused.ply is empty".into());
+        }
+        points = Some(fused.cloud.len());
+        fused_ply = Some(ply.display().to_string());
+        stages.push(StageTime {
+            stage: "fuse".into(),
+            seconds: t.elapsed().as_secs_f64(),
+        });
+    } else {
+        warnings.push(format!(
+            "{} view(s) have no depth yet (first: {}): fuse after every part has run (`msder fuse {} --depths {}`)",
+            missing.len(),
+            missing[0],
+            opts.scene.display(),
+            opts.out.display()
+        ));
+    }
+    let report = RunReport {
+        scene: opts.scene.display().to_string(),
+        format: format!("{:?}", scene.format),
+        views_total: scene.len(),
+        views_inferred: inferred,
+        views_reused: reused,
+        model: model_name,
+        model_fingerprint: format!("{model_fp:016x}"),
+        config_fingerprint: stamp,
+        config: opts.config.clone(),
+        stages,
+        peak_rss_mb: peak_rss_mb(),
+        points,
+        fused_ply,
+        warnings,
+    };
+    let text = serde_json::to_string_pretty(&report).map_err(|e| Error::Other(e.to_string()))?;
+    write_atomic(&opts.out.join("run.json"), |w| {
+        std::io::Write::write_all(w, text.as_bytes())
+    })?;
+    Ok(report)
+}
