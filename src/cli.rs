@@ -146,6 +146,30 @@ enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Measure a model's depth quality: real stereo pairs with dense GT (Middlebury layout) and generated held-out scenes.
+    EvalDepth {
+        /// Weights file (default: the shipped model).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// A folder of two-view scenes with gt_depth/ (e.g. ../shared/data/middlebury_stereo).
+        #[arg(long)]
+        stereo: Option<PathBuf>,
+        /// Number of generated held-out scenes (seeds 2000000 + i, never used in training).
+        #[arg(long, default_value_t = 4)]
+        generated: usize,
+        #[arg(long, default_value = "320x256", value_parser = parse_size)]
+        size: (u32, u32),
+        #[arg(long, default_value_t = 5)]
+        views: usize,
+        /// Write the tables here as JSON.
+        #[arg(short, long)]
+        out: Option<PathBuf>,
+    },
+    /// Benchmarks measured in one process (medians of several runs, peak RSS).
+    Bench {
+        #[command(subcommand)]
+        what: BenchKind,
+    },
     /// Generate a synthetic scene with exact ground truth (MVSNet layout + gt_depth, masks, gt_points.ply).
     Synth {
         /// Output folder.
@@ -178,6 +202,31 @@ enum Command {
         size: (u32, u32),
         #[arg(long, default_value_t = 2026)]
         seed: u64,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchKind {
+    /// Depth inference with the default architecture: seconds per view and peak RSS (run one size per process).
+    Infer {
+        /// A scene to use (default: a generated one at --size).
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        #[arg(long, default_value = "640x512", value_parser = parse_size)]
+        size: (u32, u32),
+        #[arg(long, default_value_t = 3)]
+        views: usize,
+        #[arg(long, default_value_t = 0)]
+        view: usize,
+        #[arg(long, default_value_t = 3)]
+        runs: usize,
+        #[arg(long, default_value_t = 0)]
+        max_dim: u32,
+    },
+    /// candle's conv2d against ours on the network's conv shapes (and the 48x32x128x160 shape).
+    Conv {
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
     },
 }
 
@@ -252,6 +301,10 @@ fn parse_size(s: &str) -> std::result::Result<(u32, u32), String> {
         .parse()
         .map_err(|_| format!("bad height in '{s}'"))?;
     Ok((w, h))
+}
+
+fn tempdir_path(tag: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("msder-{tag}-{}", std::process::id()))
 }
 
 /// Source views: RUN/pair.txt, else the scene's pair.txt, else view selection.
@@ -844,6 +897,82 @@ pub fn run() -> Result<()> {
             Ok(())
         }
         Command::Score { kind } => score_command(kind),
+        Command::Bench { what } => match what {
+            BenchKind::Infer { scene, size, views, view, runs, max_dim } => {
+                let tmp = tempdir_path("bench");
+                let root = match scene {
+                    Some(s) => s,
+                    None => {
+                        let o = SynthOptions { preset: Preset::Dtu, views: views.max(6), width: size.0, height: size.1, seed: 1, gt_spacing: 20.0, lighting_jitter: 1.0 };
+                        write_scene(&o, &tmp)?;
+                        tmp.clone()
+                    }
+                };
+                let loaded = Scene::load(&root)?;
+                let row = msder::bench::bench_infer(&loaded, view, views, runs, max_dim)?;
+                let _ = std::fs::remove_dir_all(&tmp);
+                println!("{row}");
+                Ok(())
+            }
+            BenchKind::Conv { runs } => {
+                let shapes: [msder::bench::ConvShape; 6] = [
+                    (48, 32, 32, 128, 160, 3, 1),
+                    (1, 3, 8, 512, 640, 3, 1),
+                    (1, 8, 8, 512, 640, 3, 1),
+                    (1, 16, 16, 256, 320, 3, 2),
+                    (8, 8, 8, 512, 640, 3, 1),
+                    (48, 16, 8, 128, 160, 3, 1),
+                ];
+                for sh in shapes {
+                    println!("{}", msder::bench::bench_conv(sh, runs)?);
+                }
+                Ok(())
+            }
+        },
+        Command::EvalDepth { model, stereo, generated, size, views, out } => {
+            use msder::mvs::eval::{eval_generated, eval_stereo};
+            let cfg = PipelineConfig::default();
+            let src = model.map(ModelSource::File).unwrap_or(ModelSource::Shipped);
+            let (weights, _, name) = src.load()?;
+            weights.check_architecture(&cfg.depth.architecture, std::path::Path::new(&name))?;
+            let net = weights.network(&candle_core::Device::Cpu)?;
+            let mut stereo_rows = Vec::new();
+            if let Some(dir) = &stereo {
+                let mut scenes: Vec<PathBuf> = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join("gt_depth").is_dir()).collect();
+                scenes.sort();
+                println!("{:<14} {:>9} {:>8} {:>10}", "scene", "GT px", "bad 2px", "within 1%");
+                for sc in scenes {
+                    let r = eval_stereo(&sc, &net, &cfg.depth)?;
+                    println!("{:<14} {:>9} {:>7.1}% {:>9.1}%", r.scene, r.gt_pixels, 100.0 * r.bad2, 100.0 * r.within_1pct);
+                    stereo_rows.push(r);
+                }
+                let n = stereo_rows.len().max(1) as f64;
+                let total_px: usize = stereo_rows.iter().map(|r| r.gt_pixels).sum();
+                println!(
+                    "{:<14} {:>9} {:>7.1}% {:>9.1}%   (mean over scenes)",
+                    "all",
+                    total_px,
+                    100.0 * stereo_rows.iter().map(|r| r.bad2).sum::<f64>() / n,
+                    100.0 * stereo_rows.iter().map(|r| r.within_1pct).sum::<f64>() / n
+                );
+            }
+            let tmp = std::env::temp_dir().join(format!("msder-eval-{}", std::process::id()));
+            let mut gen_rows = Vec::new();
+            if generated > 0 {
+                println!("{:<10} {:>9} {:>12} {:>10}", "held-out", "pixels", "median rel", "within 1%");
+            }
+            for i in 0..generated {
+                let r = eval_generated(2_000_000 + i as u64, size, views, &net, &cfg.depth, &tmp)?;
+                println!("{:<10} {:>9} {:>11.3}% {:>9.1}%", r.seed, r.pixels, 100.0 * r.median_rel_error, 100.0 * r.within_1pct);
+                gen_rows.push(r);
+            }
+            let _ = std::fs::remove_dir_all(&tmp);
+            if let Some(o) = out {
+                let json = serde_json::json!({"model": name, "stereo": stereo_rows, "generated": gen_rows});
+                msder::score::report::write_json(&o, &json)?;
+            }
+            Ok(())
+        }
         Command::Train {
             data,
             out,

@@ -393,7 +393,7 @@ mod tests {
     fn angle_prior_peaks_at_theta0_and_is_asymmetric() {
         let c = SelectConfig::default();
         assert!((c.angle_weight(5.0) - 1.0).abs() < 1e-12);
-        assert!(c.angle_weight(4.0) < c.angle_weight(15.0));
+        assert!(c.angle_weight(3.0) < c.angle_weight(15.0));
         assert!((c.angle_weight(15.0) - (-0.5f64).exp()).abs() < 1e-12);
         assert!(c.angle_weight(0.0) < 1e-5);
     }

@@ -4,6 +4,7 @@
 
 pub mod conv;
 pub mod features;
+pub mod eval;
 pub mod infer;
 pub mod loss;
 pub mod model;

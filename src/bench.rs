@@ -1,0 +1,84 @@
+//! `msder bench`: timings measured in one process, medians of several runs (the machines are noisy), and the
+//! process's peak resident memory. Speed is measured here, never asserted in tests.
+
+use crate::error::{Error, Result};
+use crate::mvs::conv::{set_stock_conv, Conv2d};
+use candle_core::{Device, Module, Tensor, Var};
+use std::time::Instant;
+
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+/// Median seconds of `runs` calls of `f` (after one warm-up call).
+pub fn time_it(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let mut t = Vec::new();
+    for _ in 0..runs {
+        let s = Instant::now();
+        f()?;
+        t.push(s.elapsed().as_secs_f64());
+    }
+    Ok(median(t))
+}
+
+fn ce(e: candle_core::Error) -> Error {
+    Error::Other(e.to_string())
+}
+
+/// One conv shape: (batch, in, out, h, w, k, stride).
+pub type ConvShape = (usize, usize, usize, usize, usize, usize, usize);
+
+/// Forward and forward+backward of candle's conv2d and ours, and a plain matmul of the same FLOPs.
+pub fn bench_conv(shape: ConvShape, runs: usize) -> Result<serde_json::Value> {
+    let (b, c, o, h, w, k, stride) = shape;
+    let dev = Device::Cpu;
+    let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, c, h, w), &dev).map_err(ce)?).map_err(ce)?;
+    let wt = Var::from_tensor(&(Tensor::randn(0f32, 1.0, (o, c, k, k), &dev).map_err(ce)? * 0.1).map_err(ce)?).map_err(ce)?;
+    let conv = Conv2d::new(wt.as_tensor().clone(), None, stride, k / 2);
+    let (ho, wo) = ((h + 2 * (k / 2) - k) / stride + 1, (w + 2 * (k / 2) - k) / stride + 1);
+    let flops = 2.0 * (b * ho * wo) as f64 * (c * k * k) as f64 * o as f64;
+    let mut row = serde_json::json!({"shape": format!("{b}x{c}x{h}x{w} -> {o}, {k}x{k}, stride {stride}"), "gflop": flops / 1e9});
+    for (label, stock) in [("stock", true), ("ours", false)] {
+        set_stock_conv(stock);
+        let fwd = time_it(runs, || conv.forward(x.as_tensor()).map(|_| ()).map_err(ce))?;
+        let fb = time_it(runs, || {
+            let y = conv.forward(x.as_tensor()).map_err(ce)?;
+            y.sum_all().map_err(ce)?.backward().map_err(ce)?;
+            Ok(())
+        })?;
+        row[format!("{label}_forward_ms")] = (fwd * 1e3).into();
+        row[format!("{label}_forward_gflops")] = (flops / fwd / 1e9).into();
+        row[format!("{label}_fwd_bwd_ms")] = (fb * 1e3).into();
+    }
+    set_stock_conv(false);
+    let a = Tensor::randn(0f32, 1.0, (b * ho * wo, c * k * k), &dev).map_err(ce)?;
+    let m = Tensor::randn(0f32, 1.0, (c * k * k, o), &dev).map_err(ce)?;
+    let g = time_it(runs, || a.matmul(&m).map(|_| ()).map_err(ce))?;
+    row["gemm_ms"] = (g * 1e3).into();
+    row["gemm_gflops"] = (flops / g / 1e9).into();
+    Ok(row)
+}
+
+/// Seconds per view of `infer_view` on `scene` (reference `view`, `views` views in all) and the peak RSS after.
+pub fn bench_infer(scene: &crate::scene::Scene, view: usize, views: usize, runs: usize, max_dim: u32) -> Result<serde_json::Value> {
+    let cfg = crate::mvs::DepthConfig { num_views: views, max_dim, ..Default::default() };
+    let net = crate::mvs::model::Weights::random(&cfg.architecture, 0)?.network(&Device::Cpu)?;
+    let pairs = crate::select::select_views(scene, &crate::select::SelectConfig::default())?.pairs;
+    let sources: Vec<usize> = pairs[view].sources.iter().map(|s| s.0).collect();
+    let s = time_it(runs, || crate::mvs::infer::infer_view(scene, &net, &cfg, view, &sources, &Device::Cpu).map(|_| ()))?;
+    let cam = &scene.views[view].camera;
+    Ok(serde_json::json!({
+        "size": format!("{}x{}", cam.width, cam.height),
+        "views": views,
+        "runs": runs,
+        "median_s_per_view": s,
+        "peak_rss_mb": crate::pipeline::peak_rss_mb(),
+        "threads": rayon::current_num_threads(),
+    }))
+}

@@ -1,0 +1,107 @@
+//! `msder eval-depth`: depth quality of a model on real stereo pairs with dense ground truth (Middlebury: the share
+//! of pixels whose disparity error exceeds 2 px, missing pixels counting as bad, and the share within 1% relative
+//! depth) and on generated held-out scenes (median relative depth error, share within 1%).
+
+use super::infer::infer_view;
+use super::model::{DepthConfig, MsderNet};
+use crate::error::{Error, Result};
+use crate::io::read_pfm;
+use crate::scene::Scene;
+use crate::select::{select_views, SelectConfig};
+use serde::Serialize;
+use std::path::Path;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct StereoRow {
+    pub scene: String,
+    pub gt_pixels: usize,
+    /// Share of GT pixels with |disparity error| > 2 px or no prediction.
+    pub bad2: f64,
+    /// Share of GT pixels within 1% relative depth error.
+    pub within_1pct: f64,
+    pub seconds: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SyntheticRow {
+    pub seed: u64,
+    pub pixels: usize,
+    pub median_rel_error: f64,
+    pub within_1pct: f64,
+}
+
+/// Evaluates a two-view scene folder (reference = view 0) against `gt_depth/00000000.pfm`.
+pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<StereoRow> {
+    let start = std::time::Instant::now();
+    let scene = Scene::load(root)?;
+    if scene.len() < 2 {
+        return Err(Error::format(root, "a stereo scene needs two views"));
+    }
+    let gt_path = root.join("gt_depth/00000000.pfm");
+    let gt = read_pfm(&gt_path)?;
+    let cfg2 = DepthConfig { num_views: 2, max_dim: 0, ..cfg.clone() };
+    let r = infer_view(&scene, net, &cfg2, 0, &[1], &candle_core::Device::Cpu)?;
+    if (r.width, r.height) != (gt.width, gt.height) {
+        return Err(Error::format(&gt_path, "ground truth size differs from the image size"));
+    }
+    let c0 = &scene.views[0].camera;
+    let fb = c0.k[(0, 0)] * (c0.center() - scene.views[1].camera.center()).norm();
+    let (mut n, mut bad, mut within) = (0usize, 0usize, 0usize);
+    for (p, g) in r.depth.iter().zip(&gt.data) {
+        let g = *g as f64;
+        if !(g > 0.0) {
+            continue;
+        }
+        n += 1;
+        let p = *p as f64;
+        if !(p > 0.0) || (fb / p - fb / g).abs() > 2.0 {
+            bad += 1;
+        }
+        if p > 0.0 && (p - g).abs() < 0.01 * g {
+            within += 1;
+        }
+    }
+    Ok(StereoRow {
+        scene: root.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
+        gt_pixels: n,
+        bad2: bad as f64 / n.max(1) as f64,
+        within_1pct: within as f64 / n.max(1) as f64,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Evaluates a generated scene (never used in training) at `size` with `views` views: every view is a reference.
+pub fn eval_generated(seed: u64, size: (u32, u32), views: usize, net: &MsderNet, cfg: &DepthConfig, tmp: &Path) -> Result<SyntheticRow> {
+    let root = tmp.join(format!("heldout-{seed}"));
+    let opts = crate::synth::SynthOptions {
+        preset: crate::synth::Preset::Dtu,
+        views: 8,
+        width: size.0,
+        height: size.1,
+        seed,
+        gt_spacing: 10.0,
+        lighting_jitter: 1.0,
+    };
+    crate::synth::write_scene(&opts, &root)?;
+    let scene = Scene::load(&root)?;
+    let pairs = select_views(&scene, &SelectConfig::default())?.pairs;
+    let cfg = DepthConfig { num_views: views, ..cfg.clone() };
+    let mut rel = Vec::new();
+    for v in [0usize, 3, 6] {
+        let sources: Vec<usize> = pairs[v].sources.iter().map(|s| s.0).collect();
+        let r = infer_view(&scene, net, &cfg, v, &sources, &candle_core::Device::Cpu)?;
+        let gt = read_pfm(&root.join(format!("gt_depth/{v:08}.pfm")))?;
+        let range = scene.views[v].depth_range.clone().expect("synth writes ranges");
+        for (p, g) in r.depth.iter().zip(&gt.data) {
+            let g = *g as f64;
+            if g >= range.min && g <= range.max {
+                rel.push((*p as f64 - g).abs() / g);
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&root);
+    let n = rel.len();
+    let within = rel.iter().filter(|&&e| e < 0.01).count();
+    rel.sort_by(f64::total_cmp);
+    Ok(SyntheticRow { seed, pixels: n, median_rel_error: if n > 0 { rel[n / 2] } else { f64::NAN }, within_1pct: within as f64 / n.max(1) as f64 })
+}
