@@ -38,10 +38,17 @@ pub type ConvShape = (usize, usize, usize, usize, usize, usize, usize);
 pub fn bench_conv(shape: ConvShape, runs: usize) -> Result<serde_json::Value> {
     let (b, c, o, h, w, k, stride) = shape;
     let dev = Device::Cpu;
-    let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, c, h, w), &dev).map_err(ce)?).map_err(ce)?;
-    let wt = Var::from_tensor(&(Tensor::randn(0f32, 1.0, (o, c, k, k), &dev).map_err(ce)? * 0.1).map_err(ce)?).map_err(ce)?;
+    let x =
+        Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, c, h, w), &dev).map_err(ce)?).map_err(ce)?;
+    let wt = Var::from_tensor(
+        &(Tensor::randn(0f32, 1.0, (o, c, k, k), &dev).map_err(ce)? * 0.1).map_err(ce)?,
+    )
+    .map_err(ce)?;
     let conv = Conv2d::new(wt.as_tensor().clone(), None, stride, k / 2);
-    let (ho, wo) = ((h + 2 * (k / 2) - k) / stride + 1, (w + 2 * (k / 2) - k) / stride + 1);
+    let (ho, wo) = (
+        (h + 2 * (k / 2) - k) / stride + 1,
+        (w + 2 * (k / 2) - k) / stride + 1,
+    );
     let flops = 2.0 * (b * ho * wo) as f64 * (c * k * k) as f64 * o as f64;
     let mut row = serde_json::json!({"shape": format!("{b}x{c}x{h}x{w} -> {o}, {k}x{k}, stride {stride}"), "gflop": flops / 1e9});
     for (label, stock) in [("stock", true), ("ours", false)] {
@@ -66,12 +73,24 @@ pub fn bench_conv(shape: ConvShape, runs: usize) -> Result<serde_json::Value> {
 }
 
 /// Seconds per view of `infer_view` on `scene` (reference `view`, `views` views in all) and the peak RSS after.
-pub fn bench_infer(scene: &crate::scene::Scene, view: usize, views: usize, runs: usize, max_dim: u32) -> Result<serde_json::Value> {
-    let cfg = crate::mvs::DepthConfig { num_views: views, max_dim, ..Default::default() };
+pub fn bench_infer(
+    scene: &crate::scene::Scene,
+    view: usize,
+    views: usize,
+    runs: usize,
+    max_dim: u32,
+) -> Result<serde_json::Value> {
+    let cfg = crate::mvs::DepthConfig {
+        num_views: views,
+        max_dim,
+        ..Default::default()
+    };
     let net = crate::mvs::model::Weights::random(&cfg.architecture, 0)?.network(&Device::Cpu)?;
     let pairs = crate::select::select_views(scene, &crate::select::SelectConfig::default())?.pairs;
     let sources: Vec<usize> = pairs[view].sources.iter().map(|s| s.0).collect();
-    let s = time_it(runs, || crate::mvs::infer::infer_view(scene, &net, &cfg, view, &sources, &Device::Cpu).map(|_| ()))?;
+    let s = time_it(runs, || {
+        crate::mvs::infer::infer_view(scene, &net, &cfg, view, &sources, &Device::Cpu).map(|_| ())
+    })?;
     let cam = &scene.views[view].camera;
     Ok(serde_json::json!({
         "size": format!("{}x{}", cam.width, cam.height),

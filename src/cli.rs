@@ -898,12 +898,27 @@ pub fn run() -> Result<()> {
         }
         Command::Score { kind } => score_command(kind),
         Command::Bench { what } => match what {
-            BenchKind::Infer { scene, size, views, view, runs, max_dim } => {
+            BenchKind::Infer {
+                scene,
+                size,
+                views,
+                view,
+                runs,
+                max_dim,
+            } => {
                 let tmp = tempdir_path("bench");
                 let root = match scene {
                     Some(s) => s,
                     None => {
-                        let o = SynthOptions { preset: Preset::Dtu, views: views.max(6), width: size.0, height: size.1, seed: 1, gt_spacing: 20.0, lighting_jitter: 1.0 };
+                        let o = SynthOptions {
+                            preset: Preset::Dtu,
+                            views: views.max(6),
+                            width: size.0,
+                            height: size.1,
+                            seed: 1,
+                            gt_spacing: 20.0,
+                            lighting_jitter: 1.0,
+                        };
                         write_scene(&o, &tmp)?;
                         tmp.clone()
                     }
@@ -929,7 +944,14 @@ pub fn run() -> Result<()> {
                 Ok(())
             }
         },
-        Command::EvalDepth { model, stereo, generated, size, views, out } => {
+        Command::EvalDepth {
+            model,
+            stereo,
+            generated,
+            size,
+            views,
+            out,
+        } => {
             use msder::mvs::eval::{eval_generated, eval_stereo};
             let cfg = PipelineConfig::default();
             let src = model.map(ModelSource::File).unwrap_or(ModelSource::Shipped);
@@ -938,12 +960,25 @@ pub fn run() -> Result<()> {
             let net = weights.network(&candle_core::Device::Cpu)?;
             let mut stereo_rows = Vec::new();
             if let Some(dir) = &stereo {
-                let mut scenes: Vec<PathBuf> = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join("gt_depth").is_dir()).collect();
+                let mut scenes: Vec<PathBuf> = std::fs::read_dir(dir)
+                    .map_err(|e| Error::io(dir, e))?
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|p| p.join("gt_depth").is_dir())
+                    .collect();
                 scenes.sort();
-                println!("{:<14} {:>9} {:>8} {:>10}", "scene", "GT px", "bad 2px", "within 1%");
+                println!(
+                    "{:<14} {:>9} {:>8} {:>10}",
+                    "scene", "GT px", "bad 2px", "within 1%"
+                );
                 for sc in scenes {
                     let r = eval_stereo(&sc, &net, &cfg.depth)?;
-                    println!("{:<14} {:>9} {:>7.1}% {:>9.1}%", r.scene, r.gt_pixels, 100.0 * r.bad2, 100.0 * r.within_1pct);
+                    println!(
+                        "{:<14} {:>9} {:>7.1}% {:>9.1}%",
+                        r.scene,
+                        r.gt_pixels,
+                        100.0 * r.bad2,
+                        100.0 * r.within_1pct
+                    );
                     stereo_rows.push(r);
                 }
                 let n = stereo_rows.len().max(1) as f64;
@@ -959,11 +994,20 @@ pub fn run() -> Result<()> {
             let tmp = std::env::temp_dir().join(format!("msder-eval-{}", std::process::id()));
             let mut gen_rows = Vec::new();
             if generated > 0 {
-                println!("{:<10} {:>9} {:>12} {:>10}", "held-out", "pixels", "median rel", "within 1%");
+                println!(
+                    "{:<10} {:>9} {:>12} {:>10}",
+                    "held-out", "pixels", "median rel", "within 1%"
+                );
             }
             for i in 0..generated {
                 let r = eval_generated(2_000_000 + i as u64, size, views, &net, &cfg.depth, &tmp)?;
-                println!("{:<10} {:>9} {:>11.3}% {:>9.1}%", r.seed, r.pixels, 100.0 * r.median_rel_error, 100.0 * r.within_1pct);
+                println!(
+                    "{:<10} {:>9} {:>11.3}% {:>9.1}%",
+                    r.seed,
+                    r.pixels,
+                    100.0 * r.median_rel_error,
+                    100.0 * r.within_1pct
+                );
                 gen_rows.push(r);
             }
             let _ = std::fs::remove_dir_all(&tmp);

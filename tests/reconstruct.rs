@@ -15,7 +15,15 @@ fn msder() -> Command {
 
 fn small_scene(dir: &Path, views: usize, size: (u32, u32), seed: u64) -> std::path::PathBuf {
     let root = dir.join("scene");
-    let o = SynthOptions { preset: Preset::Dtu, views, width: size.0, height: size.1, seed, gt_spacing: 1.0, lighting_jitter: 1.0 };
+    let o = SynthOptions {
+        preset: Preset::Dtu,
+        views,
+        width: size.0,
+        height: size.1,
+        seed,
+        gt_spacing: 1.0,
+        lighting_jitter: 1.0,
+    };
     write_scene(&o, &root).unwrap();
     root
 }
@@ -25,25 +33,73 @@ fn reconstruct_and_score_a_generated_scene() {
     let d = tempfile::tempdir().unwrap();
     let root = small_scene(d.path(), 6, (320, 256), 41);
     let run = d.path().join("run");
-    let st = msder().arg("reconstruct").arg(&root).arg("-o").arg(&run).arg("--quiet").output().unwrap();
-    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
-    for f in ["pair.txt", "fused.ply", "run.json", "depth/00000005.pfm", "confidence/00000000.pfm", "previews/depth_00000003.png"] {
+    let st = msder()
+        .arg("reconstruct")
+        .arg(&root)
+        .arg("-o")
+        .arg(&run)
+        .arg("--quiet")
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    for f in [
+        "pair.txt",
+        "fused.ply",
+        "run.json",
+        "depth/00000005.pfm",
+        "confidence/00000000.pfm",
+        "previews/depth_00000003.png",
+    ] {
         assert!(run.join(f).is_file(), "{f}");
     }
     let fused = read_ply(&run.join("fused.ply")).unwrap();
     let gt = read_ply(&root.join("gt_points.ply")).unwrap();
-    let s = dtu::score(&fused.positions, &gt.positions, &dtu::DtuMasks { obs: None, bbox: None, plane: None }, &dtu::DtuParams::default()).scores;
-    println!("{} fused points; accuracy {:.3} mm, completeness {:.3} mm, overall {:.3} mm", fused.len(), s.accuracy, s.completeness, s.overall);
+    let s = dtu::score(
+        &fused.positions,
+        &gt.positions,
+        &dtu::DtuMasks {
+            obs: None,
+            bbox: None,
+            plane: None,
+        },
+        &dtu::DtuParams::default(),
+    )
+    .scores;
+    println!(
+        "{} fused points; accuracy {:.3} mm, completeness {:.3} mm, overall {:.3} mm",
+        fused.len(),
+        s.accuracy,
+        s.completeness,
+        s.overall
+    );
     // Measured with the shipped model (see the issue note); a worse model or a broken stage fails this.
     assert!(fused.len() > 500, "{} points", fused.len());
-    assert!(s.accuracy < 3.0 && s.completeness < 14.0, "accuracy {} completeness {}", s.accuracy, s.completeness);
-    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    assert!(
+        s.accuracy < 3.0 && s.completeness < 14.0,
+        "accuracy {} completeness {}",
+        s.accuracy,
+        s.completeness
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
     assert_eq!(report["points"].as_u64(), Some(fused.len() as u64));
     assert_eq!(report["views_inferred"].as_array().unwrap().len(), 6);
     // A second run reuses every view.
-    let st = msder().arg("reconstruct").arg(&root).arg("-o").arg(&run).arg("--quiet").output().unwrap();
+    let st = msder()
+        .arg("reconstruct")
+        .arg(&root)
+        .arg("-o")
+        .arg(&run)
+        .arg("--quiet")
+        .output()
+        .unwrap();
     assert!(st.status.success());
-    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
     assert_eq!(report["views_reused"].as_array().unwrap().len(), 6);
 }
 
@@ -52,14 +108,34 @@ fn killed_run_resumes_to_the_same_cloud() {
     let d = tempfile::tempdir().unwrap();
     let root = small_scene(d.path(), 6, (160, 128), 42);
     let full = d.path().join("full");
-    let st = msder().arg("reconstruct").arg(&root).arg("-o").arg(&full).arg("--quiet").output().unwrap();
-    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let st = msder()
+        .arg("reconstruct")
+        .arg(&root)
+        .arg("-o")
+        .arg(&full)
+        .arg("--quiet")
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
     let part = d.path().join("part");
-    let mut child = msder().arg("reconstruct").arg(&root).arg("-o").arg(&part).arg("--quiet").spawn().unwrap();
+    let mut child = msder()
+        .arg("reconstruct")
+        .arg(&root)
+        .arg("-o")
+        .arg(&part)
+        .arg("--quiet")
+        .spawn()
+        .unwrap();
     // Kill -9 once two views are stamped done.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
     loop {
-        let done = (0..6).filter(|v| part.join(format!("depth/{v:08}.stamp")).is_file()).count();
+        let done = (0..6)
+            .filter(|v| part.join(format!("depth/{v:08}.stamp")).is_file())
+            .count();
         if done >= 2 || std::time::Instant::now() > deadline {
             break;
         }
@@ -67,41 +143,94 @@ fn killed_run_resumes_to_the_same_cloud() {
     }
     child.kill().unwrap();
     child.wait().unwrap();
-    assert!(!part.join("fused.ply").exists(), "the run finished before it was killed");
+    assert!(
+        !part.join("fused.ply").exists(),
+        "the run finished before it was killed"
+    );
     // No temporary or half-written files are mistaken for outputs; rerun finishes the job.
-    let st = msder().arg("reconstruct").arg(&root).arg("-o").arg(&part).arg("--quiet").output().unwrap();
-    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
-    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(part.join("run.json")).unwrap()).unwrap();
+    let st = msder()
+        .arg("reconstruct")
+        .arg(&root)
+        .arg("-o")
+        .arg(&part)
+        .arg("--quiet")
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(part.join("run.json")).unwrap()).unwrap();
     assert!(!report["views_reused"].as_array().unwrap().is_empty());
-    assert_eq!(std::fs::read(full.join("fused.ply")).unwrap(), std::fs::read(part.join("fused.ply")).unwrap());
+    assert_eq!(
+        std::fs::read(full.join("fused.ply")).unwrap(),
+        std::fs::read(part.join("fused.ply")).unwrap()
+    );
 }
 
 #[test]
 fn bad_input_is_a_one_line_error() {
     let d = tempfile::tempdir().unwrap();
     // Neither layout.
-    let st = msder().arg("reconstruct").arg(d.path()).arg("-o").arg(d.path().join("o")).output().unwrap();
+    let st = msder()
+        .arg("reconstruct")
+        .arg(d.path())
+        .arg("-o")
+        .arg(d.path().join("o"))
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&st.stderr);
     assert!(!st.status.success() && err.contains("neither"), "{err}");
     // Images missing for some cams.
     let root = small_scene(d.path(), 3, (96, 64), 43);
     std::fs::remove_file(root.join("images/00000002.png")).unwrap();
-    let st = msder().arg("reconstruct").arg(&root).arg("-o").arg(d.path().join("o")).output().unwrap();
+    let st = msder()
+        .arg("reconstruct")
+        .arg(&root)
+        .arg("-o")
+        .arg(d.path().join("o"))
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&st.stderr);
     assert!(!st.status.success() && err.contains("00000002"), "{err}");
     // A model file of another architecture.
     let root = small_scene(&d.path().join("b"), 3, (96, 64), 44);
     let other = d.path().join("other.safetensors");
-    let arch = msder::mvs::Architecture { stage1_planes: 16, ..Default::default() };
-    msder::mvs::model::Weights::random(&arch, 1).unwrap().save(&other).unwrap();
-    let st = msder().arg("reconstruct").arg(&root).arg("-o").arg(d.path().join("o2")).arg("--model").arg(&other).output().unwrap();
+    let arch = msder::mvs::Architecture {
+        stage1_planes: 16,
+        ..Default::default()
+    };
+    msder::mvs::model::Weights::random(&arch, 1)
+        .unwrap()
+        .save(&other)
+        .unwrap();
+    let st = msder()
+        .arg("reconstruct")
+        .arg(&root)
+        .arg("-o")
+        .arg(d.path().join("o2"))
+        .arg("--model")
+        .arg(&other)
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&st.stderr);
-    assert!(!st.status.success() && err.contains("other.safetensors") && err.contains("architecture"), "{err}");
+    assert!(
+        !st.status.success() && err.contains("other.safetensors") && err.contains("architecture"),
+        "{err}"
+    );
     assert!(!d.path().join("o2/fused.ply").exists());
     // An unwritable output folder (a file stands where the folder should be).
     let blocker = d.path().join("blocker");
     std::fs::write(&blocker, b"x").unwrap();
-    let st = msder().arg("reconstruct").arg(&root).arg("-o").arg(blocker.join("out")).output().unwrap();
+    let st = msder()
+        .arg("reconstruct")
+        .arg(&root)
+        .arg("-o")
+        .arg(blocker.join("out"))
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&st.stderr);
     assert!(!st.status.success() && err.contains("blocker"), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
@@ -115,15 +244,36 @@ fn real_scenes_reconstruct() {
     };
     let d = tempfile::tempdir().unwrap();
     // Downsized so the suite stays within CI's time; dtu_scan65 uses a subset of its views.
-    for (name, views, max_dim) in [("templeSparseRing", None, 320), ("dinoSparseRing", None, 320), ("dtu_scan65", Some("20..26"), 400)] {
+    for (name, views, max_dim) in [
+        ("templeSparseRing", None, 320),
+        ("dinoSparseRing", None, 320),
+        ("dtu_scan65", Some("20..26"), 400),
+    ] {
         let out = d.path().join(name);
         let mut cmd = msder();
-        cmd.arg("reconstruct").arg(data.join(name)).arg("-o").arg(&out).arg("--quiet").arg("--max-dim").arg(max_dim.to_string());
+        cmd.arg("reconstruct")
+            .arg(data.join(name))
+            .arg("-o")
+            .arg(&out)
+            .arg("--quiet")
+            .arg("--max-dim")
+            .arg(max_dim.to_string());
         if let Some(v) = views {
             cmd.arg("--views").arg(v);
         }
         let st = cmd.output().unwrap();
-        assert!(st.status.success(), "{name}: {}", String::from_utf8_lossy(&st.stderr));
-        println!("{name}: done ({})", if out.join("fused.ply").is_file() { "fused" } else { "depth only" });
+        assert!(
+            st.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        println!(
+            "{name}: done ({})",
+            if out.join("fused.ply").is_file() {
+                "fused"
+            } else {
+                "depth only"
+            }
+        );
     }
 }

@@ -39,10 +39,17 @@ pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<Ste
     }
     let gt_path = root.join("gt_depth/00000000.pfm");
     let gt = read_pfm(&gt_path)?;
-    let cfg2 = DepthConfig { num_views: 2, max_dim: 0, ..cfg.clone() };
+    let cfg2 = DepthConfig {
+        num_views: 2,
+        max_dim: 0,
+        ..cfg.clone()
+    };
     let r = infer_view(&scene, net, &cfg2, 0, &[1], &candle_core::Device::Cpu)?;
     if (r.width, r.height) != (gt.width, gt.height) {
-        return Err(Error::format(&gt_path, "ground truth size differs from the image size"));
+        return Err(Error::format(
+            &gt_path,
+            "ground truth size differs from the image size",
+        ));
     }
     let c0 = &scene.views[0].camera;
     let fb = c0.k[(0, 0)] * (c0.center() - scene.views[1].camera.center()).norm();
@@ -62,7 +69,10 @@ pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<Ste
         }
     }
     Ok(StereoRow {
-        scene: root.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
+        scene: root
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default(),
         gt_pixels: n,
         bad2: bad as f64 / n.max(1) as f64,
         within_1pct: within as f64 / n.max(1) as f64,
@@ -71,7 +81,14 @@ pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<Ste
 }
 
 /// Evaluates a generated scene (never used in training) at `size` with `views` views: every view is a reference.
-pub fn eval_generated(seed: u64, size: (u32, u32), views: usize, net: &MsderNet, cfg: &DepthConfig, tmp: &Path) -> Result<SyntheticRow> {
+pub fn eval_generated(
+    seed: u64,
+    size: (u32, u32),
+    views: usize,
+    net: &MsderNet,
+    cfg: &DepthConfig,
+    tmp: &Path,
+) -> Result<SyntheticRow> {
     let root = tmp.join(format!("heldout-{seed}"));
     let opts = crate::synth::SynthOptions {
         preset: crate::synth::Preset::Dtu,
@@ -85,13 +102,19 @@ pub fn eval_generated(seed: u64, size: (u32, u32), views: usize, net: &MsderNet,
     crate::synth::write_scene(&opts, &root)?;
     let scene = Scene::load(&root)?;
     let pairs = select_views(&scene, &SelectConfig::default())?.pairs;
-    let cfg = DepthConfig { num_views: views, ..cfg.clone() };
+    let cfg = DepthConfig {
+        num_views: views,
+        ..cfg.clone()
+    };
     let mut rel = Vec::new();
     for v in [0usize, 3, 6] {
         let sources: Vec<usize> = pairs[v].sources.iter().map(|s| s.0).collect();
         let r = infer_view(&scene, net, &cfg, v, &sources, &candle_core::Device::Cpu)?;
         let gt = read_pfm(&root.join(format!("gt_depth/{v:08}.pfm")))?;
-        let range = scene.views[v].depth_range.clone().expect("synth writes ranges");
+        let range = scene.views[v]
+            .depth_range
+            .clone()
+            .expect("synth writes ranges");
         for (p, g) in r.depth.iter().zip(&gt.data) {
             let g = *g as f64;
             if g >= range.min && g <= range.max {
@@ -103,5 +126,10 @@ pub fn eval_generated(seed: u64, size: (u32, u32), views: usize, net: &MsderNet,
     let n = rel.len();
     let within = rel.iter().filter(|&&e| e < 0.01).count();
     rel.sort_by(f64::total_cmp);
-    Ok(SyntheticRow { seed, pixels: n, median_rel_error: if n > 0 { rel[n / 2] } else { f64::NAN }, within_1pct: within as f64 / n.max(1) as f64 })
+    Ok(SyntheticRow {
+        seed,
+        pixels: n,
+        median_rel_error: if n > 0 { rel[n / 2] } else { f64::NAN },
+        within_1pct: within as f64 / n.max(1) as f64,
+    })
 }

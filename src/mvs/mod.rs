@@ -3,8 +3,8 @@
 //! parameter-free Gauss-Newton refinement.
 
 pub mod conv;
-pub mod features;
 pub mod eval;
+pub mod features;
 pub mod infer;
 pub mod loss;
 pub mod model;
