@@ -1,6 +1,5 @@
 use clap::{Parser, Subcommand};
 use msder::config::PipelineConfig;
-use msder::fusion::fuse;
 use msder::io::{read_ply, write_ply};
 use msder::mvs::infer::{infer_view, write_view};
 use msder::mvs::model::Weights;
@@ -106,6 +105,9 @@ enum Command {
         /// Reference views to fuse, `a..b` or one index; default all.
         #[arg(long)]
         views: Option<String>,
+        /// Also write each view's kept pixels as PNG masks in this folder.
+        #[arg(long)]
+        masks: Option<PathBuf>,
         #[arg(long)]
         config: Option<PathBuf>,
     },
@@ -863,6 +865,7 @@ pub fn run() -> Result<()> {
             depths,
             out,
             views,
+            masks,
             config,
         } => {
             let cfg = PipelineConfig::load_or_default(config.as_deref())?;
@@ -871,9 +874,15 @@ pub fn run() -> Result<()> {
             let range: Vec<usize> = parse_views(views.as_deref(), loaded.len())?.collect();
             let bar = progress_bar(range.len() as u64, "fuse");
             let start = std::time::Instant::now();
-            let fused = fuse(&loaded, &pairs, &depths, &cfg.fusion, Some(&range), &|| {
-                bar.inc(1)
-            })?;
+            let fused = msder::fusion::fuse_with_masks(
+                &loaded,
+                &pairs,
+                &depths,
+                &cfg.fusion,
+                Some(&range),
+                &|| bar.inc(1),
+                masks.as_deref(),
+            )?;
             bar.finish_and_clear();
             let out = out.unwrap_or_else(|| depths.join("fused.ply"));
             write_ply(&out, &fused.cloud)?;

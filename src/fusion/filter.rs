@@ -5,6 +5,7 @@ use super::normals::normal_at;
 use super::{FusionConfig, ViewStats};
 use crate::camera::Camera;
 use crate::io::{FloatImage, PointCloud};
+use crate::mvs::warp::ViewWarp;
 
 /// A view's depth map, its image resized to the map, and the camera at the map's resolution.
 pub struct ViewMaps {
@@ -54,16 +55,24 @@ pub struct Reprojection {
     pub source_uv: (f64, f64),
 }
 
-/// Reference pixel (x, y) at depth d -> source -> its depth there -> back into the reference.
-pub fn reproject(rc: &Camera, x: usize, y: usize, d: f64, src: &ViewMaps) -> Option<Reprojection> {
-    let p = rc.back_project(x as f64, y as f64, d);
-    let (u, v, _) = src.camera.project(&p)?;
+/// Reference pixel (x, y) at depth d -> source -> its depth there (bilinear) -> back into the reference, with the
+/// reference-to-source and source-to-reference pixel maps (`ViewWarp`s) precomputed per pair.
+pub fn reproject_warped(
+    w: &(ViewWarp, ViewWarp),
+    x: usize,
+    y: usize,
+    d: f64,
+    src: &ViewMaps,
+) -> Option<Reprojection> {
+    let (u, v) = w.0.project(&w.0.ray(x as f64, y as f64), d)?;
     let ds = remap_linear(&src.depth, u, v);
     if !(ds > 0.0) {
         return None;
     }
-    let q = src.camera.back_project(u, v, ds);
-    let (u2, v2, z2) = rc.project(&q)?;
+    let a = w.1.ray(u, v);
+    // The third homogeneous coordinate of K x is the camera-space depth.
+    let z2 = a[2] * ds + w.1.b[2];
+    let (u2, v2) = w.1.project(&a, ds)?;
     Some(Reprojection {
         pix_error: ((u2 - x as f64).powi(2) + (v2 - y as f64).powi(2)).sqrt(),
         rel_error: (z2 - d).abs() / d,
@@ -72,14 +81,14 @@ pub fn reproject(rc: &Camera, x: usize, y: usize, d: f64, src: &ViewMaps) -> Opt
     })
 }
 
-/// Filters reference view `r` against its sources and returns its fused points.
+/// Filters reference view `r` against its sources and returns its fused points, statistics and kept-pixel mask.
 pub fn check_view(
     r: usize,
     reference: &ViewMaps,
     conf: Option<&FloatImage>,
     sources: &[std::sync::Arc<ViewMaps>],
     cfg: &FusionConfig,
-) -> (PointCloud, ViewStats) {
+) -> (PointCloud, ViewStats, Vec<bool>) {
     let (w, h) = (reference.depth.width, reference.depth.height);
     let rc = &reference.camera;
     let mut stats = ViewStats {
@@ -96,6 +105,11 @@ pub fn check_view(
     let mut fused = FloatImage::new(w, h, 1);
     let mut colour = vec![[0f64; 3]; w * h];
     let mut support = vec![0u32; w * h];
+    let warps: Vec<(ViewWarp, ViewWarp)> = sources
+        .iter()
+        .map(|s| (ViewWarp::new(rc, &s.camera), ViewWarp::new(&s.camera, rc)))
+        .collect();
+    let mut reps: Vec<(Reprojection, usize)> = Vec::with_capacity(sources.len());
     for y in 0..h {
         for x in 0..w {
             let d = reference.depth.get(x, y) as f64;
@@ -109,52 +123,42 @@ pub fn check_view(
                 }
             }
             stats.photometric += 1;
-            let reps: Vec<(Reprojection, usize)> = sources
-                .iter()
-                .enumerate()
-                .filter_map(|(k, s)| reproject(rc, x, y, d, s).map(|rp| (rp, k)))
-                .collect();
-            let consistent: Vec<&(Reprojection, usize)> = if cfg.dynamic {
-                // Levels i = 2..10: a looser level needs more agreeing views.
-                let mut best: Option<Vec<&(Reprojection, usize)>> = None;
-                for i in 2..=10 {
-                    let ok: Vec<_> = reps
-                        .iter()
-                        .filter(|(rp, _)| {
-                            rp.pix_error < i as f64 / 4.0 && rp.rel_error < i as f64 / 1300.0
-                        })
-                        .collect();
-                    if ok.len() >= i {
-                        best = Some(ok);
-                        break;
-                    }
+            reps.clear();
+            for (k, s) in sources.iter().enumerate() {
+                if let Some(rp) = reproject_warped(&warps[k], x, y, d, s) {
+                    reps.push((rp, k));
                 }
-                match best {
-                    Some(b) => b,
-                    None => continue,
-                }
-            } else {
-                let ok: Vec<_> = reps
-                    .iter()
-                    .filter(|(rp, _)| {
-                        rp.pix_error < cfg.pix_threshold && rp.rel_error < cfg.depth_threshold
-                    })
-                    .collect();
-                if ok.len() < cfg.min_views {
-                    continue;
-                }
-                ok
+            }
+            let count = |pix: f64, rel: f64| {
+                reps.iter()
+                    .filter(|(rp, _)| rp.pix_error < pix && rp.rel_error < rel)
+                    .count()
             };
+            // The thresholds a pixel passes at: fixed, or the tightest dynamic level i = 2..10 that has i views.
+            let level = if cfg.dynamic {
+                (2..=10)
+                    .map(|i| (i as f64 / 4.0, i as f64 / 1300.0, i))
+                    .find(|&(p, r, i)| count(p, r) >= i)
+            } else {
+                Some((cfg.pix_threshold, cfg.depth_threshold, cfg.min_views))
+                    .filter(|&(p, r, n)| count(p, r) >= n)
+            };
+            let Some((pix_thr, rel_thr, _)) = level else {
+                continue;
+            };
+            let consistent = reps
+                .iter()
+                .filter(|(rp, _)| rp.pix_error < pix_thr && rp.rel_error < rel_thr);
             stats.geometric += 1;
-            let n = consistent.len() as f64 + 1.0;
-            let fd = (d + consistent.iter().map(|(rp, _)| rp.depth).sum::<f64>()) / n;
+            let n = consistent.clone().count() as f64 + 1.0;
+            let fd = (d + consistent.clone().map(|(rp, _)| rp.depth).sum::<f64>()) / n;
             fused.set(x, y, fd as f32);
             let mut c = reference
                 .image
                 .get_pixel(x as u32, y as u32)
                 .0
                 .map(|v| v as f64);
-            for (rp, k) in &consistent {
+            for (rp, k) in consistent {
                 let s = sample_rgb(&sources[*k].image, rp.source_uv.0, rp.source_uv.1);
                 for a in 0..3 {
                     c[a] += s[a];
@@ -187,5 +191,6 @@ pub fn check_view(
             stats.kept += 1;
         }
     }
-    (cloud, stats)
+    let kept = fused.data.iter().map(|&d| d > 0.0).collect();
+    (cloud, stats, kept)
 }

@@ -191,6 +191,19 @@ pub fn fuse(
     views: Option<&[usize]>,
     on_view: &(dyn Fn() + Sync),
 ) -> Result<Fused> {
+    fuse_with_masks(scene, pairs, run, cfg, views, on_view, None)
+}
+
+/// As `fuse`, also writing each view's kept pixels as `masks_dir/%08d.png` (255 = kept) when asked.
+pub fn fuse_with_masks(
+    scene: &Scene,
+    pairs: &[crate::scene::ViewPairs],
+    run: &Path,
+    cfg: &FusionConfig,
+    views: Option<&[usize]>,
+    on_view: &(dyn Fn() + Sync),
+    masks_dir: Option<&Path>,
+) -> Result<Fused> {
     cfg.validate().map_err(Error::Config)?;
     let all: Vec<usize> = (0..scene.len()).collect();
     let views = views.unwrap_or(&all);
@@ -234,9 +247,22 @@ pub fn fuse(
                 .iter()
                 .map(|&s| cache.get(s))
                 .collect::<Result<_>>()?;
-            let out = check_view(r, &reference, conf.as_ref(), &src, cfg);
+            let (cloud, stats, kept) = check_view(r, &reference, conf.as_ref(), &src, cfg);
+            if let Some(dir) = masks_dir {
+                let (w, h) = (reference.depth.width as u32, reference.depth.height as u32);
+                let img = image::GrayImage::from_vec(
+                    w,
+                    h,
+                    kept.iter().map(|&k| if k { 255 } else { 0 }).collect(),
+                )
+                .expect("mask size matches the map");
+                crate::synth::save_png(
+                    &dir.join(format!("{r:08}.png")),
+                    &image::DynamicImage::ImageLuma8(img),
+                )?;
+            }
             on_view();
-            Ok(out)
+            Ok((cloud, stats))
         })
         .collect();
     let mut cloud = PointCloud {
