@@ -156,3 +156,128 @@ fn network_gradients_match_finite_differences() {
     // A ReLU or smooth-L1 kink can make a single central difference straddle a corner.
     assert!(agree * 10 >= checked * 9, "{agree} of {checked} agree");
 }
+
+/// Writes a generated scene in the MVSNet DTU training layout (cams for a quarter of the image size, 7 lights).
+fn dtu_training_layout(src: &std::path::Path, dst: &std::path::Path) {
+    let scene = msder::scene::Scene::load(src).unwrap();
+    let pairs = msder::select::select_views(&scene, &msder::select::SelectConfig::default())
+        .unwrap()
+        .pairs;
+    std::fs::create_dir_all(dst.join("Cameras/train")).unwrap();
+    msder::scene::mvsnet::write_pairs(&dst.join("Cameras/pair.txt"), &pairs).unwrap();
+    let scan = "scan1_train";
+    std::fs::create_dir_all(dst.join("Rectified").join(scan)).unwrap();
+    std::fs::create_dir_all(dst.join("Depths").join(scan)).unwrap();
+    for (v, view) in scene.views.iter().enumerate() {
+        let quarter = view
+            .camera
+            .scaled(view.camera.width / 4, view.camera.height / 4);
+        let mut k = view.camera.k;
+        for c in 0..3 {
+            k[(0, c)] /= 4.0;
+            k[(1, c)] /= 4.0;
+        }
+        let cam = msder::camera::Camera { k, ..quarter };
+        msder::scene::mvsnet::write_cam(
+            &dst.join(format!("Cameras/train/{v:08}_cam.txt")),
+            &cam,
+            view.depth_range.as_ref(),
+        )
+        .unwrap();
+        for light in 0..7 {
+            std::fs::copy(
+                &view.image_path,
+                dst.join(format!(
+                    "Rectified/{scan}/rect_{:03}_{light}_r5000.png",
+                    v + 1
+                )),
+            )
+            .unwrap();
+        }
+        std::fs::copy(
+            src.join(format!("gt_depth/{v:08}.pfm")),
+            dst.join(format!("Depths/{scan}/depth_map_{v:04}.pfm")),
+        )
+        .unwrap();
+    }
+}
+
+#[test]
+fn folder_data_in_both_layouts_trains() {
+    use msder::mvs::train::{train, TrainOptions};
+    let d = tempfile::tempdir().unwrap();
+    let src = d.path().join("scenes/a");
+    let o = msder::synth::SynthOptions {
+        views: 5,
+        width: 128,
+        height: 96,
+        seed: 5,
+        gt_spacing: 20.0,
+        ..Default::default()
+    };
+    msder::synth::write_scene(&o, &src).unwrap();
+    let dtu = d.path().join("dtu");
+    dtu_training_layout(&src, &dtu);
+    let cfg = tiny();
+    for data in [d.path().join("scenes"), dtu] {
+        let out = d.path().join(format!(
+            "m{}.safetensors",
+            data.file_name().unwrap().to_string_lossy()
+        ));
+        let opts = TrainOptions {
+            data: data.display().to_string(),
+            out: out.clone(),
+            resume: None,
+            epochs: 1,
+            steps_per_epoch: 3,
+            width: 64,
+            height: 48,
+            views: 3,
+            seed: 1,
+            lr: 1e-3,
+            checkpoint_every: 3,
+            validation_samples: 1,
+            command: "test".into(),
+        };
+        let (err, _) = train(&opts, &cfg, |_, _, _, _| {}).unwrap();
+        assert!(err.is_finite(), "{}", data.display());
+        let w = Weights::load(&out).unwrap();
+        assert_eq!(
+            w.metadata.get("msder.train.steps").map(String::as_str),
+            Some("3")
+        );
+        assert!(w.metadata["msder.train.data"].contains(&data.display().to_string()));
+    }
+}
+
+#[test]
+fn resume_continues_from_the_checkpoint() {
+    use msder::mvs::train::{train, TrainOptions};
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("m.safetensors");
+    let mut opts = TrainOptions {
+        data: "synthetic".into(),
+        out: out.clone(),
+        resume: None,
+        epochs: 1,
+        steps_per_epoch: 2,
+        width: 64,
+        height: 48,
+        views: 3,
+        seed: 2,
+        lr: 1e-3,
+        checkpoint_every: 2,
+        validation_samples: 1,
+        command: "test".into(),
+    };
+    train(&opts, &tiny(), |_, _, _, _| {}).unwrap();
+    opts.epochs = 2;
+    opts.resume = Some(out.with_extension("ckpt.safetensors"));
+    let mut steps = Vec::new();
+    train(&opts, &tiny(), |s, _, _, _| steps.push(s)).unwrap();
+    assert_eq!(steps, vec![3, 4], "resumed at the checkpoint's step");
+    assert_eq!(
+        Weights::load(&out).unwrap().metadata["msder.train.steps"],
+        "4"
+    );
+}

@@ -3,6 +3,7 @@
 //! parameter-free Gauss-Newton refinement.
 
 pub mod conv;
+pub mod data;
 pub mod eval;
 pub mod features;
 pub mod infer;

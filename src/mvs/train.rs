@@ -300,12 +300,12 @@ pub fn train(
     cfg: &DepthConfig,
     mut on_step: impl FnMut(usize, usize, f64, f64),
 ) -> Result<(f64, f64)> {
-    if opts.data != "synthetic" {
-        return Err(Error::Config(format!(
-            "--data {}: only 'synthetic' is built so far",
-            opts.data
-        )));
-    }
+    let folder = if opts.data == "synthetic" {
+        None
+    } else {
+        Some(super::data::FolderData::open(Path::new(&opts.data))?)
+    };
+    let mut data_rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0xd47a);
     if opts.width % 8 != 0 || opts.height % 8 != 0 {
         return Err(Error::Config(format!(
             "--size {}x{}: training sizes must be multiples of 8",
@@ -390,6 +390,7 @@ pub fn train(
     let loss_weights = LossWeights::default();
     let started = std::time::Instant::now();
     let mut recent = Vec::new();
+    let mut history: Vec<(f64, f64, f64)> = Vec::new();
     let mut last = (f64::NAN, f64::NAN);
     let mut sample_seed = opts
         .seed
@@ -397,11 +398,21 @@ pub fn train(
         .wrapping_add(start_step as u64);
     for step in start_step..total {
         let lr = learning_rate(opts.lr, step, total);
+        let mut failures = 0;
         let sample = loop {
             sample_seed = sample_seed.wrapping_add(1);
-            if let Ok(s) =
-                synthetic_sample(sample_seed, opts.width, opts.height, opts.views, &device)
-            {
+            failures += 1;
+            if failures > 200 {
+                return Err(Error::Other(format!(
+                    "--data {}: 200 samples in a row could not be made",
+                    opts.data
+                )));
+            }
+            let s = match &folder {
+                None => synthetic_sample(sample_seed, opts.width, opts.height, opts.views, &device),
+                Some(f) => f.sample(&mut data_rng, opts.width, opts.height, opts.views, &device),
+            };
+            if let Ok(s) = s {
                 break s;
             }
         };
@@ -452,6 +463,19 @@ pub fn train(
                 format!("{:.4}", last.0),
             );
             Weights::from_varmap(&cfg.architecture, &vm, final_meta).save(&opts.out)?;
+            history.push((done as f64, mean_loss, last.1));
+            let first_loss = history[0].1.max(1e-12);
+            let steps: Vec<f64> = history.iter().map(|h| h.0).collect();
+            let within: Vec<f64> = history.iter().map(|h| h.2).collect();
+            let loss: Vec<f64> = history
+                .iter()
+                .map(|h| (h.1 / first_loss).min(1.0))
+                .collect();
+            // Red: validation share within 1%; blue: training loss relative to the first epoch's.
+            crate::score::report::write_plot(
+                &opts.out.with_extension("png"),
+                &crate::score::report::curve_plot(&steps, &within, &loss, f64::NAN),
+            )?;
         }
     }
     let _ = DType::F32;

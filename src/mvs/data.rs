@@ -1,0 +1,226 @@
+//! Training data from folders: MVSNet-layout scenes with `gt_depth/` (one scene or a folder of them), and the
+//! MVSNet DTU training layout (`Cameras/train/%08d_cam.txt`, `Cameras/pair.txt`, `Depths/scanN_train/
+//! depth_map_%04d.pfm`, `Rectified/scanN_train/rect_%03d_%d_r5000.png` with the light index). Samples are resized
+//! to the training size with their cameras.
+
+use super::model::{image_tensor, ViewBatch};
+use super::train::Sample;
+use crate::camera::Camera;
+use crate::error::{Error, Result};
+use crate::io::{read_pfm, FloatImage};
+use crate::scene::mvsnet::{read_cam, read_pairs};
+use crate::scene::{load_rgb, Scene, ViewPairs};
+use candle_core::{Device, Tensor};
+use rand::Rng;
+use std::path::{Path, PathBuf};
+
+/// One view of a training scene: image file, camera (at the image's resolution), GT depth file.
+#[derive(Clone, Debug)]
+struct TrainView {
+    image: PathBuf,
+    camera: Camera,
+    depth: PathBuf,
+}
+
+#[derive(Clone, Debug)]
+struct TrainScene {
+    views: Vec<TrainView>,
+    pairs: Vec<ViewPairs>,
+    /// DTU layout: the seven lighting conditions of one view are images `rect_%03d_{0..6}_r5000.png`.
+    lights: Option<(PathBuf, usize)>,
+}
+
+/// Scenes to draw training samples from.
+pub struct FolderData {
+    scenes: Vec<TrainScene>,
+}
+
+fn pairs_or_select(scene: &Scene) -> Result<Vec<ViewPairs>> {
+    match &scene.pairs {
+        Some(p) => Ok(p.clone()),
+        None => {
+            Ok(crate::select::select_views(scene, &crate::select::SelectConfig::default())?.pairs)
+        }
+    }
+}
+
+impl FolderData {
+    pub fn open(dir: &Path) -> Result<FolderData> {
+        if dir.join("Cameras").join("train").is_dir() {
+            return Self::open_dtu(dir);
+        }
+        let mut roots = Vec::new();
+        if dir.join("gt_depth").is_dir() {
+            roots.push(dir.to_path_buf());
+        } else {
+            let mut subs: Vec<PathBuf> = std::fs::read_dir(dir)
+                .map_err(|e| Error::io(dir, e))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.join("gt_depth").is_dir())
+                .collect();
+            subs.sort();
+            roots = subs;
+        }
+        if roots.is_empty() {
+            return Err(Error::format(dir, "no training data: neither the DTU training layout (Cameras/train) nor MVSNet scenes with gt_depth/"));
+        }
+        let mut scenes = Vec::new();
+        for root in roots {
+            let scene = Scene::load(&root)?;
+            let pairs = pairs_or_select(&scene)?;
+            let views = scene
+                .views
+                .iter()
+                .enumerate()
+                .map(|(i, v)| TrainView {
+                    image: v.image_path.clone(),
+                    camera: v.camera.clone(),
+                    depth: root.join("gt_depth").join(format!("{i:08}.pfm")),
+                })
+                .collect();
+            scenes.push(TrainScene {
+                views,
+                pairs,
+                lights: None,
+            });
+        }
+        Ok(FolderData { scenes })
+    }
+
+    fn open_dtu(dir: &Path) -> Result<FolderData> {
+        let cams_dir = dir.join("Cameras").join("train");
+        let pairs = read_pairs(&dir.join("Cameras").join("pair.txt"), None)?;
+        let n = pairs.len();
+        let cams: Vec<crate::scene::mvsnet::CamFile> = (0..n)
+            .map(|v| read_cam(&cams_dir.join(format!("{v:08}_cam.txt"))))
+            .collect::<Result<_>>()?;
+        let rect = dir.join("Rectified");
+        let mut scans: Vec<PathBuf> = std::fs::read_dir(&rect)
+            .map_err(|e| Error::io(&rect, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_dir())
+            .collect();
+        scans.sort();
+        let mut scenes = Vec::new();
+        for scan in scans {
+            let name = scan
+                .file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let depth_dir = dir.join("Depths").join(&name);
+            if !depth_dir.is_dir() {
+                continue;
+            }
+            let mut views = Vec::with_capacity(n);
+            for (v, cam) in cams.iter().enumerate() {
+                let image = scan.join(format!("rect_{:03}_3_r5000.png", v + 1));
+                let (w, h) = image::image_dimensions(&image)
+                    .map_err(|e| Error::format(&image, format!("cannot read image: {e}")))?;
+                // The training cams are often given for a quarter of the image size: scale them to the image.
+                let s = (w as f64 / (2.0 * cam.k[(0, 2)])).round().max(1.0);
+                let mut k = cam.k;
+                for c in 0..3 {
+                    k[(0, c)] *= s;
+                    k[(1, c)] *= s;
+                }
+                let camera = Camera::new(k, cam.r, cam.t, w, h);
+                views.push(TrainView {
+                    image,
+                    camera,
+                    depth: depth_dir.join(format!("depth_map_{v:04}.pfm")),
+                });
+            }
+            scenes.push(TrainScene {
+                views,
+                pairs: pairs.clone(),
+                lights: Some((scan.clone(), 7)),
+            });
+        }
+        if scenes.is_empty() {
+            return Err(Error::format(
+                dir,
+                "DTU training layout without any Rectified/scan*_train that has Depths/",
+            ));
+        }
+        Ok(FolderData { scenes })
+    }
+
+    pub fn len(&self) -> usize {
+        self.scenes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.scenes.is_empty()
+    }
+
+    /// A random sample: scene, reference view, its best `views - 1` sources, resized to width x height.
+    pub fn sample(
+        &self,
+        rng: &mut impl Rng,
+        width: u32,
+        height: u32,
+        views: usize,
+        device: &Device,
+    ) -> Result<Sample> {
+        let sc = &self.scenes[rng.random_range(0..self.scenes.len())];
+        let p = &sc.pairs[rng.random_range(0..sc.pairs.len())];
+        let r = p.reference;
+        let mut chosen = vec![r];
+        chosen.extend(
+            p.sources
+                .iter()
+                .map(|s| s.0)
+                .filter(|&s| s != r)
+                .take(views - 1),
+        );
+        if chosen.len() < 2 {
+            return Err(Error::Other(format!("view {r} has no source")));
+        }
+        let light = sc.lights.as_ref().map(|(_, n)| rng.random_range(0..*n));
+        let mut imgs = Vec::new();
+        let mut cameras = Vec::new();
+        for &v in &chosen {
+            let tv = &sc.views[v];
+            let path = match (&sc.lights, light) {
+                (Some((scan, _)), Some(l)) => scan.join(format!("rect_{:03}_{l}_r5000.png", v + 1)),
+                _ => tv.image.clone(),
+            };
+            let img = load_rgb(&path)?;
+            let img =
+                image::imageops::resize(&img, width, height, image::imageops::FilterType::Triangle);
+            imgs.push(image_tensor(&img, device).map_err(|e| Error::Other(e.to_string()))?);
+            cameras.push(tv.camera.scaled(width, height));
+        }
+        let depth = read_pfm(&sc.views[r].depth)?;
+        let gt = resize_nearest(&depth, width as usize, height as usize);
+        let valid: Vec<f32> = gt.iter().copied().filter(|&d| d > 0.0).collect();
+        if valid.len() < gt.len() / 20 {
+            return Err(Error::format(&sc.views[r].depth, "too little ground truth"));
+        }
+        let lo = valid.iter().copied().fold(f32::INFINITY, f32::min) as f64;
+        let hi = valid.iter().copied().fold(0.0f32, f32::max) as f64;
+        let images = Tensor::stack(&imgs, 0).map_err(|e| Error::Other(e.to_string()))?;
+        Ok(Sample {
+            batch: ViewBatch {
+                images,
+                cameras,
+                depth_min: lo * 0.95,
+                depth_max: hi * 1.05,
+            },
+            gt,
+        })
+    }
+}
+
+/// Nearest-neighbour resize of a depth map (interpolating depth across edges would invent surfaces).
+pub fn resize_nearest(d: &FloatImage, w: usize, h: usize) -> Vec<f32> {
+    let mut out = vec![0f32; w * h];
+    for y in 0..h {
+        let sy = (((y as f64 + 0.5) * d.height as f64 / h as f64) as usize).min(d.height - 1);
+        for x in 0..w {
+            let sx = (((x as f64 + 0.5) * d.width as f64 / w as f64) as usize).min(d.width - 1);
+            out[y * w + x] = d.get(sx, sy);
+        }
+    }
+    out
+}
