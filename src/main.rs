@@ -1,3 +1,4 @@
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 //! The `msder` command line: a thin layer over the library, one subcommand per pipeline stage.
 
 mod cli;

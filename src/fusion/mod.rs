@@ -104,8 +104,8 @@ impl<'a> MapCache<'a> {
         let maps = Arc::new(self.load(v)?);
         let mut guard = self.inner.lock().expect("cache lock");
         let (map, order) = &mut *guard;
-        if !map.contains_key(&v) {
-            map.insert(v, maps.clone());
+        if let std::collections::hash_map::Entry::Vacant(e) = map.entry(v) {
+            e.insert(maps.clone());
             order.push_back(v);
             while order.len() > self.cap {
                 if let Some(old) = order.pop_front() {

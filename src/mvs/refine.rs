@@ -202,7 +202,7 @@ pub fn gauss_newton_step_tensor(
             .collect::<Result<_>>()?;
         let mask = Tensor::from_vec(mask, (1, hw), dev)?;
         let xs: Vec<Tensor> = (0..3)
-            .map(|i| (d.mul(&a[i])? + wp.b[i]).map_err(Into::into))
+            .map(|i| d.mul(&a[i])? + wp.b[i])
             .collect::<Result<_>>()?;
         let x2 = xs[2].clamp(1e-9f32, f32::MAX)?;
         let u = xs[0].div(&x2)?;

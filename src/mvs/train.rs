@@ -306,7 +306,7 @@ pub fn train(
         Some(super::data::FolderData::open(Path::new(&opts.data))?)
     };
     let mut data_rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0xd47a);
-    if opts.width % 8 != 0 || opts.height % 8 != 0 {
+    if !opts.width.is_multiple_of(8) || !opts.height.is_multiple_of(8) {
         return Err(Error::Config(format!(
             "--size {}x{}: training sizes must be multiples of 8",
             opts.width, opts.height

@@ -469,6 +469,7 @@ mod tests {
     }
 
     /// Slow reference: plain loops in f64 with an explicit bilinear sample, zero outside.
+    #[allow(clippy::too_many_arguments)]
     fn reference_cost(
         fr: &[f32],
         fs: &[f32],

@@ -130,7 +130,7 @@ pub fn voxel_downsample(points: &[[f64; 3]], v: f64) -> Vec<[f64; 3]> {
         .into_iter()
         .map(|(k, (s, n))| (k, s.map(|x| x / n as f64)))
         .collect();
-    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out.sort_by_key(|a| a.0);
     out.into_iter().map(|(_, p)| p).collect()
 }
 
