@@ -1,5 +1,5 @@
 //! A faster CPU conv2d for candle: im2col as a CustomOp (its backward is col2im), with the products done by
-//! candle's gemm-backed matmul, so forward and both gradients are gemms instead of candle's slow conv backward
+//! candle's gemm-backed matmul (weight x columns, so the output needs no transpose), so forward and both gradients are gemms instead of candle's slow conv backward
 //! (conv_transpose2d). Weights keep candle_nn's names and shapes (`weight` (O, C, k, k), `bias` (O)), so model
 //! files do not depend on which convolution ran. `set_stock_conv(true)` (or `MSDER_STOCK_CONV=1`) switches the
 //! network back to candle's conv2d, for checking and for devices other than the CPU.
@@ -28,7 +28,9 @@ pub fn stock_conv() -> bool {
     }
 }
 
-/// Patches of a (B, C, H, W) input as rows: (B, Ho*Wo, C*k*k), zero outside the padded image.
+/// Patches of a (B, C, H, W) input laid out as (B, C*k*k, Ho*Wo): row (c, ky, kx) is the input plane c shifted
+/// by (ky, kx) and strided, zero outside the padded image. With this layout the rows are built from contiguous
+/// runs of the input, and `weight (O, C*k*k) x cols` lands directly in (B, O, Ho*Wo), the output layout.
 pub struct Im2Col {
     pub k: usize,
     pub stride: usize,
@@ -41,6 +43,15 @@ impl Im2Col {
             (h + 2 * self.padding - self.k) / self.stride + 1,
             (w + 2 * self.padding - self.k) / self.stride + 1,
         )
+    }
+
+    /// The output columns ox whose input column ox * stride + kx - padding lies inside 0..w.
+    fn valid_cols(&self, kx: usize, w: usize, wo: usize) -> (usize, usize) {
+        let p = self.padding as i64;
+        let s = self.stride as i64;
+        let lo = ((p - kx as i64).max(0) + s - 1) / s;
+        let hi = ((w as i64 - 1 + p - kx as i64).div_euclid(s) + 1).clamp(0, wo as i64);
+        (lo.min(wo as i64) as usize, hi.max(lo) as usize)
     }
 }
 
@@ -56,61 +67,59 @@ impl CustomOp1 for Im2Col {
             None => candle_core::bail!("im2col: input must be contiguous"),
         };
         let (ho, wo) = self.out_size(h, w);
-        let kk = self.k * self.k;
-        let kdim = c * kk;
-        let mut out = vec![0f32; b * ho * wo * kdim];
-        out.par_chunks_mut(wo * kdim)
+        let (k, kk) = (self.k, self.k * self.k);
+        let mut out = vec![0f32; b * c * kk * ho * wo];
+        out.par_chunks_mut(ho * wo)
             .enumerate()
-            .for_each(|(row, o)| {
-                let (bi, oy) = (row / ho, row % ho);
-                for ox in 0..wo {
-                    let dst = &mut o[ox * kdim..(ox + 1) * kdim];
-                    for ci in 0..c {
-                        let plane = &x[(bi * c + ci) * h * w..(bi * c + ci + 1) * h * w];
-                        for ky in 0..self.k {
-                            let iy = (oy * self.stride + ky) as i64 - self.padding as i64;
-                            for kx in 0..self.k {
-                                let ix = (ox * self.stride + kx) as i64 - self.padding as i64;
-                                dst[ci * kk + ky * self.k + kx] =
-                                    if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w
-                                    {
-                                        plane[iy as usize * w + ix as usize]
-                                    } else {
-                                        0.0
-                                    };
-                            }
+            .for_each(|(row, dst)| {
+                let (bi, r) = (row / (c * kk), row % (c * kk));
+                let (ci, ky, kx) = (r / kk, (r % kk) / k, r % k);
+                let plane = &x[(bi * c + ci) * h * w..(bi * c + ci + 1) * h * w];
+                let (x0, x1) = self.valid_cols(kx, w, wo);
+                for oy in 0..ho {
+                    let iy = (oy * self.stride + ky) as i64 - self.padding as i64;
+                    if iy < 0 || iy as usize >= h {
+                        continue;
+                    }
+                    let src = &plane[iy as usize * w..(iy as usize + 1) * w];
+                    let d = &mut dst[oy * wo..(oy + 1) * wo];
+                    if self.stride == 1 {
+                        let off = x0 + kx - self.padding;
+                        d[x0..x1].copy_from_slice(&src[off..off + (x1 - x0)]);
+                    } else {
+                        for ox in x0..x1 {
+                            d[ox] = src[ox * self.stride + kx - self.padding];
                         }
                     }
                 }
             });
-        Ok((CpuStorage::F32(out), Shape::from((b, ho * wo, kdim))))
+        Ok((CpuStorage::F32(out), Shape::from((b, c * kk, ho * wo))))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let (b, c, h, w) = arg.dims4()?;
         let (ho, wo) = self.out_size(h, w);
-        let kk = self.k * self.k;
-        let kdim = c * kk;
+        let (k, kk) = (self.k, self.k * self.k);
         let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
         let mut gx = vec![0f32; b * c * h * w];
-        // col2im: each (batch, channel) plane is owned by one task.
+        // col2im: each (batch, channel) plane is owned by one task and gathers its k*k shifted rows.
         gx.par_chunks_mut(h * w)
             .enumerate()
             .for_each(|(plane_idx, gp)| {
                 let (bi, ci) = (plane_idx / c, plane_idx % c);
-                for oy in 0..ho {
-                    for ox in 0..wo {
-                        let src = &g[((bi * ho + oy) * wo + ox) * kdim + ci * kk..][..kk];
-                        for ky in 0..self.k {
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let row = &g[((bi * c + ci) * kk + ky * k + kx) * ho * wo..][..ho * wo];
+                        let (x0, x1) = self.valid_cols(kx, w, wo);
+                        for oy in 0..ho {
                             let iy = (oy * self.stride + ky) as i64 - self.padding as i64;
                             if iy < 0 || iy as usize >= h {
                                 continue;
                             }
-                            for kx in 0..self.k {
-                                let ix = (ox * self.stride + kx) as i64 - self.padding as i64;
-                                if ix >= 0 && (ix as usize) < w {
-                                    gp[iy as usize * w + ix as usize] += src[ky * self.k + kx];
-                                }
+                            let dst = &mut gp[iy as usize * w..(iy as usize + 1) * w];
+                            let src = &row[oy * wo..(oy + 1) * wo];
+                            for ox in x0..x1 {
+                                dst[ox * self.stride + kx - self.padding] += src[ox];
                             }
                         }
                     }
@@ -176,16 +185,9 @@ impl Module for Conv2d {
             padding: self.padding,
         };
         let (ho, wo) = op.out_size(h, w);
-        let cols = x
-            .contiguous()?
-            .apply_op1(op)?
-            .reshape((b * ho * wo, c * k * k))?;
-        let wt = self.weight.reshape((o, c * k * k))?.t()?;
-        let y = cols
-            .matmul(&wt)?
-            .reshape((b, ho, wo, o))?
-            .permute((0, 3, 1, 2))?
-            .contiguous()?;
+        let cols = x.contiguous()?.apply_op1(op)?;
+        let wt = self.weight.reshape((o, c * k * k))?;
+        let y = wt.broadcast_matmul(&cols)?.reshape((b, o, ho, wo))?;
         match &self.bias {
             Some(bias) => y.broadcast_add(&bias.reshape((1, o, 1, 1))?),
             None => Ok(y),

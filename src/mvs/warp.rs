@@ -215,32 +215,53 @@ impl CustomOp3 for VarianceCost {
         let Dims { c, h, w, s, d } = dims;
         let hw = h * w;
         let n = (s + 1) as f32;
+        // Sources channels-last, so the channels of one bilinear tap are contiguous.
+        let mut fs_hwc = vec![0f32; s * hw * c];
+        fs_hwc
+            .par_chunks_mut(hw * c)
+            .enumerate()
+            .for_each(|(k, dst)| {
+                for ch in 0..c {
+                    let plane = &fs[(k * c + ch) * hw..(k * c + ch + 1) * hw];
+                    for (p, &v) in plane.iter().enumerate() {
+                        dst[p * c + ch] = v;
+                    }
+                }
+            });
         let mut out = vec![0f32; d * c * hw];
         out.par_chunks_mut(c * hw)
             .enumerate()
             .for_each(|(plane, o)| {
-                let mut taps = vec![None; s];
+                let mut sum = vec![0f32; c];
+                let mut sq = vec![0f32; c];
                 for y in 0..h {
                     for x in 0..w {
-                        let z = hyp[(plane * h + y) * w + x] as f64;
-                        for (k, wp) in self.warps.iter().enumerate() {
-                            let a = wp.ray(x as f64, y as f64);
-                            taps[k] = wp.project(&a, z).map(|(u, v)| bilinear_taps(u, v, h, w));
-                        }
                         let p = y * w + x;
+                        let z = hyp[plane * hw + p] as f64;
                         for ch in 0..c {
                             let f0 = fr[ch * hw + p];
-                            let (mut sum, mut sq) = (f0, f0 * f0);
-                            for (k, t) in taps.iter().enumerate() {
-                                if let Some(t) = t {
-                                    let f =
-                                        sample(&fs[(k * c + ch) * hw..(k * c + ch + 1) * hw], t);
-                                    sum += f;
-                                    sq += f * f;
+                            sum[ch] = f0;
+                            sq[ch] = f0 * f0;
+                        }
+                        for (k, wp) in self.warps.iter().enumerate() {
+                            let a = wp.ray(x as f64, y as f64);
+                            let Some((u, v)) = wp.project(&a, z) else {
+                                continue;
+                            };
+                            // Interpolated values (zero padding outside).
+                            let taps = bilinear_taps(u, v, h, w);
+                            for ch in 0..c {
+                                let mut f = 0.0f32;
+                                for &(idx, wt) in &taps {
+                                    f += fs_hwc[(k * hw + idx) * c + ch] * wt;
                                 }
+                                sum[ch] += f;
+                                sq[ch] += f * f;
                             }
-                            let mean = sum / n;
-                            o[ch * hw + p] = (sq / n - mean * mean).max(0.0);
+                        }
+                        for ch in 0..c {
+                            let mean = sum[ch] / n;
+                            o[ch * hw + p] = (sq[ch] / n - mean * mean).max(0.0);
                         }
                     }
                 }
