@@ -142,6 +142,21 @@ fn sparse_points_agree_with_the_geometric_score() {
         3 * scene.len()
     );
     assert!(share >= 0.6, "agreement {share}");
+    // Export of the COLMAP scene in the MVSNet layout, with its pairs and ranges, loads back as the same scene.
+    let mut exported = colmap.clone();
+    for (v, r) in exported.views.iter_mut().zip(&sparse.ranges) {
+        v.depth_range = r.clone();
+    }
+    exported.pairs = Some(sparse.pairs.clone());
+    let mv = d.path().join("mvsnet");
+    msder::scene::mvsnet::write_scene(&exported, &mv).unwrap();
+    let back = Scene::load(&mv).unwrap();
+    assert_eq!(back.len(), colmap.len());
+    assert_eq!(back.pairs.as_ref().unwrap().len(), colmap.len());
+    for (a, b) in back.views.iter().zip(&colmap.views) {
+        assert!((a.camera.k - b.camera.k).abs().max() < 1e-9 && (a.camera.r - b.camera.r).abs().max() < 1e-9);
+        assert!(a.depth_range.is_some());
+    }
     // Ranges from the sparse points lie around the cams' ranges.
     for (v, r) in scene.views.iter().zip(&sparse.ranges) {
         let (a, b) = (v.depth_range.as_ref().unwrap(), r.as_ref().unwrap());
