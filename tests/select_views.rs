@@ -154,7 +154,10 @@ fn sparse_points_agree_with_the_geometric_score() {
     assert_eq!(back.len(), colmap.len());
     assert_eq!(back.pairs.as_ref().unwrap().len(), colmap.len());
     for (a, b) in back.views.iter().zip(&colmap.views) {
-        assert!((a.camera.k - b.camera.k).abs().max() < 1e-9 && (a.camera.r - b.camera.r).abs().max() < 1e-9);
+        assert!(
+            (a.camera.k - b.camera.k).abs().max() < 1e-9
+                && (a.camera.r - b.camera.r).abs().max() < 1e-9
+        );
         assert!(a.depth_range.is_some());
     }
     // Ranges from the sparse points lie around the cams' ranges.

@@ -265,15 +265,18 @@ pub fn fuse_with_masks(
             Ok((cloud, stats))
         })
         .collect();
+    let results: Vec<(PointCloud, ViewStats)> = results.into_iter().collect::<Result<_>>()?;
+    // Exact capacities: the per-view parts are freed as they are appended, so the points are held about once.
+    let total: usize = results.iter().map(|(c, _)| c.len()).sum();
     let mut cloud = PointCloud {
-        normals: Some(Vec::new()),
-        colors: Some(Vec::new()),
-        extras: vec![("views".into(), Vec::new())],
+        positions: Vec::with_capacity(total),
+        normals: Some(Vec::with_capacity(total)),
+        colors: Some(Vec::with_capacity(total)),
+        extras: vec![("views".into(), Vec::with_capacity(total))],
         ..Default::default()
     };
     let mut stats = Vec::new();
-    for r in results {
-        let (c, s) = r?;
+    for (c, s) in results {
         cloud.positions.extend(c.positions);
         cloud
             .normals

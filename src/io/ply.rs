@@ -5,10 +5,8 @@
 use crate::error::{write_atomic, Error, Result};
 use ply_rs_bw::parser::{Parser, Reader};
 use ply_rs_bw::ply::{
-    Addable, DefaultElement, ElementDef, Encoding, Ply, Property, PropertyAccess,
-    PropertyAccessResult, PropertyDef, PropertyType, ScalarType,
+    DefaultElement, Property, PropertyAccess, PropertyAccessResult, PropertyType,
 };
-use ply_rs_bw::writer::Writer;
 use std::path::Path;
 
 /// A point cloud with optional normals, colours, named per-point float attributes, and triangles.
@@ -91,8 +89,6 @@ struct Vertex {
     n: [f32; 3],
     c: [u8; 3],
     extras: Vec<f32>,
-    /// Names of the extras in header order, shared by reference when writing.
-    extra_names: std::sync::Arc<Vec<String>>,
 }
 
 fn prop_f64(p: &Property) -> Option<f64> {
@@ -164,31 +160,6 @@ impl PropertyAccess for Vertex {
         };
         *slot = prop_f64(&p).unwrap_or(f64::NAN);
         PropertyAccessResult::Set
-    }
-
-    fn get_float(&self, name: &str) -> Option<f32> {
-        match name {
-            "x" => Some(self.p[0] as f32),
-            "y" => Some(self.p[1] as f32),
-            "z" => Some(self.p[2] as f32),
-            "nx" => Some(self.n[0]),
-            "ny" => Some(self.n[1]),
-            "nz" => Some(self.n[2]),
-            _ => self
-                .extra_names
-                .iter()
-                .position(|n| n == name)
-                .map(|i| self.extras[i]),
-        }
-    }
-
-    fn get_uchar(&self, name: &str) -> Option<u8> {
-        match name {
-            "red" => Some(self.c[0]),
-            "green" => Some(self.c[1]),
-            "blue" => Some(self.c[2]),
-            _ => None,
-        }
     }
 }
 
@@ -336,59 +307,57 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
     Ok(cloud)
 }
 
-/// Writes a binary little-endian PLY (atomically).
+/// Writes a binary little-endian PLY (atomically). The records are streamed straight from the cloud: ply-rs-bw's
+/// writer needs one property-map object per vertex, which for a fused DTU scene (tens of millions of points) costs
+/// gigabytes, so this one writer is written here; files are read back with ply-rs-bw (see the tests).
 pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
     cloud
         .validate()
         .map_err(|m| Error::Other(format!("{}: refusing to write: {m}", path.display())))?;
-    let mut ply = Ply::<Vertex>::new();
-    ply.header.encoding = Encoding::BinaryLittleEndian;
-    ply.header.comments.push("written by msder".to_string());
-    let mut el = ElementDef::new("vertex".to_string());
-    let float = || PropertyType::Scalar(ScalarType::Float);
-    for n in ["x", "y", "z"] {
-        el.properties.add(PropertyDef::new(n.to_string(), float()));
-    }
+    let mut header = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment written by msder\nelement vertex {}\n",
+        cloud.len()
+    );
+    header += "property float x\nproperty float y\nproperty float z\n";
     if cloud.normals.is_some() {
-        for n in ["nx", "ny", "nz"] {
-            el.properties.add(PropertyDef::new(n.to_string(), float()));
-        }
+        header += "property float nx\nproperty float ny\nproperty float nz\n";
     }
     if cloud.colors.is_some() {
-        for n in ["red", "green", "blue"] {
-            el.properties.add(PropertyDef::new(
-                n.to_string(),
-                PropertyType::Scalar(ScalarType::UChar),
-            ));
+        header += "property uchar red\nproperty uchar green\nproperty uchar blue\n";
+    }
+    for (name, _) in &cloud.extras {
+        if name.is_empty() || name.contains(char::is_whitespace) {
+            return Err(Error::Other(format!(
+                "{}: property name {name:?} is not a PLY word",
+                path.display()
+            )));
         }
+        header += &format!("property float {name}\n");
     }
-    let extra_names = std::sync::Arc::new(
-        cloud
-            .extras
-            .iter()
-            .map(|(n, _)| n.clone())
-            .collect::<Vec<_>>(),
-    );
-    for n in extra_names.iter() {
-        el.properties.add(PropertyDef::new(n.clone(), float()));
-    }
-    ply.header.elements.add(el);
-    let verts: Vec<Vertex> = (0..cloud.len())
-        .map(|i| Vertex {
-            p: cloud.positions[i],
-            n: cloud.normals.as_ref().map(|v| v[i]).unwrap_or_default(),
-            c: cloud.colors.as_ref().map(|v| v[i]).unwrap_or_default(),
-            extras: cloud.extras.iter().map(|(_, v)| v[i]).collect(),
-            extra_names: extra_names.clone(),
-        })
-        .collect();
-    ply.payload.insert("vertex".to_string(), verts);
-    let writer = Writer::<Vertex>::new();
+    header += "end_header\n";
     write_atomic(path, |w| {
-        writer
-            .write_ply(w, &mut ply)
-            .map(|_| ())
-            .map_err(std::io::Error::other)
+        use std::io::Write;
+        w.write_all(header.as_bytes())?;
+        let mut rec = Vec::with_capacity(64);
+        for i in 0..cloud.len() {
+            rec.clear();
+            for v in cloud.positions[i] {
+                rec.extend_from_slice(&(v as f32).to_le_bytes());
+            }
+            if let Some(n) = &cloud.normals {
+                for v in n[i] {
+                    rec.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            if let Some(c) = &cloud.colors {
+                rec.extend_from_slice(&c[i]);
+            }
+            for (_, e) in &cloud.extras {
+                rec.extend_from_slice(&e[i].to_le_bytes());
+            }
+            w.write_all(&rec)?;
+        }
+        Ok(())
     })
 }
 
