@@ -4,16 +4,31 @@ use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 
-/// A static index over a point set.
+/// A static index over a point set. Points are stored in a fixed rotated frame: scanned and fused clouds are full
+/// of axis-aligned planes (a floor at z = 0, walls), on which the tree's axis-cycling median splits degenerate into
+/// huge leaves; a generic rotation removes that, and distances do not change (beyond ~1e-16 relative).
 pub struct PointIndex {
     tree: ImmutableKdTree<f64, u64, 3, 32>,
     len: usize,
 }
 
+/// Rz(1.1) * Ry(0.7) * Rx(0.5): generic enough that no common plane stays axis-aligned.
+const ROT: [[f64; 3]; 3] = [
+    [0.34692944965489897, -0.6420128749940078, 0.6837100447587979],
+    [0.681632986593423, 0.6733213711828908, 0.2863822667277469],
+    [-0.644217687237691, 0.3666848775860826, 0.6712121661589577],
+];
+
+#[inline]
+fn rotate(p: &[f64; 3]) -> [f64; 3] {
+    [0, 1, 2].map(|r| ROT[r][0] * p[0] + ROT[r][1] * p[1] + ROT[r][2] * p[2])
+}
+
 impl PointIndex {
     pub fn new(points: &[[f64; 3]]) -> Self {
+        let rotated: Vec<[f64; 3]> = points.par_iter().map(rotate).collect();
         PointIndex {
-            tree: ImmutableKdTree::new_from_slice(points),
+            tree: ImmutableKdTree::new_from_slice(&rotated),
             len: points.len(),
         }
     }
@@ -31,7 +46,7 @@ impl PointIndex {
         if self.len == 0 {
             return (f64::INFINITY, usize::MAX);
         }
-        let n = self.tree.nearest_one::<SquaredEuclidean>(q);
+        let n = self.tree.nearest_one::<SquaredEuclidean>(&rotate(q));
         (n.distance.sqrt(), n.item as usize)
     }
 
@@ -41,7 +56,7 @@ impl PointIndex {
             return Vec::new();
         }
         self.tree
-            .within_unsorted::<SquaredEuclidean>(q, radius * radius)
+            .within_unsorted::<SquaredEuclidean>(&rotate(q), radius * radius)
             .into_iter()
             .map(|n| n.item as usize)
             .collect()
@@ -56,6 +71,19 @@ impl PointIndex {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rotation_is_orthonormal() {
+        for a in 0..3 {
+            for b in 0..3 {
+                let d: f64 = (0..3).map(|k| ROT[a][k] * ROT[b][k]).sum();
+                assert!(
+                    (d - if a == b { 1.0 } else { 0.0 }).abs() < 1e-12,
+                    "{a} {b} {d}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn nearest_matches_brute_force_with_duplicates() {
