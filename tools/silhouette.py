@@ -1,0 +1,43 @@
+#!/usr/bin/env python3
+"""Silhouette agreement of a fused cloud with a scene's object masks: the share of points that project into the
+mask (255), over every view the point projects into.
+
+Usage: python tools/silhouette.py CLOUD.ply SCENE   (SCENE has cams/%08d_cam.txt and masks/%08d.png)
+"""
+import glob
+import os
+import sys
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+
+def main():
+    ply, scene = sys.argv[1], sys.argv[2]
+    p = np.asarray(o3d.io.read_point_cloud(ply).points)
+    inside_total = hit_total = 0
+    for cam in sorted(glob.glob(os.path.join(scene, "cams", "*_cam.txt"))):
+        v = os.path.basename(cam)[:8]
+        mask_path = os.path.join(scene, "masks", f"{v}.png")
+        if not os.path.exists(mask_path):
+            continue
+        t = open(cam).read().split()
+        e = np.array(t[1:17], dtype=np.float64).reshape(4, 4)
+        k = np.array(t[18:27], dtype=np.float64).reshape(3, 3)
+        m = cv2.imread(mask_path, cv2.IMREAD_GRAYSCALE)
+        h, w = m.shape
+        c = (e[:3, :3] @ p.T + e[:3, 3:4]).T
+        uv = (k @ c.T).T
+        ok = c[:, 2] > 0
+        u = np.round(uv[ok, 0] / uv[ok, 2]).astype(int)
+        vv = np.round(uv[ok, 1] / uv[ok, 2]).astype(int)
+        inb = (u >= 0) & (vv >= 0) & (u < w) & (vv < h)
+        inside_total += int(inb.sum())
+        hit_total += int((m[vv[inb], u[inb]] > 127).sum())
+    share = hit_total / max(inside_total, 1)
+    print(f"{len(p)} points; {hit_total} of {inside_total} projections fall inside the object masks: {100 * share:.1f}%")
+
+
+if __name__ == "__main__":
+    main()
