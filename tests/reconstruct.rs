@@ -76,8 +76,9 @@ fn reconstruct_and_score_a_generated_scene() {
         s.completeness,
         s.overall
     );
-    // Measured with the shipped model (see the issue note); a worse model or a broken stage fails this.
-    assert!(fused.len() > 500, "{} points", fused.len());
+    // Measured with the shipped model: 14,450 points, accuracy 0.857 mm, completeness 9.049 mm (see the issue
+    // note); a worse model or a broken stage fails this.
+    assert!(fused.len() > 13_000, "{} points", fused.len());
     assert!(
         s.accuracy < 3.0 && s.completeness < 14.0,
         "accuracy {} completeness {}",
