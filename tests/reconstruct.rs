@@ -80,7 +80,7 @@ fn reconstruct_and_score_a_generated_scene() {
     // note); a worse model or a broken stage fails this.
     assert!(fused.len() > 13_000, "{} points", fused.len());
     assert!(
-        s.accuracy < 3.0 && s.completeness < 14.0,
+        s.accuracy < 0.95 && s.completeness < 10.0,
         "accuracy {} completeness {}",
         s.accuracy,
         s.completeness
