@@ -30,14 +30,11 @@ impl ModelSource {
     pub fn load(&self) -> Result<(Weights, u64, String)> {
         match self {
             ModelSource::Shipped => {
-                let dir =
-                    std::env::temp_dir().join(format!("msder-shipped-{}", std::process::id()));
-                std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-                let path = dir.join("msder-synth.safetensors");
-                std::fs::write(&path, SHIPPED_MODEL).map_err(|e| Error::io(&path, e))?;
-                let w = Weights::load(&path);
-                let _ = std::fs::remove_dir_all(&dir);
-                Ok((w?, fingerprint(SHIPPED_MODEL), "shipped msder-synth".into()))
+                let w = Weights::from_bytes(
+                    SHIPPED_MODEL,
+                    Path::new("shipped model (models/msder-synth.safetensors)"),
+                )?;
+                Ok((w, fingerprint(SHIPPED_MODEL), "shipped msder-synth".into()))
             }
             ModelSource::File(p) => {
                 let bytes = std::fs::read(p).map_err(|e| Error::io(p, e))?;

@@ -448,6 +448,11 @@ impl Weights {
     /// Reads a weights file, checking its architecture metadata and every tensor's name and shape.
     pub fn load(path: &Path) -> Result<Weights> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Parses weights already in memory (`path` names them in errors).
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Weights> {
         let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
             .map_err(|e| Error::format(path, format!("not a safetensors file: {e}")))?;
         let metadata = meta.metadata().clone().unwrap_or_default();
@@ -459,7 +464,7 @@ impl Weights {
         })?;
         let arch: Architecture = serde_json::from_str(arch_json)
             .map_err(|e| Error::format(path, format!("unreadable architecture metadata: {e}")))?;
-        let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+        let tensors = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
             .map_err(|e| Error::format(path, format!("cannot read tensors: {e}")))?;
         let expected = expected_shapes(&arch).map_err(|e| Error::Other(e.to_string()))?;
         for (name, shape) in &expected {
