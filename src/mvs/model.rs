@@ -453,7 +453,7 @@ impl Weights {
 
     /// Parses weights already in memory (`path` names them in errors).
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Weights> {
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
             .map_err(|e| Error::format(path, format!("not a safetensors file: {e}")))?;
         let metadata = meta.metadata().clone().unwrap_or_default();
         let arch_json = metadata.get(ARCH_KEY).ok_or_else(|| {
