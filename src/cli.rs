@@ -468,7 +468,7 @@ fn score_command(kind: ScoreKind) -> Result<()> {
             json["pred"] = pred.display().to_string().into();
             json["gt"] = gt_path.display().to_string().into();
             json["seconds"] = start.elapsed().as_secs_f64().into();
-            report::write_json(&out.join("scores.json"), &json)?;
+            msder::io::write_json(&out.join("scores.json"), &json)?;
             println!("DTU: accuracy {:.4} (median {:.4}), completeness {:.4} (median {:.4}), overall {:.4}", s.accuracy, s.accuracy_median, s.completeness, s.completeness_median, s.overall);
             println!(
                 "  prediction {} points -> {} after downsampling, {} in the box, {} in the mask ({} under {max_dist}); GT {} points, {} above the plane ({} under {max_dist})",
@@ -527,7 +527,7 @@ fn score_command(kind: ScoreKind) -> Result<()> {
             json["alignment"] = serde_json::to_value(m.transpose().as_slice())
                 .map_err(|e| Error::Other(e.to_string()))?;
             json["seconds"] = start.elapsed().as_secs_f64().into();
-            report::write_json(&out.join("scores.json"), &json)?;
+            msder::io::write_json(&out.join("scores.json"), &json)?;
             println!(
                 "T&T at tau {tau}: precision {:.4}, recall {:.4}, F-score {:.4}",
                 s.precision, s.recall, s.fscore
@@ -655,7 +655,7 @@ fn demo(
     msder::score::report::write_dtu_clouds(&sc, &d, 10.0, params.max_dist)?;
     let mut json = serde_json::to_value(&d.scores).map_err(|e| Error::Other(e.to_string()))?;
     json["benchmark"] = "dtu (generated scene, mm)".into();
-    msder::score::report::write_json(&sc.join("scores.json"), &json)?;
+    msder::io::write_json(&sc.join("scores.json"), &json)?;
     println!(
         "DTU-style score against the scene's ground truth (mm): accuracy {:.3}, completeness {:.3}, overall {:.3}",
         d.scores.accuracy, d.scores.completeness, d.scores.overall
@@ -1000,7 +1000,7 @@ pub fn run() -> Result<()> {
                     100.0 * stereo_rows.iter().map(|r| r.within_1pct).sum::<f64>() / n
                 );
             }
-            let tmp = std::env::temp_dir().join(format!("msder-eval-{}", std::process::id()));
+            let tmp = tempdir_path("eval");
             let mut gen_rows = Vec::new();
             if generated > 0 {
                 println!(
@@ -1022,7 +1022,7 @@ pub fn run() -> Result<()> {
             let _ = std::fs::remove_dir_all(&tmp);
             if let Some(o) = out {
                 let json = serde_json::json!({"model": name, "stereo": stereo_rows, "generated": gen_rows});
-                msder::score::report::write_json(&o, &json)?;
+                msder::io::write_json(&o, &json)?;
             }
             Ok(())
         }

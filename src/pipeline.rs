@@ -254,9 +254,6 @@ pub fn reconstruct(
         fused_ply,
         warnings,
     };
-    let text = serde_json::to_string_pretty(&report).map_err(|e| Error::Other(e.to_string()))?;
-    write_atomic(&opts.out.join("run.json"), |w| {
-        std::io::Write::write_all(w, text.as_bytes())
-    })?;
+    crate::io::write_json(&opts.out.join("run.json"), &report)?;
     Ok(report)
 }

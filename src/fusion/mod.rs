@@ -256,7 +256,7 @@ pub fn fuse_with_masks(
                     kept.iter().map(|&k| if k { 255 } else { 0 }).collect(),
                 )
                 .expect("mask size matches the map");
-                crate::synth::save_png(
+                crate::io::save_png(
                     &dir.join(format!("{r:08}.png")),
                     &image::DynamicImage::ImageLuma8(img),
                 )?;

@@ -4,7 +4,7 @@
 //! The legend labels use a built-in 3x5 digit font: an image crate does not draw text, and a font file cannot
 //! be assumed on the user's machine.
 
-use crate::error::{write_atomic, Result};
+use crate::error::Result;
 use crate::io::FloatImage;
 use image::{Rgb, RgbImage};
 use std::path::Path;
@@ -79,16 +79,10 @@ pub fn write_preview(
     hi: f64,
     cmap: ColorMap,
 ) -> Result<()> {
-    let img = render_preview(map, lo, hi, cmap);
-    let mut bytes = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut bytes),
-        image::ImageFormat::Png,
+    super::save_png(
+        path,
+        &image::DynamicImage::ImageRgb8(render_preview(map, lo, hi, cmap)),
     )
-    .map_err(|e| {
-        crate::error::Error::Other(format!("{}: cannot encode PNG: {e}", path.display()))
-    })?;
-    write_atomic(path, |w| w.write_all(&bytes))
 }
 
 pub(crate) fn format_value(v: f64) -> String {
@@ -145,8 +139,6 @@ pub(crate) fn draw_text(img: &mut RgbImage, x0: u32, y0: u32, text: &str, scale:
         x += 4 * scale;
     }
 }
-
-use std::io::Write as _;
 
 #[cfg(test)]
 mod tests {

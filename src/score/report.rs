@@ -148,12 +148,5 @@ pub fn curve_plot(thresholds: &[f64], precision: &[f64], recall: &[f64], tau: f6
 }
 
 pub fn write_plot(path: &Path, img: &RgbImage) -> Result<()> {
-    crate::synth::save_png(path, &image::DynamicImage::ImageRgb8(img.clone()))
-}
-
-/// Writes `scores.json` (flat keys) atomically.
-pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
-    let text = serde_json::to_string_pretty(value)
-        .map_err(|e| crate::error::Error::Other(e.to_string()))?;
-    crate::error::write_atomic(path, |w| std::io::Write::write_all(w, text.as_bytes()))
+    crate::io::save_png(path, &image::DynamicImage::ImageRgb8(img.clone()))
 }

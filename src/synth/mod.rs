@@ -8,7 +8,7 @@ pub mod texture;
 
 use crate::camera::Camera;
 use crate::error::{Error, Result};
-use crate::io::{write_pfm, write_ply, FloatImage, PointCloud};
+use crate::io::{save_png, write_json, write_pfm, write_ply, FloatImage, PointCloud};
 use crate::scene::mvsnet::write_cam;
 use crate::scene::{DepthRange, RangeSource};
 use geometry::{Hit, Shape, SurfacePoint};
@@ -525,20 +525,6 @@ pub fn write_scene(options: &SynthOptions, out: &Path) -> Result<SynthSummary> {
                        "meaning": "area-uniform surface samples (one per spacing^2) seen by at least one view" },
         "objects": scene.objects.len(),
     });
-    let text = serde_json::to_string_pretty(&info).map_err(|e| Error::Other(e.to_string()))?;
-    crate::error::write_atomic(&out.join("scene.json"), |w| w.write_all(text.as_bytes()))?;
+    write_json(&out.join("scene.json"), &info)?;
     Ok(summary)
 }
-
-/// Saves an image as PNG atomically.
-pub fn save_png(path: &Path, img: &image::DynamicImage) -> Result<()> {
-    let mut bytes = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut bytes),
-        image::ImageFormat::Png,
-    )
-    .map_err(|e| Error::Other(format!("{}: cannot encode PNG: {e}", path.display())))?;
-    crate::error::write_atomic(path, |w| w.write_all(&bytes))
-}
-
-use std::io::Write as _;
