@@ -127,6 +127,9 @@ enum Command {
         /// Continue from a checkpoint (OUT.ckpt.safetensors).
         #[arg(long)]
         resume: Option<PathBuf>,
+        /// Start from a model file with a fresh optimizer and schedule (fine-tuning).
+        #[arg(long)]
+        init: Option<PathBuf>,
         #[arg(long, default_value_t = 16)]
         epochs: usize,
         #[arg(long, default_value_t = 100)]
@@ -1030,6 +1033,7 @@ pub fn run() -> Result<()> {
             data,
             out,
             resume,
+            init,
             epochs,
             steps_per_epoch,
             size,
@@ -1045,6 +1049,7 @@ pub fn run() -> Result<()> {
                 data,
                 out: out.clone(),
                 resume,
+                init,
                 epochs,
                 steps_per_epoch,
                 width: size.0,

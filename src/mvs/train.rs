@@ -21,6 +21,8 @@ pub struct TrainOptions {
     pub data: String,
     pub out: PathBuf,
     pub resume: Option<PathBuf>,
+    /// Start from these weights (a model file) with a fresh optimizer: fine-tuning.
+    pub init: Option<PathBuf>,
     pub epochs: usize,
     pub steps_per_epoch: usize,
     pub width: u32,
@@ -50,15 +52,27 @@ pub fn synthetic_sample(
     device: &Device,
 ) -> Result<Sample> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5151_7a7a);
-    let preset = if rng.random_bool(0.7) {
+    // Mostly DTU-like caps, some rings, and some rectified pairs (stereo: always 2 views, like Middlebury).
+    let u: f64 = rng.random();
+    let preset = if u < 0.55 {
         Preset::Dtu
-    } else {
+    } else if u < 0.75 {
         Preset::Ring
-    };
-    let n_cams = if preset == Preset::Dtu {
-        rng.random_range(8..=14)
     } else {
-        rng.random_range(10..=18)
+        Preset::Stereo
+    };
+    let n_cams = match preset {
+        Preset::Dtu => rng.random_range(8..=14),
+        Preset::Ring => rng.random_range(10..=18),
+        Preset::Stereo => 2,
+    };
+    // 2 to `views` views, the full count most of the time.
+    let views = if preset == Preset::Stereo || views <= 2 {
+        2
+    } else if rng.random_bool(0.25) {
+        rng.random_range(2..views)
+    } else {
+        views
     };
     let opts = SynthOptions {
         preset,
@@ -69,7 +83,13 @@ pub fn synthetic_sample(
         gt_spacing: 10.0,
         lighting_jitter: rng.random_range(0.0..2.0),
     };
-    let scene = SynthScene::build(&opts)?;
+    let mut scene = SynthScene::build(&opts)?;
+    if preset == Preset::Stereo {
+        // Baselines from a third to twice the preset's: disparity ranges vary like real stereo rigs'.
+        let b = rng.random_range(20.0..120.0);
+        let left = scene.cameras[0].clone();
+        scene.cameras[1].t = left.t - nalgebra::Vector3::new(b, 0.0, 0.0);
+    }
     let r = rng.random_range(0..scene.cameras.len());
     let c0 = scene.cameras[r].center();
     let mut order: Vec<usize> = (0..scene.cameras.len()).filter(|&i| i != r).collect();
@@ -348,12 +368,23 @@ pub fn train(
                 Some(adam_state),
             )
         }
-        None => (Weights::random(&cfg.architecture, opts.seed)?, 0, None),
+        None => match &opts.init {
+            Some(p) => (Weights::load(p)?, 0, None),
+            None => (Weights::random(&cfg.architecture, opts.seed)?, 0, None),
+        },
     };
     init.check_architecture(
         &cfg.architecture,
-        opts.resume.as_deref().unwrap_or(Path::new("random init")),
+        opts.resume
+            .as_deref()
+            .or(opts.init.as_deref())
+            .unwrap_or(Path::new("random init")),
     )?;
+    if opts.resume.is_some() && opts.init.is_some() {
+        return Err(Error::Config(
+            "--resume and --init exclude each other (a checkpoint already has weights)".into(),
+        ));
+    }
     let (vm, net) = init.trainable(&device)?;
     let mut adam = Adam::new(&vm).map_err(|e| Error::Other(e.to_string()))?;
     if let Some(state) = &resume_state {
