@@ -887,8 +887,14 @@ pub fn run() -> Result<()> {
                 masks.as_deref(),
             )?;
             bar.finish_and_clear();
+            let filtered_s = start.elapsed().as_secs_f64();
             let out = out.unwrap_or_else(|| depths.join("fused.ply"));
             write_ply(&out, &fused.cloud)?;
+            log::info!(
+                "filtering and fusion {filtered_s:.1} s, writing {} {:.1} s",
+                out.display(),
+                start.elapsed().as_secs_f64() - filtered_s
+            );
             let kept: usize = fused.stats.iter().map(|s| s.kept).sum();
             let valid: usize = fused.stats.iter().map(|s| s.valid).sum();
             if fused.cloud.is_empty() {

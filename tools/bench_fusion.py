@@ -112,9 +112,14 @@ def main():
     ap.add_argument("--msder", default="target/release/msder")
     ap.add_argument("--views", type=int, default=49)
     ap.add_argument("--size", default="1600x1200")
+    ap.add_argument("--keep", help="keep the generated scene and maps in this folder and reuse them on the next run")
     a = ap.parse_args()
-    tmp = tempfile.mkdtemp(prefix="msder-fusebench-")
+    tmp = a.keep or tempfile.mkdtemp(prefix="msder-fusebench-")
     scene, run = os.path.join(tmp, "scene"), os.path.join(tmp, "run")
+    if a.keep and os.path.isfile(os.path.join(run, "depth", f"{a.views - 1:08}.pfm")):
+        print(f"reusing the scene and maps in {tmp}")
+        return bench(a, scene, run)
+    os.makedirs(tmp, exist_ok=True)
     t = time.perf_counter()
     subprocess.run([a.msder, "synth", "--out", scene, "--views", str(a.views), "--size", a.size, "--gt-spacing", "50", "--seed", "7"], check=True, stdout=subprocess.DEVNULL)
     subprocess.run([a.msder, "select-views", scene], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -130,10 +135,17 @@ def main():
         noisy[~valid] = 0
         write_pfm(os.path.join(run, "depth", f"{v:08}.pfm"), noisy)
         write_pfm(os.path.join(run, "confidence", f"{v:08}.pfm"), np.ones_like(d))
+    return bench(a, scene, run)
+
+
+def bench(a, scene, run):
     pairs = read_pairs(os.path.join(scene, "pair.txt"))
     masks_dir = os.path.join(run, "masks")
+    out_ply = os.path.join(run, "fused.ply")
+    if os.path.exists(out_ply):
+        os.remove(out_ply)  # replacing a large file costs its deletion; time a fresh write, as in a new run
     t = time.perf_counter()
-    subprocess.run([a.msder, "fuse", scene, "--depths", run, "--masks", masks_dir], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run([a.msder, "fuse", scene, "--depths", run, "--masks", masks_dir, "-o", out_ply], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t_msder = time.perf_counter() - t
     rss_msder = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     t = time.perf_counter()

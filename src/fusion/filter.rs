@@ -22,66 +22,108 @@ pub fn remap_linear(map: &FloatImage, u: f64, v: f64) -> f64 {
         .sum()
 }
 
-fn sample_rgb(img: &image::RgbImage, u: f64, v: f64) -> [f64; 3] {
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let taps = crate::mvs::warp::bilinear_taps(u, v, h, w);
-    let mut c = [0.0; 3];
-    let mut total = 0.0;
-    for (i, wt) in taps {
-        if wt > 0.0 {
-            let p = img.get_pixel((i % w) as u32, (i / w) as u32).0;
-            for k in 0..3 {
-                c[k] += p[k] as f64 * wt as f64;
+/// Bilinear sample like `remap_linear`, written for the hot loop: no `floor` call (truncation of a positive
+/// number) and no data-dependent branch (taps are clamped into the map and weighted 0 when outside), so the
+/// four loads of successive samples overlap.
+#[inline(always)]
+fn remap_fast(data: &[f32], w: usize, h: usize, u: f64, v: f64) -> f64 {
+    let inside = u > -1.0 && v > -1.0 && u < w as f64 && v < h as f64;
+    let (u1, v1) = if inside {
+        (u + 1.0, v + 1.0)
+    } else {
+        (0.5, 0.5)
+    };
+    // u1 > 0, so truncation is floor(u) + 1: the taps are columns xi - 1 and xi.
+    let xi = u1 as usize;
+    let yi = v1 as usize;
+    let fx = (u1 - xi as f64) as f32;
+    let fy = (v1 - yi as f64) as f32;
+    let ok = |c: bool| if c { 1.0f32 } else { 0.0 };
+    let (wx0, wx1) = ((1.0 - fx) * ok(xi >= 1), fx * ok(xi < w));
+    let (wy0, wy1) = ((1.0 - fy) * ok(yi >= 1), fy * ok(yi < h));
+    let (x0, x1) = (xi.saturating_sub(1), xi.min(w - 1));
+    let (y0, y1) = (yi.saturating_sub(1) * w, yi.min(h - 1) * w);
+    let s = (data[y0 + x0] * wx0 + data[y0 + x1] * wx1) * wy0
+        + (data[y1 + x0] * wx0 + data[y1 + x1] * wx1) * wy1;
+    if inside {
+        s as f64
+    } else {
+        0.0
+    }
+}
+
+/// Colour of the pixel nearest to (u, v) in a raw RGB buffer (the round trip put (u, v) inside the source). Nearest,
+/// not bilinear: the colour is averaged over the consistent views anyway, and this is a third of the loads.
+#[inline(always)]
+fn sample_rgb_nearest(rgb: &[u8], w: usize, h: usize, u: f64, v: f64) -> [f64; 3] {
+    let x = ((u + 0.5).max(0.0) as usize).min(w - 1);
+    let y = ((v + 0.5).max(0.0) as usize).min(h - 1);
+    let i = 3 * (y * w + x);
+    [rgb[i] as f64, rgb[i + 1] as f64, rgb[i + 2] as f64]
+}
+
+/// Prefetches the source-map and colour cache lines that reference tile (x0, y0, tw, th) will sample: the tile's
+/// pixels on a 4-pixel grid, projected at their own depths.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn prefetch_patch(
+    depth: &[f32],
+    w: usize,
+    h: usize,
+    x0: usize,
+    y0: usize,
+    tw: usize,
+    th: usize,
+    to_src: &ViewWarp,
+    src: &ViewMaps,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+        let (sw, sh) = (src.depth.width, src.depth.height);
+        let rgb = src.image.as_raw();
+        for y in (y0..(y0 + th).min(h)).step_by(2) {
+            for x in (x0..(x0 + tw).min(w)).step_by(8) {
+                let d = depth[y * w + x] as f64;
+                if !(d > 0.0) {
+                    continue;
+                }
+                let a = to_src.ray(x as f64, y as f64);
+                let Some((u, v)) = to_src.project(&a, d) else {
+                    continue;
+                };
+                if !(u >= 0.0 && v >= 0.0 && u < (sw - 1) as f64 && v < (sh - 1) as f64) {
+                    continue;
+                }
+                let i = v as usize * sw + u as usize;
+                // SAFETY: prefetching is a hint; the addresses are inside the maps' buffers.
+                unsafe {
+                    _mm_prefetch::<_MM_HINT_T1>(src.depth.data.as_ptr().add(i) as *const i8);
+                    _mm_prefetch::<_MM_HINT_T1>(src.depth.data.as_ptr().add(i + sw) as *const i8);
+                    _mm_prefetch::<_MM_HINT_T1>(rgb.as_ptr().add(3 * i) as *const i8);
+                }
             }
-            total += wt as f64;
         }
     }
-    if total > 0.0 {
-        c.map(|v| v / total)
-    } else {
-        c
-    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (depth, w, h, x0, y0, tw, th, to_src, src);
 }
 
-/// What one source says about one reference pixel.
-pub struct Reprojection {
-    /// Pixel distance between the reference pixel and its round trip.
-    pub pix_error: f64,
-    /// |reprojected depth - reference depth| / reference depth.
-    pub rel_error: f64,
-    /// Depth of the round-trip point in the reference camera.
-    pub depth: f64,
-    /// Where the pixel lands in the source.
-    pub source_uv: (f64, f64),
-}
-
-/// Reference pixel (x, y) at depth d -> source -> its depth there (bilinear) -> back into the reference, with the
-/// reference-to-source and source-to-reference pixel maps (`ViewWarp`s) precomputed per pair.
-pub fn reproject_warped(
-    w: &(ViewWarp, ViewWarp),
-    x: usize,
-    y: usize,
-    d: f64,
-    src: &ViewMaps,
-) -> Option<Reprojection> {
-    let (u, v) = w.0.project(&w.0.ray(x as f64, y as f64), d)?;
-    let ds = remap_linear(&src.depth, u, v);
-    if !(ds > 0.0) {
-        return None;
-    }
-    let a = w.1.ray(u, v);
-    // The third homogeneous coordinate of K x is the camera-space depth.
-    let z2 = a[2] * ds + w.1.b[2];
-    let (u2, v2) = w.1.project(&a, ds)?;
-    Some(Reprojection {
-        pix_error: ((u2 - x as f64).powi(2) + (v2 - y as f64).powi(2)).sqrt(),
-        rel_error: (z2 - d).abs() / d,
-        depth: z2,
-        source_uv: (u, v),
-    })
+/// One source's round trip for one reference pixel, kept in a row buffer.
+#[derive(Clone, Copy, Default)]
+struct Trip {
+    /// Squared pixel error of the round trip (infinite where the trip failed).
+    pix2: f32,
+    rel: f32,
+    depth: f32,
+    su: f32,
+    sv: f32,
 }
 
 /// Filters reference view `r` against its sources and returns its fused points, statistics and kept-pixel mask.
+///
+/// Row by row and source by source (each source's map is read along a coherent curve, so it stays in cache), the
+/// round trips go into a row buffer; then each pixel counts its consistent sources.
 pub fn check_view(
     r: usize,
     reference: &ViewMaps,
@@ -109,63 +151,167 @@ pub fn check_view(
         .iter()
         .map(|s| (ViewWarp::new(rc, &s.camera), ViewWarp::new(&s.camera, rc)))
         .collect();
-    let mut reps: Vec<(Reprojection, usize)> = Vec::with_capacity(sources.len());
-    for y in 0..h {
-        for x in 0..w {
-            let d = reference.depth.get(x, y) as f64;
-            if !(d > 0.0) || !d.is_finite() {
+    let ns = sources.len();
+    let failed = Trip {
+        pix2: f32::INFINITY,
+        ..Default::default()
+    };
+    // Tiles of the reference: a tile's round trips land in a compact patch of each source map (a whole row would
+    // sweep a long slanted band of it, missing cache and TLB on every sample).
+    const TILE_W: usize = 64;
+    const TILE_H: usize = 16;
+    let tile = TILE_W * TILE_H;
+    let mut trips = vec![failed; ns * tile];
+    let mut active = vec![false; tile];
+    // Dynamic levels i = 2..10: (squared pixel threshold, relative threshold, views needed).
+    // Compared in f32: the round trip is computed in f64 and stored as f32 (half the buffer, which shares the cache
+    // with the source patches).
+    let levels: Vec<(f32, f32, usize)> = if cfg.dynamic {
+        (2..=10)
+            .map(|i| {
+                (
+                    (i as f64 / 4.0).powi(2) as f32,
+                    (i as f64 / 1300.0) as f32,
+                    i,
+                )
+            })
+            .collect()
+    } else {
+        vec![(
+            cfg.pix_threshold.powi(2) as f32,
+            cfg.depth_threshold as f32,
+            cfg.min_views,
+        )]
+    };
+    let ref_rgb = reference.image.as_raw();
+    let depth = &reference.depth.data;
+    for y0 in (0..h).step_by(TILE_H) {
+        for x0 in (0..w).step_by(TILE_W) {
+            let (th, tw) = (TILE_H.min(h - y0), TILE_W.min(w - x0));
+            let mut any = false;
+            for ty in 0..th {
+                for tx in 0..tw {
+                    let i = (y0 + ty) * w + x0 + tx;
+                    let d = depth[i];
+                    let mut ok = d > 0.0 && d.is_finite();
+                    if ok {
+                        stats.valid += 1;
+                        if let Some(c) = conf {
+                            ok = c.data[i] > cfg.conf_threshold;
+                        }
+                    }
+                    if ok {
+                        stats.photometric += 1;
+                    }
+                    active[ty * TILE_W + tx] = ok;
+                    any |= ok;
+                }
+            }
+            if !any {
                 continue;
             }
-            stats.valid += 1;
-            if let Some(c) = conf {
-                if !(c.get(x, y) > cfg.conf_threshold) {
-                    continue;
-                }
-            }
-            stats.photometric += 1;
-            reps.clear();
-            for (k, s) in sources.iter().enumerate() {
-                if let Some(rp) = reproject_warped(&warps[k], x, y, d, s) {
-                    reps.push((rp, k));
-                }
-            }
-            let count = |pix: f64, rel: f64| {
-                reps.iter()
-                    .filter(|(rp, _)| rp.pix_error < pix && rp.rel_error < rel)
-                    .count()
-            };
-            // The thresholds a pixel passes at: fixed, or the tightest dynamic level i = 2..10 that has i views.
-            let level = if cfg.dynamic {
-                (2..=10)
-                    .map(|i| (i as f64 / 4.0, i as f64 / 1300.0, i))
-                    .find(|&(p, r, i)| count(p, r) >= i)
+            // The next tile (this band's or the next band's first).
+            let (nx0, ny0) = if x0 + TILE_W < w {
+                (x0 + TILE_W, y0)
             } else {
-                Some((cfg.pix_threshold, cfg.depth_threshold, cfg.min_views))
-                    .filter(|&(p, r, n)| count(p, r) >= n)
+                (0, y0 + TILE_H)
             };
-            let Some((pix_thr, rel_thr, _)) = level else {
-                continue;
-            };
-            let consistent = reps
-                .iter()
-                .filter(|(rp, _)| rp.pix_error < pix_thr && rp.rel_error < rel_thr);
-            stats.geometric += 1;
-            let n = consistent.clone().count() as f64 + 1.0;
-            let fd = (d + consistent.clone().map(|(rp, _)| rp.depth).sum::<f64>()) / n;
-            fused.set(x, y, fd as f32);
-            let mut c = reference
-                .image
-                .get_pixel(x as u32, y as u32)
-                .0
-                .map(|v| v as f64);
-            for (rp, k) in consistent {
-                let s = sample_rgb(&sources[*k].image, rp.source_uv.0, rp.source_uv.1);
-                for a in 0..3 {
-                    c[a] += s[a];
+            for (k, s) in sources.iter().enumerate() {
+                let (to_src, to_ref) = (&warps[k].0, &warps[k].1);
+                let (sw, sh) = (s.depth.width, s.depth.height);
+                let sdata = &s.depth.data[..];
+                // Prefetch the next tile's patch of this source (depth and colour) while this one is computed:
+                // the patches are short row segments, which the hardware prefetchers do not follow.
+                prefetch_patch(depth, w, h, nx0, ny0, TILE_W, TILE_H, to_src, s);
+                let out = &mut trips[k * tile..(k + 1) * tile];
+                for ty in 0..th {
+                    let yf = (y0 + ty) as f64;
+                    for tx in 0..tw {
+                        let t = ty * TILE_W + tx;
+                        if !active[t] {
+                            continue;
+                        }
+                        let x = x0 + tx;
+                        let d = depth[(y0 + ty) * w + x] as f64;
+                        let xf = x as f64;
+                        out[t] = failed;
+                        let a = to_src.ray(xf, yf);
+                        let Some((u, v)) = to_src.project(&a, d) else {
+                            continue;
+                        };
+                        // Branch-free from here: a branch on the sampled depth would wait for its load and
+                        // mispredict often (holes, edges), serialising the loads.
+                        let ds = remap_fast(sdata, sw, sh, u, v);
+                        let hit = ds > 0.0;
+                        let ds = if hit { ds } else { 1.0 };
+                        let a2 = to_ref.ray(u, v);
+                        // The third homogeneous coordinate of K x is the camera-space depth.
+                        let z2 = a2[2] * ds + to_ref.b[2];
+                        let ok = hit && z2 > 1e-9;
+                        let inv = 1.0 / if ok { z2 } else { 1.0 };
+                        let u2 = (a2[0] * ds + to_ref.b[0]) * inv;
+                        let v2 = (a2[1] * ds + to_ref.b[1]) * inv;
+                        let pix2 = (u2 - xf).powi(2) + (v2 - yf).powi(2);
+                        out[t] = Trip {
+                            pix2: if ok { pix2 as f32 } else { f32::INFINITY },
+                            rel: ((z2 - d).abs() / d) as f32,
+                            depth: z2 as f32,
+                            su: u as f32,
+                            sv: v as f32,
+                        };
+                    }
                 }
             }
-            colour[y * w + x] = c.map(|v| v / n);
-            support[y * w + x] = n as u32;
+            for ty in 0..th {
+                for tx in 0..tw {
+                    let t = ty * TILE_W + tx;
+                    if !active[t] {
+                        continue;
+                    }
+                    let count = |pix2: f32, rel: f32| {
+                        (0..ns)
+                            .filter(|&k| {
+                                let r = &trips[k * tile + t];
+                                r.pix2 < pix2 && r.rel < rel
+                            })
+                            .count()
+                    };
+                    // The thresholds a pixel passes at: fixed, or the tightest dynamic level that has its count.
+                    let Some(&(pix_thr, rel_thr, _)) =
+                        levels.iter().find(|&&(p, r, n)| count(p, r) >= n)
+                    else {
+                        continue;
+                    };
+                    stats.geometric += 1;
+                    let i = (y0 + ty) * w + x0 + tx;
+                    let d = depth[i] as f64;
+                    let px = &ref_rgb[3 * i..3 * i + 3];
+                    let mut c = [px[0] as f64, px[1] as f64, px[2] as f64];
+                    let mut sum = d;
+                    let mut n = 1.0;
+                    for k in 0..ns {
+                        let r = &trips[k * tile + t];
+                        if r.pix2 < pix_thr && r.rel < rel_thr {
+                            sum += r.depth as f64;
+                            n += 1.0;
+                            let img = &sources[k].image;
+                            let s = sample_rgb_nearest(
+                                img.as_raw(),
+                                img.width() as usize,
+                                img.height() as usize,
+                                r.su as f64,
+                                r.sv as f64,
+                            );
+                            for a in 0..3 {
+                                c[a] += s[a];
+                            }
+                        }
+                    }
+                    fused.data[i] = (sum / n) as f32;
+                    colour[i] = c.map(|v| v / n);
+                    support[i] = n as u32;
+                }
+            }
         }
     }
     for y in 0..h {
@@ -193,4 +339,33 @@ pub fn check_view(
     }
     let kept = fused.data.iter().map(|&d| d > 0.0).collect();
     (cloud, stats, kept)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn fast_remap_matches_the_tap_version_everywhere() {
+        let (w, h) = (7usize, 5usize);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let data: Vec<f32> = (0..w * h).map(|_| rng.random_range(1.0..2.0)).collect();
+        let map = FloatImage::from_vec(w, h, data.clone());
+        for _ in 0..20_000 {
+            let u = rng.random_range(-2.0..w as f64 + 1.0);
+            let v = rng.random_range(-2.0..h as f64 + 1.0);
+            let a = remap_linear(&map, u, v);
+            let b = remap_fast(&data, w, h, u, v);
+            assert!((a - b).abs() < 1e-6, "({u}, {v}): {a} vs {b}");
+        }
+        for (u, v) in [(0.0, 0.0), (6.0, 4.0), (-1.0, 2.0), (6.5, 4.5)] {
+            assert!((remap_linear(&map, u, v) - remap_fast(&data, w, h, u, v)).abs() < 1e-6);
+        }
+        assert_eq!(
+            remap_fast(&data, w, h, f64::NAN, 1.0),
+            0.0,
+            "NaN samples nothing"
+        );
+    }
 }

@@ -336,26 +336,46 @@ pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
     }
     header += "end_header\n";
     write_atomic(path, |w| {
+        use rayon::prelude::*;
         use std::io::Write;
         w.write_all(header.as_bytes())?;
-        let mut rec = Vec::with_capacity(64);
-        for i in 0..cloud.len() {
-            rec.clear();
-            for v in cloud.positions[i] {
-                rec.extend_from_slice(&(v as f32).to_le_bytes());
-            }
-            if let Some(n) = &cloud.normals {
-                for v in n[i] {
-                    rec.extend_from_slice(&v.to_le_bytes());
+        // Records are encoded in parallel, a batch of chunks at a time (bounded memory), then written in order.
+        const CHUNK: usize = 1 << 15;
+        const BATCH: usize = 64;
+        let encode = |range: std::ops::Range<usize>| -> Vec<u8> {
+            let mut buf = Vec::with_capacity(range.len() * 32);
+            for i in range {
+                for v in cloud.positions[i] {
+                    buf.extend_from_slice(&(v as f32).to_le_bytes());
+                }
+                if let Some(n) = &cloud.normals {
+                    for v in n[i] {
+                        buf.extend_from_slice(&v.to_le_bytes());
+                    }
+                }
+                if let Some(c) = &cloud.colors {
+                    buf.extend_from_slice(&c[i]);
+                }
+                for (_, e) in &cloud.extras {
+                    buf.extend_from_slice(&e[i].to_le_bytes());
                 }
             }
-            if let Some(c) = &cloud.colors {
-                rec.extend_from_slice(&c[i]);
+            buf
+        };
+        let n = cloud.len();
+        let mut start = 0;
+        while start < n {
+            let end = (start + CHUNK * BATCH).min(n);
+            let chunks: Vec<Vec<u8>> = (start..end)
+                .step_by(CHUNK)
+                .collect::<Vec<_>>()
+                .into_par_iter()
+                .map(|s| encode(s..(s + CHUNK).min(end)))
+                .collect();
+            for c in chunks {
+                w.write_all(&c)?;
             }
-            for (_, e) in &cloud.extras {
-                rec.extend_from_slice(&e[i].to_le_bytes());
-            }
-            w.write_all(&rec)?;
+            start = end;
         }
         Ok(())
     })
