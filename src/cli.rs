@@ -404,6 +404,7 @@ fn score_command(kind: ScoreKind) -> Result<()> {
             out,
         } => {
             let start = std::time::Instant::now();
+            let t0 = std::time::Instant::now();
             let pred_cloud = read_ply(&pred)?;
             check_cloud(&pred_cloud, &pred, "predicted")?;
             let (gt_path, obs_path, plane_path) = match (&dtu_root, scan, &gt) {
@@ -455,7 +456,9 @@ fn score_command(kind: ScoreKind) -> Result<()> {
                 seed,
                 ..Default::default()
             };
+            log::info!("read in {:.2} s", t0.elapsed().as_secs_f64());
             let d = dtu::score(&points, &gt_cloud.positions, &masks, &params);
+            log::info!("scored at {:.2} s", t0.elapsed().as_secs_f64());
             if d.scores.accuracy_points == 0 {
                 log::warn!(
                     "no predicted point lies inside the mask/box: accuracy is undefined (NaN)"
@@ -498,6 +501,7 @@ fn score_command(kind: ScoreKind) -> Result<()> {
             if !(tau > 0.0) {
                 return Err(Error::Config("--tau must be positive".into()));
             }
+            let t0 = std::time::Instant::now();
             let p = read_ply(&pred)?;
             check_cloud(&p, &pred, "predicted")?;
             let g = read_ply(&gt)?;
@@ -511,7 +515,9 @@ fn score_command(kind: ScoreKind) -> Result<()> {
                 m = tnt::refine_alignment(&p.positions, &g.positions, &m, tau);
             }
             let aligned = tnt::transform(&p.positions, &m);
+            log::info!("read in {:.2} s", t0.elapsed().as_secs_f64());
             let d = tnt::score(&aligned, &g.positions, tau, crop.as_ref(), !no_downsample);
+            log::info!("scored at {:.2} s", t0.elapsed().as_secs_f64());
             std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
             report::write_tnt_clouds(&out, &d)?;
             let s = &d.scores;

@@ -141,6 +141,7 @@ fn round_half_even(x: f64) -> f64 {
 }
 
 pub fn score(pred: &[[f64; 3]], gt: &[[f64; 3]], masks: &DtuMasks, p: &DtuParams) -> DtuDetail {
+    let clock = std::time::Instant::now();
     let down = radius_downsample(pred, p.downsample, p.seed);
     let bb = masks.obs.as_ref().map(|o| o.bb).or(masks.bbox);
     let in_box: Vec<bool> = down
@@ -182,10 +183,15 @@ pub fn score(pred: &[[f64; 3]], gt: &[[f64; 3]], masks: &DtuMasks, p: &DtuParams
             .collect(),
         None => gt.to_vec(),
     };
+    log::debug!(
+        "dtu: downsampled and masked at {:.2} s",
+        clock.elapsed().as_secs_f64()
+    );
     let gt_index = PointIndex::new(gt);
     let d2s = gt_index.distances(&data_obs);
     let pred_index = PointIndex::new(&data_in);
     let s2d = pred_index.distances(&gt_above);
+    log::debug!("dtu: distances at {:.2} s", clock.elapsed().as_secs_f64());
     let (acc, n_acc) = mean_below(&d2s, p.max_dist);
     let (comp, n_comp) = mean_below(&s2d, p.max_dist);
     let mut pred_dist = vec![None; down.len()];

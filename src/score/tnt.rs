@@ -7,7 +7,6 @@ use crate::error::{Error, Result};
 use crate::nn::PointIndex;
 use nalgebra::{Matrix3, Matrix4, Vector3};
 use serde::Serialize;
-use std::collections::HashMap;
 use std::path::Path;
 
 /// The official crop volume (open3d's SelectionPolygonVolume json).
@@ -107,6 +106,7 @@ pub fn transform(points: &[[f64; 3]], m: &Matrix4<f64>) -> Vec<[f64; 3]> {
 
 /// open3d's VoxelDownSample: cells of size `v` from (min corner - v/2), each replaced by the mean of its points.
 pub fn voxel_downsample(points: &[[f64; 3]], v: f64) -> Vec<[f64; 3]> {
+    use rayon::prelude::*;
     if points.is_empty() || v <= 0.0 {
         return points.to_vec();
     }
@@ -117,24 +117,39 @@ pub fn voxel_downsample(points: &[[f64; 3]], v: f64) -> Vec<[f64; 3]> {
         }
     }
     let origin = lo.map(|x| x - 0.5 * v);
-    let mut cells: HashMap<[i64; 3], ([f64; 3], usize)> = HashMap::new();
-    for p in points {
-        let key = [0, 1, 2].map(|a| ((p[a] - origin[a]) / v).floor() as i64);
-        let e = cells.entry(key).or_insert(([0.0; 3], 0));
-        for a in 0..3 {
-            e.0[a] += p[a];
-        }
-        e.1 += 1;
-    }
-    let mut out: Vec<([i64; 3], [f64; 3])> = cells
-        .into_iter()
-        .map(|(k, (s, n))| (k, s.map(|x| x / n as f64)))
+    // Cell keys in parallel, a stable sort by key (a cell's points stay in input order, so the sums are
+    // accumulated in open3d's order), then one mean per run of equal keys; cells come out in key order.
+    let mut keyed: Vec<([i64; 3], usize)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            (
+                [0, 1, 2].map(|a| ((p[a] - origin[a]) / v).floor() as i64),
+                i,
+            )
+        })
         .collect();
-    out.sort_by_key(|a| a.0);
-    out.into_iter().map(|(_, p)| p).collect()
+    keyed.par_sort_by_key(|k| k.0);
+    let mut out = Vec::new();
+    let mut start = 0;
+    while start < keyed.len() {
+        let mut end = start + 1;
+        while end < keyed.len() && keyed[end].0 == keyed[start].0 {
+            end += 1;
+        }
+        let mut sum = [0.0; 3];
+        for &(_, i) in &keyed[start..end] {
+            for a in 0..3 {
+                sum[a] += points[i][a];
+            }
+        }
+        let n = (end - start) as f64;
+        out.push(sum.map(|x| x / n));
+        start = end;
+    }
+    out
 }
 
-/// Point-to-point ICP with scale (Umeyama): returns the transform that maps `src` onto `dst`.
 pub fn icp_with_scale(
     src: &[[f64; 3]],
     dst: &[[f64; 3]],
@@ -243,6 +258,7 @@ pub fn score(
     crop: Option<&CropVolume>,
     downsample: bool,
 ) -> TntDetail {
+    let clock = std::time::Instant::now();
     let cut = |pts: &[[f64; 3]]| -> Vec<[f64; 3]> {
         match crop {
             Some(c) => pts.iter().filter(|p| c.contains(p)).copied().collect(),
@@ -258,8 +274,13 @@ pub fn score(
     } else {
         (p, g)
     };
+    log::debug!(
+        "tnt: cropped and downsampled at {:.2} s",
+        clock.elapsed().as_secs_f64()
+    );
     let d_pred = PointIndex::new(&g).distances(&p);
     let d_gt = PointIndex::new(&p).distances(&g);
+    log::debug!("tnt: distances at {:.2} s", clock.elapsed().as_secs_f64());
     let share = |d: &[f64], t: f64| {
         if d.is_empty() {
             0.0
