@@ -456,9 +456,9 @@ fn score_command(kind: ScoreKind) -> Result<()> {
                 seed,
                 ..Default::default()
             };
-            log::info!("read in {:.2} s", t0.elapsed().as_secs_f64());
+            log::debug!("read in {:.2} s", t0.elapsed().as_secs_f64());
             let d = dtu::score(&points, &gt_cloud.positions, &masks, &params);
-            log::info!("scored at {:.2} s", t0.elapsed().as_secs_f64());
+            log::debug!("scored at {:.2} s", t0.elapsed().as_secs_f64());
             if d.scores.accuracy_points == 0 {
                 log::warn!(
                     "no predicted point lies inside the mask/box: accuracy is undefined (NaN)"
@@ -515,9 +515,9 @@ fn score_command(kind: ScoreKind) -> Result<()> {
                 m = tnt::refine_alignment(&p.positions, &g.positions, &m, tau);
             }
             let aligned = tnt::transform(&p.positions, &m);
-            log::info!("read in {:.2} s", t0.elapsed().as_secs_f64());
+            log::debug!("read in {:.2} s", t0.elapsed().as_secs_f64());
             let d = tnt::score(&aligned, &g.positions, tau, crop.as_ref(), !no_downsample);
-            log::info!("scored at {:.2} s", t0.elapsed().as_secs_f64());
+            log::debug!("scored at {:.2} s", t0.elapsed().as_secs_f64());
             std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
             report::write_tnt_clouds(&out, &d)?;
             let s = &d.scores;

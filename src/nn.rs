@@ -93,6 +93,36 @@ impl PointIndex {
     }
 }
 
+impl PointIndex {
+    /// Nearest-neighbour distance for every query where it is below `bound`, `f64::INFINITY` elsewhere: the searches
+    /// of far queries (outliers, holes) stop at the bound instead of visiting half the tree.
+    pub fn distances_within(&self, queries: &[[f64; 3]], bound: f64) -> Vec<f64> {
+        if self.len == 0 {
+            return vec![f64::INFINITY; queries.len()];
+        }
+        let one = std::num::NonZero::new(1usize).expect("1 is not 0");
+        let order = morton_order(queries);
+        let found: Vec<f64> = order
+            .par_iter()
+            .map(|&i| {
+                self.tree
+                    .query(&rotate(&queries[i]))
+                    .nearest_n::<SquaredEuclidean<f64>>(one)
+                    .within(bound * bound)
+                    .exclusive_boundaries()
+                    .execute()
+                    .first()
+                    .map_or(f64::INFINITY, |n| n.distance.sqrt())
+            })
+            .collect();
+        let mut out = vec![0.0; queries.len()];
+        for (&i, d) in order.iter().zip(found) {
+            out[i] = d;
+        }
+        out
+    }
+}
+
 /// Spreads the low 21 bits of `v` to every third bit (the Morton interleave of one axis).
 fn spread3(v: u64) -> u64 {
     let mut x = v & 0x1f_ffff;

@@ -188,9 +188,10 @@ pub fn score(pred: &[[f64; 3]], gt: &[[f64; 3]], masks: &DtuMasks, p: &DtuParams
         clock.elapsed().as_secs_f64()
     );
     let gt_index = PointIndex::new(gt);
-    let d2s = gt_index.distances(&data_obs);
+    // Distances at or beyond max_dist are dropped by the protocol (and coloured alike): bounded searches suffice.
+    let d2s = gt_index.distances_within(&data_obs, p.max_dist);
     let pred_index = PointIndex::new(&data_in);
-    let s2d = pred_index.distances(&gt_above);
+    let s2d = pred_index.distances_within(&gt_above, p.max_dist);
     log::debug!("dtu: distances at {:.2} s", clock.elapsed().as_secs_f64());
     let (acc, n_acc) = mean_below(&d2s, p.max_dist);
     let (comp, n_comp) = mean_below(&s2d, p.max_dist);

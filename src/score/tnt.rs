@@ -278,8 +278,9 @@ pub fn score(
         "tnt: cropped and downsampled at {:.2} s",
         clock.elapsed().as_secs_f64()
     );
-    let d_pred = PointIndex::new(&g).distances(&p);
-    let d_gt = PointIndex::new(&p).distances(&g);
+    // Every output (P/R, curves to 5 tau, clouds saturating at 3 tau) only needs distances below 5 tau.
+    let d_pred = PointIndex::new(&g).distances_within(&p, 5.0 * tau);
+    let d_gt = PointIndex::new(&p).distances_within(&g, 5.0 * tau);
     log::debug!("tnt: distances at {:.2} s", clock.elapsed().as_secs_f64());
     let share = |d: &[f64], t: f64| {
         if d.is_empty() {
