@@ -169,6 +169,9 @@ enum Command {
         /// Write the tables here as JSON.
         #[arg(short, long)]
         out: Option<PathBuf>,
+        /// pipeline.toml whose [depth] settings to evaluate with (default: the built-in defaults).
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// Benchmarks measured in one process (medians of several runs, peak RSS).
     Bench {
@@ -975,9 +978,10 @@ pub fn run() -> Result<()> {
             size,
             views,
             out,
+            config,
         } => {
             use msder::mvs::eval::{eval_generated, eval_stereo};
-            let cfg = PipelineConfig::default();
+            let cfg = PipelineConfig::load_or_default(config.as_deref())?;
             let src = model.map(ModelSource::File).unwrap_or(ModelSource::Shipped);
             let (weights, _, name) = src.load()?;
             weights.check_architecture(&cfg.depth.architecture, std::path::Path::new(&name))?;

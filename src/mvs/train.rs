@@ -392,7 +392,23 @@ pub fn train(
     }
     let mut meta = HashMap::new();
     meta.insert("msder.train.data".into(), opts.data.clone());
-    meta.insert("msder.train.command".into(), opts.command.clone());
+    // A resumed run keeps the command that started it and records the resuming one beside it.
+    match init
+        .metadata
+        .get("msder.train.command")
+        .filter(|_| opts.resume.is_some())
+    {
+        Some(first) => {
+            meta.insert("msder.train.command".into(), first.clone());
+            meta.insert("msder.train.resumed_with".into(), opts.command.clone());
+        }
+        None => {
+            meta.insert("msder.train.command".into(), opts.command.clone());
+        }
+    }
+    if let Some(p) = &opts.init {
+        meta.insert("msder.train.init".into(), p.display().to_string());
+    }
     meta.insert(
         "msder.train.options".into(),
         serde_json::to_string(opts).unwrap_or_default(),
@@ -420,6 +436,20 @@ pub fn train(
     }
     let loss_weights = LossWeights::default();
     let started = std::time::Instant::now();
+    // A resumed run's CSV continues the clock of the run it resumes (the last line's seconds).
+    let seconds_before: f64 = if start_step > 0 {
+        std::fs::read_to_string(&csv)
+            .ok()
+            .and_then(|t| {
+                t.lines()
+                    .last()
+                    .and_then(|l| l.rsplit(',').next())
+                    .and_then(|v| v.trim().parse().ok())
+            })
+            .unwrap_or(0.0)
+    } else {
+        0.0
+    };
     let mut recent = Vec::new();
     let mut history: Vec<(f64, f64, f64)> = Vec::new();
     let mut last = (f64::NAN, f64::NAN);
@@ -480,7 +510,7 @@ pub fn train(
                 done / opts.steps_per_epoch,
                 last.0,
                 last.1,
-                started.elapsed().as_secs_f64()
+                seconds_before + started.elapsed().as_secs_f64()
             );
             let mut text = std::fs::read_to_string(&csv).unwrap_or_default();
             text += &line;
