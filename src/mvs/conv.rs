@@ -1,10 +1,13 @@
-//! A faster CPU conv2d for candle: im2col as a CustomOp (its backward is col2im), with the products done by
-//! candle's gemm-backed matmul (weight x columns, so the output needs no transpose), so forward and both gradients are gemms instead of candle's slow conv backward
-//! (conv_transpose2d). Weights keep candle_nn's names and shapes (`weight` (O, C, k, k), `bias` (O)), so model
-//! files do not depend on which convolution ran. `set_stock_conv(true)` (or `MSDER_STOCK_CONV=1`) switches the
-//! network back to candle's conv2d, for checking and for devices other than the CPU.
+//! A faster CPU conv2d for candle: a CustomOp2 (input, weight) that works tile by tile (a few output rows of one
+//! image): the tile's im2col columns are built in cache and multiplied with the gemm crate (the one candle uses),
+//! straight into the NCHW output; the backward pass rebuilds each tile's columns and does both gradient gemms
+//! (weight: dy x cols^T, input: W^T x dy then col2im) in the same pass, so no (B, C*k*k, H*W) column tensor is ever
+//! materialised and nothing goes through candle's slow conv backward (conv_transpose2d). Weights keep candle_nn's
+//! names and shapes (`weight` (O, C, k, k), `bias` (O)), so model files do not depend on which convolution ran.
+//! `set_stock_conv(true)` (or `MSDER_STOCK_CONV=1`) switches the network back to candle's conv2d, for checking and
+//! for devices other than the CPU.
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Module, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -28,16 +31,31 @@ pub fn stock_conv() -> bool {
     }
 }
 
-/// Patches of a (B, C, H, W) input laid out as (B, C*k*k, Ho*Wo): row (c, ky, kx) is the input plane c shifted
-/// by (ky, kx) and strided, zero outside the padded image. With this layout the rows are built from contiguous
-/// runs of the input, and `weight (O, C*k*k) x cols` lands directly in (B, O, Ho*Wo), the output layout.
-pub struct Im2Col {
+/// The geometry of one convolution: kernel, stride, zero padding (dilation 1, one group).
+#[derive(Clone, Copy, Debug)]
+pub struct TiledConv {
     pub k: usize,
     pub stride: usize,
     pub padding: usize,
 }
 
-impl Im2Col {
+/// Output pixels per tile: the columns of a tile (C*k*k x pixels) stay in L2 for the network's channel counts.
+const TILE_PIXELS: usize = 2048;
+
+/// A raw pointer shared by tiles that write disjoint parts of one buffer.
+#[derive(Clone, Copy)]
+struct SharedMut(*mut f32);
+unsafe impl Send for SharedMut {}
+unsafe impl Sync for SharedMut {}
+
+impl SharedMut {
+    /// Through a method, so closures capture the Send + Sync wrapper and not the bare pointer field.
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+impl TiledConv {
     pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
         (
             (h + 2 * self.padding - self.k) / self.stride + 1,
@@ -53,79 +71,312 @@ impl Im2Col {
         let hi = ((w as i64 - 1 + p - kx as i64).div_euclid(s) + 1).clamp(0, wo as i64);
         (lo.min(wo as i64) as usize, hi.max(lo) as usize)
     }
+
+    /// Output rows per tile: about TILE_PIXELS pixels, and at least enough rows that tiles two apart never touch
+    /// the same input rows (the backward pass scatters even tiles, then odd ones).
+    fn tile_rows(&self, wo: usize, ho: usize) -> usize {
+        let min_rows = self.k.div_ceil(self.stride).max(1);
+        TILE_PIXELS.div_ceil(wo.max(1)).max(min_rows).min(ho.max(1))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    /// The columns of output rows oy0..oy1 of one image plane set `x` (C, H, W): row (c, ky, kx), column = pixel.
+    fn build_cols(
+        &self,
+        x: &[f32],
+        c: usize,
+        h: usize,
+        w: usize,
+        wo: usize,
+        rows: (usize, usize),
+        cols: &mut [f32],
+    ) {
+        let (k, kk) = (self.k, self.k * self.k);
+        let t = (rows.1 - rows.0) * wo;
+        for r in 0..c * kk {
+            let (ci, ky, kx) = (r / kk, (r % kk) / k, r % k);
+            let plane = &x[ci * h * w..(ci + 1) * h * w];
+            let (x0, x1) = self.valid_cols(kx, w, wo);
+            let dst_row = &mut cols[r * t..(r + 1) * t];
+            for (j, oy) in (rows.0..rows.1).enumerate() {
+                let d = &mut dst_row[j * wo..(j + 1) * wo];
+                let iy = (oy * self.stride + ky) as i64 - self.padding as i64;
+                if iy < 0 || iy as usize >= h {
+                    d.fill(0.0);
+                    continue;
+                }
+                let src = &plane[iy as usize * w..(iy as usize + 1) * w];
+                d[..x0].fill(0.0);
+                d[x1..].fill(0.0);
+                if self.stride == 1 {
+                    let off = x0 + kx - self.padding;
+                    d[x0..x1].copy_from_slice(&src[off..off + (x1 - x0)]);
+                } else {
+                    for ox in x0..x1 {
+                        d[ox] = src[ox * self.stride + kx - self.padding];
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds the column gradients of output rows `rows` into the input gradient `gx` (C, H, W) of one image.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn scatter_cols(
+        &self,
+        gcols: &[f32],
+        gx: *mut f32,
+        c: usize,
+        h: usize,
+        w: usize,
+        wo: usize,
+        rows: (usize, usize),
+    ) {
+        let (k, kk) = (self.k, self.k * self.k);
+        let t = (rows.1 - rows.0) * wo;
+        for r in 0..c * kk {
+            let (ci, ky, kx) = (r / kk, (r % kk) / k, r % k);
+            let (x0, x1) = self.valid_cols(kx, w, wo);
+            let src_row = &gcols[r * t..(r + 1) * t];
+            for (j, oy) in (rows.0..rows.1).enumerate() {
+                let iy = (oy * self.stride + ky) as i64 - self.padding as i64;
+                if iy < 0 || iy as usize >= h {
+                    continue;
+                }
+                let dst = gx.add(ci * h * w + iy as usize * w);
+                let src = &src_row[j * wo..(j + 1) * wo];
+                for ox in x0..x1 {
+                    *dst.add(ox * self.stride + kx - self.padding) += src[ox];
+                }
+            }
+        }
+    }
+
+    /// The tiles (image, first output row, end row) of a (B, ., Ho, Wo) output.
+    fn tiles(&self, b: usize, ho: usize, wo: usize) -> Vec<(usize, usize, usize)> {
+        let rows = self.tile_rows(wo, ho);
+        (0..b)
+            .flat_map(|bi| {
+                (0..ho)
+                    .step_by(rows)
+                    .map(move |r| (bi, r, (r + rows).min(ho)))
+            })
+            .collect()
+    }
 }
 
-impl CustomOp1 for Im2Col {
+fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    match l.contiguous_offsets() {
+        Some((a, e)) => Ok(&s.as_slice::<f32>()?[a..e]),
+        None => candle_core::bail!("conv: {what} must be contiguous"),
+    }
+}
+
+impl CustomOp2 for TiledConv {
     fn name(&self) -> &'static str {
-        "msder-im2col"
+        "msder-tiled-conv2d"
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (b, c, h, w) = l.shape().dims4()?;
-        let x = match l.contiguous_offsets() {
-            Some((a, e)) => &s.as_slice::<f32>()?[a..e],
-            None => candle_core::bail!("im2col: input must be contiguous"),
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = xl.shape().dims4()?;
+        let (o, wc, k, k2) = wl.shape().dims4()?;
+        if wc != c || k != self.k || k2 != self.k {
+            candle_core::bail!(
+                "conv: weight {:?} does not fit input {:?}",
+                wl.shape(),
+                xl.shape()
+            );
+        }
+        let x = slice_of(xs, xl, "input")?;
+        let wt = slice_of(ws, wl, "weight")?;
+        let (ho, wo) = self.out_size(h, w);
+        let (ckk, hw) = (c * k * k, ho * wo);
+        let mut y = vec![0f32; b * o * hw];
+        let yp = SharedMut(y.as_mut_ptr());
+        self.tiles(b, ho, wo)
+            .into_par_iter()
+            .for_each_init(Vec::new, |cols, (bi, r0, r1)| {
+                let t = (r1 - r0) * wo;
+                cols.resize(ckk * t, 0.0);
+                self.build_cols(
+                    &x[bi * c * h * w..(bi + 1) * c * h * w],
+                    c,
+                    h,
+                    w,
+                    wo,
+                    (r0, r1),
+                    cols,
+                );
+                // y[bi, o, r0*wo + i] (t x O) = cols^T (t x CKK) x W^T (CKK x O); tiles write disjoint pixels.
+                unsafe {
+                    gemm::gemm(
+                        t,
+                        o,
+                        ckk,
+                        yp.get().add(bi * o * hw + r0 * wo),
+                        hw as isize,
+                        1,
+                        false,
+                        cols.as_ptr(),
+                        t as isize,
+                        1,
+                        wt.as_ptr(),
+                        ckk as isize,
+                        1,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+            });
+        Ok((CpuStorage::F32(y), Shape::from((b, o, ho, wo))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wt: &Tensor,
+        _y: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (b, c, h, w) = x.dims4()?;
+        let (o, _, k, _) = wt.dims4()?;
+        let (ho, wo) = self.out_size(h, w);
+        let (ckk, hw) = (c * k * k, ho * wo);
+        // Read the CPU buffers in place (x and dy are large: copying them would cost as much as a gemm).
+        let (x, wt, gy) = (x.contiguous()?, wt.contiguous()?, gy.contiguous()?);
+        let (xs, xl) = x.storage_and_layout();
+        let (ws, wl) = wt.storage_and_layout();
+        let (gs, gl) = gy.storage_and_layout();
+        let (
+            candle_core::Storage::Cpu(xs),
+            candle_core::Storage::Cpu(ws),
+            candle_core::Storage::Cpu(gs),
+        ) = (&*xs, &*ws, &*gs)
+        else {
+            candle_core::bail!("conv: the tiled convolution runs on the CPU only");
         };
-        let (ho, wo) = self.out_size(h, w);
-        let (k, kk) = (self.k, self.k * self.k);
-        let mut out = vec![0f32; b * c * kk * ho * wo];
-        out.par_chunks_mut(ho * wo)
-            .enumerate()
-            .for_each(|(row, dst)| {
-                let (bi, r) = (row / (c * kk), row % (c * kk));
-                let (ci, ky, kx) = (r / kk, (r % kk) / k, r % k);
-                let plane = &x[(bi * c + ci) * h * w..(bi * c + ci + 1) * h * w];
-                let (x0, x1) = self.valid_cols(kx, w, wo);
-                for oy in 0..ho {
-                    let iy = (oy * self.stride + ky) as i64 - self.padding as i64;
-                    if iy < 0 || iy as usize >= h {
-                        continue;
-                    }
-                    let src = &plane[iy as usize * w..(iy as usize + 1) * w];
-                    let d = &mut dst[oy * wo..(oy + 1) * wo];
-                    if self.stride == 1 {
-                        let off = x0 + kx - self.padding;
-                        d[x0..x1].copy_from_slice(&src[off..off + (x1 - x0)]);
-                    } else {
-                        for ox in x0..x1 {
-                            d[ox] = src[ox * self.stride + kx - self.padding];
-                        }
-                    }
-                }
-            });
-        Ok((CpuStorage::F32(out), Shape::from((b, c * kk, ho * wo))))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let (b, c, h, w) = arg.dims4()?;
-        let (ho, wo) = self.out_size(h, w);
-        let (k, kk) = (self.k, self.k * self.k);
-        let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let xv = slice_of(xs, xl, "input")?;
+        let wv = slice_of(ws, wl, "weight")?;
+        let gyv = slice_of(gs, gl, "output gradient")?;
         let mut gx = vec![0f32; b * c * h * w];
-        // col2im: each (batch, channel) plane is owned by one task and gathers its k*k shifted rows.
-        gx.par_chunks_mut(h * w)
-            .enumerate()
-            .for_each(|(plane_idx, gp)| {
-                let (bi, ci) = (plane_idx / c, plane_idx % c);
-                for ky in 0..k {
-                    for kx in 0..k {
-                        let row = &g[((bi * c + ci) * kk + ky * k + kx) * ho * wo..][..ho * wo];
-                        let (x0, x1) = self.valid_cols(kx, w, wo);
-                        for oy in 0..ho {
-                            let iy = (oy * self.stride + ky) as i64 - self.padding as i64;
-                            if iy < 0 || iy as usize >= h {
-                                continue;
-                            }
-                            let dst = &mut gp[iy as usize * w..(iy as usize + 1) * w];
-                            let src = &row[oy * wo..(oy + 1) * wo];
-                            for ox in x0..x1 {
-                                dst[ox * self.stride + kx - self.padding] += src[ox];
-                            }
+        let gxp = SharedMut(gx.as_mut_ptr());
+        let tiles = self.tiles(b, ho, wo);
+        let mut gw = vec![0f32; o * ckk];
+        // Even tiles, then odd: tiles of one parity never scatter into the same input rows.
+        for parity in 0..2 {
+            let mine: Vec<(usize, (usize, usize, usize))> = tiles
+                .iter()
+                .copied()
+                .enumerate()
+                .filter(|(i, t)| {
+                    (i - tiles.iter().position(|u| u.0 == t.0).unwrap_or(0)) % 2 == parity
+                })
+                .collect();
+            let part = mine
+                .into_par_iter()
+                .fold(
+                    || (vec![0f32; o * ckk], Vec::new(), Vec::new()),
+                    |(mut gw_part, mut cols, mut gcols), (_, (bi, r0, r1))| {
+                        let t = (r1 - r0) * wo;
+                        cols.resize(ckk * t, 0.0);
+                        gcols.resize(ckk * t, 0.0);
+                        self.build_cols(
+                            &xv[bi * c * h * w..(bi + 1) * c * h * w],
+                            c,
+                            h,
+                            w,
+                            wo,
+                            (r0, r1),
+                            &mut cols,
+                        );
+                        let gyt = gyv[bi * o * hw + r0 * wo..].as_ptr();
+                        unsafe {
+                            // gW (O x CKK) += dy (O x t) x cols^T (t x CKK).
+                            gemm::gemm(
+                                o,
+                                ckk,
+                                t,
+                                gw_part.as_mut_ptr(),
+                                1,
+                                ckk as isize,
+                                true,
+                                gyt,
+                                1,
+                                hw as isize,
+                                cols.as_ptr(),
+                                t as isize,
+                                1,
+                                1.0,
+                                1.0,
+                                false,
+                                false,
+                                false,
+                                gemm::Parallelism::None,
+                            );
+                            // dcols (CKK x t) = W^T (CKK x O) x dy (O x t), then col2im.
+                            gemm::gemm(
+                                ckk,
+                                t,
+                                o,
+                                gcols.as_mut_ptr(),
+                                1,
+                                t as isize,
+                                false,
+                                wv.as_ptr(),
+                                ckk as isize,
+                                1,
+                                gyt,
+                                1,
+                                hw as isize,
+                                0.0,
+                                1.0,
+                                false,
+                                false,
+                                false,
+                                gemm::Parallelism::None,
+                            );
+                            self.scatter_cols(
+                                &gcols,
+                                gxp.get().add(bi * c * h * w),
+                                c,
+                                h,
+                                w,
+                                wo,
+                                (r0, r1),
+                            );
                         }
-                    }
-                }
-            });
-        Ok(Some(Tensor::from_vec(gx, (b, c, h, w), arg.device())?))
+                        (gw_part, cols, gcols)
+                    },
+                )
+                .map(|(g, _, _)| g)
+                .reduce(
+                    || vec![0f32; o * ckk],
+                    |mut a, b| {
+                        for (x, y) in a.iter_mut().zip(&b) {
+                            *x += y;
+                        }
+                        a
+                    },
+                );
+            for (a, p) in gw.iter_mut().zip(&part) {
+                *a += p;
+            }
+        }
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(gx, (b, c, h, w), dev)?),
+            Some(Tensor::from_vec(gw, (o, c, k, k), dev)?),
+        ))
     }
 }
 
@@ -177,17 +428,14 @@ impl Module for Conv2d {
         if stock_conv() || !x.device().is_cpu() {
             return self.stock.forward(x);
         }
-        let (b, _, h, w) = x.dims4()?;
-        let (o, c, k, _) = self.weight.dims4()?;
-        let op = Im2Col {
+        let (_, _, k, _) = self.weight.dims4()?;
+        let op = TiledConv {
             k,
             stride: self.stride,
             padding: self.padding,
         };
-        let (ho, wo) = op.out_size(h, w);
-        let cols = x.contiguous()?.apply_op1(op)?;
-        let wt = self.weight.reshape((o, c * k * k))?;
-        let y = wt.broadcast_matmul(&cols)?.reshape((b, o, ho, wo))?;
+        let y = x.contiguous()?.apply_op2(&self.weight.contiguous()?, op)?;
+        let o = self.weight.dim(0)?;
         match &self.bias {
             Some(bias) => y.broadcast_add(&bias.reshape((1, o, 1, 1))?),
             None => Ok(y),
@@ -214,6 +462,10 @@ mod tests {
             (2, 5, 3, 8, 10, 3, 2),
             (3, 4, 6, 6, 6, 1, 1),
             (2, 2, 3, 7, 9, 3, 2),
+            // Several tiles per image (TILE_PIXELS = 2048): the tile seams and the even/odd scatter.
+            (2, 3, 4, 50, 90, 3, 1),
+            (1, 4, 5, 121, 83, 3, 2),
+            (1, 2, 3, 9, 700, 3, 1),
         ] {
             let x = Var::from_vec(rand_vec(b * c * h * w, &mut rng), (b, c, h, w), &dev).unwrap();
             let wt = Var::from_vec(rand_vec(o * c * k * k, &mut rng), (o, c, k, k), &dev).unwrap();
