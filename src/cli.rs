@@ -408,8 +408,6 @@ fn score_command(kind: ScoreKind) -> Result<()> {
         } => {
             let start = std::time::Instant::now();
             let t0 = std::time::Instant::now();
-            let pred_cloud = read_ply(&pred)?;
-            check_cloud(&pred_cloud, &pred, "predicted")?;
             let (gt_path, obs_path, plane_path) = match (&dtu_root, scan, &gt) {
                 (Some(root), Some(n), _) => (
                     root.join(format!("Points/stl/stl{n:03}_total.ply")),
@@ -423,7 +421,9 @@ fn score_command(kind: ScoreKind) -> Result<()> {
                     ))
                 }
             };
-            let gt_cloud = read_ply(&gt_path)?;
+            let (pred_cloud, gt_cloud) = rayon::join(|| read_ply(&pred), || read_ply(&gt_path));
+            let (pred_cloud, gt_cloud) = (pred_cloud?, gt_cloud?);
+            check_cloud(&pred_cloud, &pred, "predicted")?;
             check_cloud(&gt_cloud, &gt_path, "ground-truth")?;
             let bbox = match bbox {
                 Some(s) => {
@@ -505,9 +505,9 @@ fn score_command(kind: ScoreKind) -> Result<()> {
                 return Err(Error::Config("--tau must be positive".into()));
             }
             let t0 = std::time::Instant::now();
-            let p = read_ply(&pred)?;
+            let (p, g) = rayon::join(|| read_ply(&pred), || read_ply(&gt));
+            let (p, g) = (p?, g?);
             check_cloud(&p, &pred, "predicted")?;
-            let g = read_ply(&gt)?;
             check_cloud(&g, &gt, "ground-truth")?;
             let crop = crop.as_deref().map(tnt::CropVolume::load).transpose()?;
             let mut m = match &trans {

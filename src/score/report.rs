@@ -33,7 +33,8 @@ fn cloud(points: &[[f64; 3]], colors: Vec<[u8; 3]>, dist: Vec<f32>) -> PointClou
 }
 
 /// DTU clouds: accuracy (prediction: blue = masked out, white to red up to `vis_dist`, green >= max_dist) and
-/// completeness (GT above the plane, same colours).
+/// completeness (GT above the plane, same colours). Their `distance` property saturates at max_dist (the searches
+/// stop there: the protocol drops those points); -1 = masked out. Both files are written at once.
 pub fn write_dtu_clouds(dir: &Path, d: &DtuDetail, vis_dist: f64, max_dist: f64) -> Result<()> {
     let colour = |x: f64| {
         if x >= max_dist {
@@ -50,43 +51,50 @@ pub fn write_dtu_clouds(dir: &Path, d: &DtuDetail, vis_dist: f64, max_dist: f64)
     let acc_dist = d
         .pred_dist
         .iter()
-        .map(|x| x.map_or(-1.0, |v| v as f32))
+        .map(|x| x.map_or(-1.0, |v| v.min(max_dist) as f32))
         .collect();
-    write_ply(
-        &dir.join("accuracy_errors.ply"),
-        &cloud(&d.pred_down, acc_colors, acc_dist),
-    )?;
     let comp_colors = d.gt_dist.iter().map(|&x| colour(x)).collect();
-    write_ply(
-        &dir.join("completeness_errors.ply"),
-        &cloud(
-            &d.gt_above,
-            comp_colors,
-            d.gt_dist.iter().map(|&v| v as f32).collect(),
-        ),
-    )
+    let (a, b) = rayon::join(
+        || {
+            write_ply(
+                &dir.join("accuracy_errors.ply"),
+                &cloud(&d.pred_down, acc_colors, acc_dist),
+            )
+        },
+        || {
+            write_ply(
+                &dir.join("completeness_errors.ply"),
+                &cloud(
+                    &d.gt_above,
+                    comp_colors,
+                    d.gt_dist.iter().map(|&v| v.min(max_dist) as f32).collect(),
+                ),
+            )
+        },
+    );
+    a.and(b)
 }
 
-/// T&T clouds: precision (prediction) and recall (GT) coloured by hot_r of min(d, 3 tau) / (3 tau).
+/// T&T clouds: precision (prediction) and recall (GT) coloured by hot_r of min(d, 3 tau) / (3 tau); the `distance`
+/// property saturates at 5 tau (where the searches stop). Both files are written at once.
 pub fn write_tnt_clouds(dir: &Path, d: &TntDetail) -> Result<()> {
     let tau = d.scores.tau;
     let c = |x: &f64| hot_r(x.min(3.0 * tau) / (3.0 * tau));
-    write_ply(
-        &dir.join("precision_errors.ply"),
-        &cloud(
-            &d.pred,
-            d.pred_dist.iter().map(c).collect(),
-            d.pred_dist.iter().map(|&v| v as f32).collect(),
-        ),
-    )?;
-    write_ply(
-        &dir.join("recall_errors.ply"),
-        &cloud(
-            &d.gt,
-            d.gt_dist.iter().map(c).collect(),
-            d.gt_dist.iter().map(|&v| v as f32).collect(),
-        ),
-    )
+    let write = |name: &str, pts: &[[f64; 3]], dist: &[f64]| {
+        write_ply(
+            &dir.join(name),
+            &cloud(
+                pts,
+                dist.iter().map(c).collect(),
+                dist.iter().map(|&v| v.min(5.0 * tau) as f32).collect(),
+            ),
+        )
+    };
+    let (a, b) = rayon::join(
+        || write("precision_errors.ply", &d.pred, &d.pred_dist),
+        || write("recall_errors.ply", &d.gt, &d.gt_dist),
+    );
+    a.and(b)
 }
 
 /// Cumulative curves: precision in red, recall in blue, x from 0 to the last threshold, y from 0 to 1, a grey
