@@ -407,7 +407,6 @@ fn score_command(kind: ScoreKind) -> Result<()> {
             out,
         } => {
             let start = std::time::Instant::now();
-            let t0 = std::time::Instant::now();
             let (gt_path, obs_path, plane_path) = match (&dtu_root, scan, &gt) {
                 (Some(root), Some(n), _) => (
                     root.join(format!("Points/stl/stl{n:03}_total.ply")),
@@ -459,9 +458,9 @@ fn score_command(kind: ScoreKind) -> Result<()> {
                 seed,
                 ..Default::default()
             };
-            log::debug!("read in {:.2} s", t0.elapsed().as_secs_f64());
+            log::debug!("read in {:.2} s", start.elapsed().as_secs_f64());
             let d = dtu::score(&points, &gt_cloud.positions, &masks, &params);
-            log::debug!("scored at {:.2} s", t0.elapsed().as_secs_f64());
+            log::debug!("scored at {:.2} s", start.elapsed().as_secs_f64());
             if d.scores.accuracy_points == 0 {
                 log::warn!(
                     "no predicted point lies inside the mask/box: accuracy is undefined (NaN)"
@@ -504,7 +503,6 @@ fn score_command(kind: ScoreKind) -> Result<()> {
             if !(tau > 0.0) {
                 return Err(Error::Config("--tau must be positive".into()));
             }
-            let t0 = std::time::Instant::now();
             let (p, g) = rayon::join(|| read_ply(&pred), || read_ply(&gt));
             let (p, g) = (p?, g?);
             check_cloud(&p, &pred, "predicted")?;
@@ -518,9 +516,9 @@ fn score_command(kind: ScoreKind) -> Result<()> {
                 m = tnt::refine_alignment(&p.positions, &g.positions, &m, tau);
             }
             let aligned = tnt::transform(&p.positions, &m);
-            log::debug!("read in {:.2} s", t0.elapsed().as_secs_f64());
+            log::debug!("read in {:.2} s", start.elapsed().as_secs_f64());
             let d = tnt::score(&aligned, &g.positions, tau, crop.as_ref(), !no_downsample);
-            log::debug!("scored at {:.2} s", t0.elapsed().as_secs_f64());
+            log::debug!("scored at {:.2} s", start.elapsed().as_secs_f64());
             std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
             report::write_tnt_clouds(&out, &d)?;
             let s = &d.scores;

@@ -80,20 +80,9 @@ impl PointIndex {
     /// successive descents share the tree's upper levels and leaves in cache (shuffled or scattered queries would
     /// miss on nearly every node); results come back in the input order.
     pub fn distances(&self, queries: &[[f64; 3]]) -> Vec<f64> {
-        let order = morton_order(queries);
-        let found: Vec<f64> = order
-            .par_iter()
-            .map(|&i| self.nearest(&queries[i]).0)
-            .collect();
-        let mut out = vec![0.0; queries.len()];
-        for (&i, d) in order.iter().zip(found) {
-            out[i] = d;
-        }
-        out
+        in_morton_order(queries, |q| self.nearest(q).0)
     }
-}
 
-impl PointIndex {
     /// Nearest-neighbour distance for every query where it is below `bound`, `f64::INFINITY` elsewhere: the searches
     /// of far queries (outliers, holes) stop at the bound instead of visiting half the tree.
     pub fn distances_within(&self, queries: &[[f64; 3]], bound: f64) -> Vec<f64> {
@@ -101,26 +90,28 @@ impl PointIndex {
             return vec![f64::INFINITY; queries.len()];
         }
         let one = std::num::NonZero::new(1usize).expect("1 is not 0");
-        let order = morton_order(queries);
-        let found: Vec<f64> = order
-            .par_iter()
-            .map(|&i| {
-                self.tree
-                    .query(&rotate(&queries[i]))
-                    .nearest_n::<SquaredEuclidean<f64>>(one)
-                    .within(bound * bound)
-                    .exclusive_boundaries()
-                    .execute()
-                    .first()
-                    .map_or(f64::INFINITY, |n| n.distance.sqrt())
-            })
-            .collect();
-        let mut out = vec![0.0; queries.len()];
-        for (&i, d) in order.iter().zip(found) {
-            out[i] = d;
-        }
-        out
+        in_morton_order(queries, |q| {
+            self.tree
+                .query(&rotate(q))
+                .nearest_n::<SquaredEuclidean<f64>>(one)
+                .within(bound * bound)
+                .exclusive_boundaries()
+                .execute()
+                .first()
+                .map_or(f64::INFINITY, |n| n.distance.sqrt())
+        })
     }
+}
+
+/// `f` of every query, evaluated in parallel in Morton order, returned in the input order.
+fn in_morton_order(queries: &[[f64; 3]], f: impl Fn(&[f64; 3]) -> f64 + Sync) -> Vec<f64> {
+    let order = morton_order(queries);
+    let found: Vec<f64> = order.par_iter().map(|&i| f(&queries[i])).collect();
+    let mut out = vec![0.0; queries.len()];
+    for (&i, d) in order.iter().zip(found) {
+        out[i] = d;
+    }
+    out
 }
 
 /// Spreads the low 21 bits of `v` to every third bit (the Morton interleave of one axis).

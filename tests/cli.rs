@@ -1,5 +1,7 @@
 //! The command line: every subcommand is listed, synth works, bad input exits non-zero with the file named.
 
+mod common;
+
 use std::process::Command;
 
 fn msder() -> Command {
@@ -29,28 +31,18 @@ fn help_lists_every_subcommand() {
 fn synth_writes_a_loadable_scene_and_bad_input_fails_cleanly() {
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("s");
-    let st = msder()
-        .args(["synth", "--out"])
-        .arg(&out)
-        .args([
-            "--preset",
-            "ring",
-            "--views",
-            "3",
-            "--size",
-            "96x64",
-            "--seed",
-            "2",
-            "--gt-spacing",
-            "4",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    common::run_ok(msder().args(["synth", "--out"]).arg(&out).args([
+        "--preset",
+        "ring",
+        "--views",
+        "3",
+        "--size",
+        "96x64",
+        "--seed",
+        "2",
+        "--gt-spacing",
+        "4",
+    ]));
     assert!(out.join("cams/00000002_cam.txt").is_file() && out.join("gt_points.ply").is_file());
     let bad = msder()
         .args(["synth", "--size", "12by3", "--out"])

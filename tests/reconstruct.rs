@@ -33,18 +33,13 @@ fn reconstruct_and_score_a_generated_scene() {
     let d = tempfile::tempdir().unwrap();
     let root = small_scene(d.path(), 6, (320, 256), 41);
     let run = d.path().join("run");
-    let st = msder()
-        .arg("reconstruct")
-        .arg(&root)
-        .arg("-o")
-        .arg(&run)
-        .arg("--quiet")
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
+    common::run_ok(
+        msder()
+            .arg("reconstruct")
+            .arg(&root)
+            .arg("-o")
+            .arg(&run)
+            .arg("--quiet"),
     );
     for f in [
         "pair.txt",
@@ -85,8 +80,7 @@ fn reconstruct_and_score_a_generated_scene() {
         s.accuracy,
         s.completeness
     );
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    let report = common::read_json(&run.join("run.json"));
     assert_eq!(report["points"].as_u64(), Some(fused.len() as u64));
     assert_eq!(report["views_inferred"].as_array().unwrap().len(), 6);
     // A second run reuses every view.
@@ -99,8 +93,7 @@ fn reconstruct_and_score_a_generated_scene() {
         .output()
         .unwrap();
     assert!(st.status.success());
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    let report = common::read_json(&run.join("run.json"));
     assert_eq!(report["views_reused"].as_array().unwrap().len(), 6);
 }
 
@@ -109,18 +102,13 @@ fn killed_run_resumes_to_the_same_cloud() {
     let d = tempfile::tempdir().unwrap();
     let root = small_scene(d.path(), 6, (160, 128), 42);
     let full = d.path().join("full");
-    let st = msder()
-        .arg("reconstruct")
-        .arg(&root)
-        .arg("-o")
-        .arg(&full)
-        .arg("--quiet")
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
+    common::run_ok(
+        msder()
+            .arg("reconstruct")
+            .arg(&root)
+            .arg("-o")
+            .arg(&full)
+            .arg("--quiet"),
     );
     let part = d.path().join("part");
     let mut child = msder()
@@ -149,21 +137,15 @@ fn killed_run_resumes_to_the_same_cloud() {
         "the run finished before it was killed"
     );
     // No temporary or half-written files are mistaken for outputs; rerun finishes the job.
-    let st = msder()
-        .arg("reconstruct")
-        .arg(&root)
-        .arg("-o")
-        .arg(&part)
-        .arg("--quiet")
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
+    common::run_ok(
+        msder()
+            .arg("reconstruct")
+            .arg(&root)
+            .arg("-o")
+            .arg(&part)
+            .arg("--quiet"),
     );
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(part.join("run.json")).unwrap()).unwrap();
+    let report = common::read_json(&part.join("run.json"));
     assert!(!report["views_reused"].as_array().unwrap().is_empty());
     assert_eq!(
         std::fs::read(full.join("fused.ply")).unwrap(),

@@ -1,5 +1,7 @@
 //! Scoring on clouds with known answers, the CLI outputs, and bad input.
 
+mod common;
+
 use msder::io::{write_ply, PointCloud};
 use msder::score::{dtu, tnt};
 use std::process::Command;
@@ -10,25 +12,25 @@ fn plane(n: usize, step: f64, z: f64) -> Vec<[f64; 3]> {
         .collect()
 }
 
-#[test]
-fn shifted_plane_has_the_shift_as_error() {
-    let gt = plane(100, 0.5, 0.0);
-    let pred = plane(100, 0.5, 0.3);
+/// DTU scores without masks, box or downsampling.
+fn unmasked_dtu(pred: &[[f64; 3]], gt: &[[f64; 3]]) -> dtu::DtuScores {
     let masks = dtu::DtuMasks {
         obs: None,
         bbox: None,
         plane: None,
     };
-    let s = dtu::score(
-        &pred,
-        &gt,
-        &masks,
-        &dtu::DtuParams {
-            downsample: 0.0,
-            ..Default::default()
-        },
-    )
-    .scores;
+    let params = dtu::DtuParams {
+        downsample: 0.0,
+        ..Default::default()
+    };
+    dtu::score(pred, gt, &masks, &params).scores
+}
+
+#[test]
+fn shifted_plane_has_the_shift_as_error() {
+    let gt = plane(100, 0.5, 0.0);
+    let pred = plane(100, 0.5, 0.3);
+    let s = unmasked_dtu(&pred, &gt);
     assert!(
         (s.accuracy - 0.3).abs() < 1e-12
             && (s.completeness - 0.3).abs() < 1e-12
@@ -51,21 +53,7 @@ fn distances_beyond_max_dist_are_dropped_and_box_cuts() {
     let gt = plane(50, 1.0, 0.0);
     let mut pred = plane(50, 1.0, 0.1);
     pred.push([25.0, 25.0, 100.0]);
-    let masks = dtu::DtuMasks {
-        obs: None,
-        bbox: None,
-        plane: None,
-    };
-    let s = dtu::score(
-        &pred,
-        &gt,
-        &masks,
-        &dtu::DtuParams {
-            downsample: 0.0,
-            ..Default::default()
-        },
-    )
-    .scores;
+    let s = unmasked_dtu(&pred, &gt);
     assert!((s.accuracy - 0.1).abs() < 1e-9, "{}", s.accuracy);
     assert_eq!(s.accuracy_points, 2500);
     let boxed = dtu::DtuMasks {
@@ -97,43 +85,31 @@ fn cli_writes_scores_clouds_and_plot_and_rejects_bad_clouds() {
     write_ply(&pp, &PointCloud::from_positions(plane(60, 0.5, 0.2))).unwrap();
     let bin = env!("CARGO_BIN_EXE_msder");
     let out = d.path().join("tnt");
-    let st = Command::new(bin)
-        .args(["score", "tnt", "--tau", "0.5", "--pred"])
-        .arg(&pp)
-        .arg("--gt")
-        .arg(&gp)
-        .arg("-o")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
+    common::run_ok(
+        Command::new(bin)
+            .args(["score", "tnt", "--tau", "0.5", "--pred"])
+            .arg(&pp)
+            .arg("--gt")
+            .arg(&gp)
+            .arg("-o")
+            .arg(&out),
     );
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("scores.json")).unwrap()).unwrap();
+    let json = common::read_json(&out.join("scores.json"));
     assert_eq!(json["fscore"].as_f64(), Some(1.0));
     for f in ["precision_errors.ply", "recall_errors.ply", "curves.png"] {
         assert!(out.join(f).is_file(), "{f}");
     }
     let out = d.path().join("dtu");
-    let st = Command::new(bin)
-        .args(["score", "dtu", "--pred"])
-        .arg(&pp)
-        .arg("--gt")
-        .arg(&gp)
-        .arg("-o")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
+    common::run_ok(
+        Command::new(bin)
+            .args(["score", "dtu", "--pred"])
+            .arg(&pp)
+            .arg("--gt")
+            .arg(&gp)
+            .arg("-o")
+            .arg(&out),
     );
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("scores.json")).unwrap()).unwrap();
+    let json = common::read_json(&out.join("scores.json"));
     assert!((json["accuracy"].as_f64().unwrap() - 0.2).abs() < 1e-6);
     assert!(
         out.join("accuracy_errors.ply").is_file() && out.join("completeness_errors.ply").is_file()
@@ -176,25 +152,20 @@ fn cli_writes_scores_clouds_and_plot_and_rejects_bad_clouds() {
         "{err}"
     );
     // A box that holds no prediction: defined result (NaN accuracy) and a warning, not a crash.
-    let st = Command::new(bin)
-        .args([
-            "score",
-            "dtu",
-            "--bbox",
-            "1000,1000,1000,1001,1001,1001",
-            "--pred",
-        ])
-        .arg(&pp)
-        .arg("--gt")
-        .arg(&gp)
-        .arg("-o")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
+    let st = common::run_ok(
+        Command::new(bin)
+            .args([
+                "score",
+                "dtu",
+                "--bbox",
+                "1000,1000,1000,1001,1001,1001",
+                "--pred",
+            ])
+            .arg(&pp)
+            .arg("--gt")
+            .arg(&gp)
+            .arg("-o")
+            .arg(&out),
     );
     assert!(String::from_utf8_lossy(&st.stderr).contains("undefined"));
 }

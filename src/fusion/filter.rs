@@ -14,15 +14,8 @@ pub struct ViewMaps {
     pub camera: Camera,
 }
 
-/// Bilinear sample of a map like cv2.remap(INTER_LINEAR, BORDER_CONSTANT = 0): taps outside count as 0.
-pub fn remap_linear(map: &FloatImage, u: f64, v: f64) -> f64 {
-    let taps = crate::mvs::warp::bilinear_taps(u, v, map.height, map.width);
-    taps.iter()
-        .map(|&(i, w)| map.data[i] as f64 * w as f64)
-        .sum()
-}
-
-/// Bilinear sample like `remap_linear`, written for the hot loop: no `floor` call (truncation of a positive
+/// Bilinear sample of a map like cv2.remap(INTER_LINEAR, BORDER_CONSTANT = 0), taps outside counting as 0, written
+/// for the hot loop: no `floor` call (truncation of a positive
 /// number) and no data-dependent branch (taps are clamped into the map and weighted 0 when outside), so the
 /// four loads of successive samples overlap.
 #[inline(always)]
@@ -62,8 +55,8 @@ fn sample_rgb_nearest(rgb: &[u8], w: usize, h: usize, u: f64, v: f64) -> [f64; 3
     [rgb[i] as f64, rgb[i + 1] as f64, rgb[i + 2] as f64]
 }
 
-/// Prefetches the source-map and colour cache lines that reference tile (x0, y0, tw, th) will sample: the tile's
-/// pixels on a 4-pixel grid, projected at their own depths.
+/// Prefetches the source-map and colour cache lines that reference tile (x0, y0, tw, th) will sample: every second
+/// row and eighth column of the tile, projected at its own depth.
 #[allow(clippy::too_many_arguments)]
 #[inline]
 fn prefetch_patch(
@@ -109,7 +102,7 @@ fn prefetch_patch(
     let _ = (depth, w, h, x0, y0, tw, th, to_src, src);
 }
 
-/// One source's round trip for one reference pixel, kept in a row buffer.
+/// One source's round trip for one reference pixel, kept in a tile buffer.
 #[derive(Clone, Copy, Default)]
 struct Trip {
     /// Squared pixel error of the round trip (infinite where the trip failed).
@@ -122,8 +115,8 @@ struct Trip {
 
 /// Filters reference view `r` against its sources and returns its fused points, statistics and kept-pixel mask.
 ///
-/// Row by row and source by source (each source's map is read along a coherent curve, so it stays in cache), the
-/// round trips go into a row buffer; then each pixel counts its consistent sources.
+/// Tile by tile and, within a tile, source by source (a tile samples a compact patch of each source map, which stays
+/// in cache), the round trips go into a tile buffer; then each pixel counts its consistent sources.
 pub fn check_view(
     r: usize,
     reference: &ViewMaps,
@@ -345,6 +338,14 @@ pub fn check_view(
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    /// The straightforward version, through the warp module's taps: the reference for `remap_fast`.
+    fn remap_linear(map: &FloatImage, u: f64, v: f64) -> f64 {
+        let taps = crate::mvs::warp::bilinear_taps(u, v, map.height, map.width);
+        taps.iter()
+            .map(|&(i, w)| map.data[i] as f64 * w as f64)
+            .sum()
+    }
 
     #[test]
     fn fast_remap_matches_the_tap_version_everywhere() {

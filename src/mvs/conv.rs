@@ -271,22 +271,20 @@ impl CustomOp2 for TiledConv {
         let mut gx = vec![0f32; b * c * h * w];
         let gxp = SharedMut(gx.as_mut_ptr());
         let tiles = self.tiles(b, ho, wo);
+        let rows = self.tile_rows(wo, ho);
         let mut gw = vec![0f32; o * ckk];
         // Even tiles, then odd: tiles of one parity never scatter into the same input rows.
         for parity in 0..2 {
-            let mine: Vec<(usize, (usize, usize, usize))> = tiles
+            let mine: Vec<(usize, usize, usize)> = tiles
                 .iter()
                 .copied()
-                .enumerate()
-                .filter(|(i, t)| {
-                    (i - tiles.iter().position(|u| u.0 == t.0).unwrap_or(0)) % 2 == parity
-                })
+                .filter(|&(_, r0, _)| (r0 / rows) % 2 == parity)
                 .collect();
             let part = mine
                 .into_par_iter()
                 .fold(
                     || (vec![0f32; o * ckk], Vec::new(), Vec::new()),
-                    |(mut gw_part, mut cols, mut gcols), (_, (bi, r0, r1))| {
+                    |(mut gw_part, mut cols, mut gcols), (bi, r0, r1)| {
                         let t = (r1 - r0) * wo;
                         cols.resize(ckk * t, 0.0);
                         gcols.resize(ckk * t, 0.0);

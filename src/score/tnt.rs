@@ -130,26 +130,21 @@ pub fn voxel_downsample(points: &[[f64; 3]], v: f64) -> Vec<[f64; 3]> {
         })
         .collect();
     keyed.par_sort_by_key(|k| k.0);
-    let mut out = Vec::new();
-    let mut start = 0;
-    while start < keyed.len() {
-        let mut end = start + 1;
-        while end < keyed.len() && keyed[end].0 == keyed[start].0 {
-            end += 1;
-        }
-        let mut sum = [0.0; 3];
-        for &(_, i) in &keyed[start..end] {
-            for a in 0..3 {
-                sum[a] += points[i][a];
+    keyed
+        .chunk_by(|a, b| a.0 == b.0)
+        .map(|cell| {
+            let mut sum = [0.0; 3];
+            for &(_, i) in cell {
+                for a in 0..3 {
+                    sum[a] += points[i][a];
+                }
             }
-        }
-        let n = (end - start) as f64;
-        out.push(sum.map(|x| x / n));
-        start = end;
-    }
-    out
+            sum.map(|x| x / cell.len() as f64)
+        })
+        .collect()
 }
 
+/// Point-to-point ICP with scale (Umeyama): returns the transform that maps `src` onto `dst`.
 pub fn icp_with_scale(
     src: &[[f64; 3]],
     dst: &[[f64; 3]],

@@ -39,3 +39,19 @@ pub fn real_data() -> Option<PathBuf> {
         None
     }
 }
+
+/// Runs a command and asserts that it succeeded, showing its stderr otherwise.
+pub fn run_ok(cmd: &mut std::process::Command) -> std::process::Output {
+    let out = cmd.output().expect("the command starts");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// A JSON file the tested command wrote.
+pub fn read_json(path: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).expect("the file exists")).expect("JSON")
+}
