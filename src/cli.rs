@@ -118,9 +118,14 @@ enum Command {
     },
     /// Train the MSDER network.
     Train {
-        /// `synthetic` (scenes generated on the fly).
+        /// `synthetic` (scenes generated on the fly), or a folder: the DTU training layout (Cameras/train,
+        /// Depths/, Rectified/) or MVSNet-layout scenes with gt_depth/.
         #[arg(long, default_value = "synthetic")]
         data: String,
+        /// Also texture generated scenes with crops of the photographs in this folder (repeatable; half the
+        /// surfaces take one). Validation scenes stay procedural.
+        #[arg(long = "texture-dir")]
+        texture_dirs: Vec<PathBuf>,
         /// The model file to write (a checkpoint with optimizer state goes beside it).
         #[arg(long)]
         out: PathBuf,
@@ -196,6 +201,12 @@ enum Command {
         /// Spacing of the ground-truth surface samples in gt_points.ply (scene units, mm).
         #[arg(long, default_value_t = 1.0)]
         gt_spacing: f64,
+        /// Texture surfaces with crops of the photographs in this folder (repeatable).
+        #[arg(long = "texture-dir")]
+        texture_dirs: Vec<PathBuf>,
+        /// Share of the surfaces (all but one weakly textured object) that take a photo texture.
+        #[arg(long, default_value_t = 0.5)]
+        photo_share: f64,
     },
     /// Generate a scene, reconstruct it with the shipped model and score it against its ground truth.
     Demo {
@@ -626,6 +637,7 @@ fn demo(
         seed,
         gt_spacing: 1.0,
         lighting_jitter: 1.0,
+        ..Default::default()
     };
     let s = write_scene(&options, &scene_dir)?;
     println!(
@@ -690,8 +702,20 @@ pub fn run() -> Result<()> {
             size,
             seed,
             gt_spacing,
+            texture_dirs,
+            photo_share,
         } => {
+            let photos = if texture_dirs.is_empty() {
+                None
+            } else {
+                Some(std::sync::Arc::new(msder::synth::PhotoBank::load(
+                    &texture_dirs,
+                    512,
+                )?))
+            };
             let options = SynthOptions {
+                photos,
+                photo_share,
                 preset,
                 views,
                 width: size.0,
@@ -943,6 +967,7 @@ pub fn run() -> Result<()> {
                             seed: 1,
                             gt_spacing: 20.0,
                             lighting_jitter: 1.0,
+                            ..Default::default()
                         };
                         write_scene(&o, &tmp)?;
                         tmp.clone()
@@ -1057,9 +1082,11 @@ pub fn run() -> Result<()> {
             checkpoint_every,
             validation_samples,
             config,
+            texture_dirs,
         } => {
             let cfg = PipelineConfig::load_or_default(config.as_deref())?;
             let opts = TrainOptions {
+                texture_dirs,
                 data,
                 out: out.clone(),
                 resume,

@@ -255,6 +255,7 @@ fn run_network(views: usize, size: (u32, u32)) {
         seed: 22,
         gt_spacing: 4.0,
         lighting_jitter: 1.0,
+        ..Default::default()
     };
     msder::synth::write_scene(&opts, &root).unwrap();
     let scene = Scene::load(&root).unwrap();

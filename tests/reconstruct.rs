@@ -23,6 +23,7 @@ fn small_scene(dir: &Path, views: usize, size: (u32, u32), seed: u64) -> std::pa
         seed,
         gt_spacing: 1.0,
         lighting_jitter: 1.0,
+        ..Default::default()
     };
     write_scene(&o, &root).unwrap();
     root

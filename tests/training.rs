@@ -238,6 +238,7 @@ fn folder_data_in_both_layouts_trains() {
             lr: 1e-3,
             checkpoint_every: 3,
             validation_samples: 1,
+            texture_dirs: vec![],
             command: "test".into(),
         };
         let (err, _) = train(&opts, &cfg, |_, _, _, _| {}).unwrap();
@@ -270,6 +271,7 @@ fn resume_continues_from_the_checkpoint() {
         lr: 1e-3,
         checkpoint_every: 2,
         validation_samples: 1,
+        texture_dirs: vec![],
         command: "test".into(),
     };
     train(&opts, &tiny(), |_, _, _, _| {}).unwrap();

@@ -98,6 +98,7 @@ pub fn eval_generated(
         seed,
         gt_spacing: 10.0,
         lighting_jitter: 1.0,
+        ..Default::default()
     };
     crate::synth::write_scene(&opts, &root)?;
     let scene = Scene::load(&root)?;

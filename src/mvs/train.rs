@@ -7,12 +7,13 @@
 use super::loss::{downsample_gt, smooth_l1, LossWeights};
 use super::model::{image_tensor, DepthConfig, MsderNet, ViewBatch, Weights};
 use crate::error::{Error, Result};
-use crate::synth::{Preset, SynthOptions, SynthScene};
+use crate::synth::{PhotoBank, Preset, SynthOptions, SynthScene};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarMap;
 use rand::{Rng, SeedableRng};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Everything a training run is configured by.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -32,6 +33,8 @@ pub struct TrainOptions {
     pub lr: f64,
     pub checkpoint_every: usize,
     pub validation_samples: usize,
+    /// Folders of photographs to texture generated scenes with (synthetic data only; validation scenes never are).
+    pub texture_dirs: Vec<PathBuf>,
     /// The command line, recorded in the model's metadata.
     pub command: String,
 }
@@ -49,6 +52,18 @@ pub fn synthetic_sample(
     width: u32,
     height: u32,
     views: usize,
+    device: &Device,
+) -> Result<Sample> {
+    synthetic_sample_with(seed, width, height, views, None, device)
+}
+
+/// `synthetic_sample` whose surfaces may also be textured with crops of `photos` (`--texture-dir`).
+pub fn synthetic_sample_with(
+    seed: u64,
+    width: u32,
+    height: u32,
+    views: usize,
+    photos: Option<&Arc<PhotoBank>>,
     device: &Device,
 ) -> Result<Sample> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5151_7a7a);
@@ -82,6 +97,8 @@ pub fn synthetic_sample(
         seed,
         gt_spacing: 10.0,
         lighting_jitter: rng.random_range(0.0..2.0),
+        photos: photos.cloned(),
+        photo_share: 0.5,
     };
     let mut scene = SynthScene::build(&opts)?;
     if preset == Preset::Stereo {
@@ -325,6 +342,18 @@ pub fn train(
     } else {
         Some(super::data::FolderData::open(Path::new(&opts.data))?)
     };
+    let photos = if opts.texture_dirs.is_empty() {
+        None
+    } else {
+        if folder.is_some() {
+            return Err(Error::Config(
+                "--texture-dir textures generated scenes: it needs --data synthetic".into(),
+            ));
+        }
+        let bank = PhotoBank::load(&opts.texture_dirs, 512)?;
+        log::info!("texturing generated scenes with {:?}", bank);
+        Some(Arc::new(bank))
+    };
     let mut data_rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0xd47a);
     if !opts.width.is_multiple_of(8) || !opts.height.is_multiple_of(8) {
         return Err(Error::Config(format!(
@@ -470,7 +499,14 @@ pub fn train(
                 )));
             }
             let s = match &folder {
-                None => synthetic_sample(sample_seed, opts.width, opts.height, opts.views, &device),
+                None => synthetic_sample_with(
+                    sample_seed,
+                    opts.width,
+                    opts.height,
+                    opts.views,
+                    photos.as_ref(),
+                    &device,
+                ),
                 Some(f) => f.sample(&mut data_rng, opts.width, opts.height, opts.views, &device),
             };
             if let Ok(s) = s {

@@ -17,6 +17,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use std::path::Path;
+use std::sync::Arc;
+pub use texture::PhotoBank;
 use texture::Texture;
 
 type V3 = Vector3<f64>;
@@ -44,6 +46,11 @@ pub struct SynthOptions {
     pub gt_spacing: f64,
     /// Scale of the per-view lighting change (1 = the default jitter, 0 = identical lighting in every view).
     pub lighting_jitter: f64,
+    /// Photographs to texture surfaces with (`--texture-dir`): each surface but the always-weak object takes a
+    /// random crop of one with probability `photo_share`.
+    #[serde(skip)]
+    pub photos: Option<Arc<PhotoBank>>,
+    pub photo_share: f64,
 }
 
 impl Default for SynthOptions {
@@ -56,6 +63,8 @@ impl Default for SynthOptions {
             seed: 0,
             gt_spacing: 1.0,
             lighting_jitter: 1.0,
+            photos: None,
+            photo_share: 0.5,
         }
     }
 }
@@ -207,6 +216,27 @@ impl SynthScene {
                 is_table: false,
             });
         }
+        // Photo textures come from their own random stream, so scenes without photos are unchanged by the option.
+        if let Some(bank) = options.photos.as_ref().filter(|b| !b.photos.is_empty()) {
+            let mut photo_rng = ChaCha8Rng::seed_from_u64(options.seed ^ 0x7068_6f74_6f73);
+            for (i, obj) in objects.iter_mut().enumerate() {
+                // Object 1 (index 1) stays weakly textured.
+                if i == 1 || !photo_rng.random_bool(options.photo_share.clamp(0.0, 1.0)) {
+                    continue;
+                }
+                let photo = bank.photos[photo_rng.random_range(0..bank.photos.len())].clone();
+                let offset = [
+                    photo_rng.random_range(0.0..photo.width as f64),
+                    photo_rng.random_range(0.0..photo.height as f64),
+                ];
+                obj.texture = Texture::photo(
+                    photo,
+                    photo_rng.random_range(0.15..0.8),
+                    photo_rng.random_range(0.0..std::f64::consts::TAU),
+                    offset,
+                );
+            }
+        }
         let cameras = make_cameras(&options);
         let base_light = V3::new(0.3, -0.4, 1.0).normalize();
         let lights = (0..options.views)
@@ -253,7 +283,7 @@ impl SynthScene {
             n = -n;
         }
         let (l, intensity) = self.lights[view];
-        let a = self.objects[i].texture.albedo(&p);
+        let a = self.objects[i].texture.albedo(&p, &n);
         let k = intensity * (0.35 + 0.65 * n.dot(&l).max(0.0));
         [a[0] * k, a[1] * k, a[2] * k]
     }
@@ -364,7 +394,7 @@ impl SynthScene {
                     .map(|(s, i)| {
                         self.objects[*i]
                             .texture
-                            .albedo(&s.p)
+                            .albedo(&s.p, &s.n)
                             .map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8)
                     })
                     .collect(),
@@ -527,4 +557,111 @@ pub fn write_scene(options: &SynthOptions, out: &Path) -> Result<SynthSummary> {
     });
     write_json(&out.join("scene.json"), &info)?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A folder with one photo: a pure red / pure green checkerboard (no blue at all).
+    fn checker_dir() -> tempfile::TempDir {
+        let d = tempfile::tempdir().unwrap();
+        let img = image::RgbImage::from_fn(64, 48, |x, y| {
+            if (x / 8 + y / 8) % 2 == 0 {
+                image::Rgb([255, 0, 0])
+            } else {
+                image::Rgb([0, 255, 0])
+            }
+        });
+        img.save(d.path().join("checker.png")).unwrap();
+        std::fs::write(d.path().join("notes.txt"), "not an image").unwrap();
+        d
+    }
+
+    fn options(photos: Option<Arc<PhotoBank>>, share: f64) -> SynthOptions {
+        SynthOptions {
+            views: 3,
+            width: 96,
+            height: 80,
+            seed: 9,
+            gt_spacing: 8.0,
+            photos,
+            photo_share: share,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn photo_textures_colour_surfaces_and_leave_other_scenes_unchanged() {
+        let dir = checker_dir();
+        let bank = Arc::new(PhotoBank::load(&[dir.path().to_path_buf()], 512).unwrap());
+        assert_eq!(bank.photos.len(), 1, "the .txt file is not a photo");
+        let plain = SynthScene::build(&options(None, 0.5)).unwrap().render(0);
+        // Share 0: the same scene, pixel for pixel, as without photos.
+        let none = SynthScene::build(&options(Some(bank.clone()), 0.0))
+            .unwrap()
+            .render(0);
+        assert_eq!(plain.rgb, none.rgb);
+        // Share 1: every surface but the weak object shows the checker: red or green, never blue.
+        let scene = SynthScene::build(&options(Some(bank), 1.0)).unwrap();
+        let r = scene.render(0);
+        assert_eq!(
+            plain.depth.data, r.depth.data,
+            "geometry does not depend on textures"
+        );
+        let (mut photo_px, mut blue_px) = (0, 0);
+        let w = r.rgb.width() as usize;
+        for (k, px) in r.rgb.pixels().enumerate() {
+            let obj = r.surface[k].saturating_sub(1) / 8;
+            // Interior pixels only: supersampled edges mix in the neighbouring surface or the background.
+            let interior = [k.wrapping_sub(1), k + 1, k.wrapping_sub(w), k + w]
+                .iter()
+                .all(|&j| r.surface.get(j) == Some(&r.surface[k]));
+            if r.surface[k] == 0 || obj == 1 || !interior {
+                continue;
+            }
+            photo_px += 1;
+            if px.0[2] > 2 {
+                blue_px += 1;
+            }
+        }
+        assert!(photo_px > 1000, "{photo_px} photo-textured pixels");
+        assert_eq!(blue_px, 0, "photo-textured pixels with blue");
+        let reds = r
+            .rgb
+            .pixels()
+            .filter(|p| p.0[0] > 100 && p.0[1] < 30)
+            .count();
+        let greens = r
+            .rgb
+            .pixels()
+            .filter(|p| p.0[1] > 100 && p.0[0] < 30)
+            .count();
+        assert!(
+            reds > 200 && greens > 200,
+            "{reds} red, {greens} green pixels"
+        );
+    }
+
+    #[test]
+    fn texture_folders_without_images_are_refused_by_name() {
+        let d = tempfile::tempdir().unwrap();
+        std::fs::write(d.path().join("a.txt"), "x").unwrap();
+        let e = PhotoBank::load(&[d.path().to_path_buf()], 512)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(&d.path().display().to_string()) && e.contains("no .png"),
+            "{e}"
+        );
+        std::fs::write(d.path().join("broken.png"), "not a png").unwrap();
+        let e = PhotoBank::load(&[d.path().to_path_buf()], 512)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("broken.png"), "{e}");
+        let e = PhotoBank::load(&[d.path().join("missing")], 512)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing"), "{e}");
+    }
 }

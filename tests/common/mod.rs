@@ -13,6 +13,7 @@ pub fn small_options(preset: Preset, views: usize, seed: u64) -> SynthOptions {
         seed,
         gt_spacing: 2.0,
         lighting_jitter: 1.0,
+        ..Default::default()
     }
 }
 
