@@ -246,6 +246,9 @@ enum BenchKind {
     Conv {
         #[arg(long, default_value_t = 5)]
         runs: usize,
+        /// Only the shape with this index (0-5, in the printed order).
+        #[arg(long)]
+        only: Option<usize>,
     },
 }
 
@@ -979,7 +982,7 @@ pub fn run() -> Result<()> {
                 println!("{row}");
                 Ok(())
             }
-            BenchKind::Conv { runs } => {
+            BenchKind::Conv { runs, only } => {
                 let shapes: [msder::bench::ConvShape; 6] = [
                     (48, 32, 32, 128, 160, 3, 1),
                     (1, 3, 8, 512, 640, 3, 1),
@@ -988,7 +991,10 @@ pub fn run() -> Result<()> {
                     (8, 8, 8, 512, 640, 3, 1),
                     (48, 16, 8, 128, 160, 3, 1),
                 ];
-                for sh in shapes {
+                for (i, sh) in shapes.into_iter().enumerate() {
+                    if only.is_some_and(|o| o != i) {
+                        continue;
+                    }
                     println!("{}", msder::bench::bench_conv(sh, runs)?);
                 }
                 Ok(())

@@ -111,9 +111,21 @@ impl TiledConv {
                 if self.stride == 1 {
                     let off = x0 + kx - self.padding;
                     d[x0..x1].copy_from_slice(&src[off..off + (x1 - x0)]);
-                } else {
-                    for ox in x0..x1 {
-                        d[ox] = src[ox * self.stride + kx - self.padding];
+                } else if x1 > x0 {
+                    // Strided gather as whole chunks of `stride` inputs (vectorises; no bounds check per element);
+                    // the last tap may have fewer than `stride` inputs left after it.
+                    let first = x0 * self.stride + kx - self.padding;
+                    let n = x1 - x0;
+                    let full = ((src.len() - first) / self.stride).min(n);
+                    let dst = &mut d[x0..x1];
+                    for (v, chunk) in dst[..full]
+                        .iter_mut()
+                        .zip(src[first..].chunks_exact(self.stride))
+                    {
+                        *v = chunk[0];
+                    }
+                    for (j, v) in dst.iter_mut().enumerate().skip(full) {
+                        *v = src[first + j * self.stride];
                     }
                 }
             }
@@ -165,6 +177,26 @@ impl TiledConv {
     }
 }
 
+thread_local! {
+    /// Per-thread column buffers, kept between calls: fresh ones per tile would be zeroed (memset) every time, and
+    /// build_cols and the gemms overwrite every element anyway.
+    static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// Runs `f` on this thread's two scratch buffers of `n` floats each (stale contents: callers overwrite them).
+/// `f` must not re-enter rayon (a stolen task would borrow the same buffers).
+fn with_scratch<R>(n: usize, f: impl FnOnce(&mut [f32], &mut [f32]) -> R) -> R {
+    SCRATCH.with(|cell| {
+        let mut bufs = cell.borrow_mut();
+        let (a, b) = &mut *bufs;
+        if a.len() < n {
+            a.resize(n, 0.0);
+            b.resize(n, 0.0);
+        }
+        f(&mut a[..n], &mut b[..n])
+    })
+}
+
 fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     match l.contiguous_offsets() {
         Some((a, e)) => Ok(&s.as_slice::<f32>()?[a..e]),
@@ -197,46 +229,53 @@ impl CustomOp2 for TiledConv {
         let wt = slice_of(ws, wl, "weight")?;
         let (ho, wo) = self.out_size(h, w);
         let (ckk, hw) = (c * k * k, ho * wo);
-        let mut y = vec![0f32; b * o * hw];
+        // Every element is written by exactly one tile's gemm (which does not read its destination), so the
+        // buffer needs no zeroing first.
+        let mut y: Vec<f32> = Vec::with_capacity(b * o * hw);
+        #[allow(clippy::uninit_vec)]
+        unsafe {
+            y.set_len(b * o * hw)
+        };
         let yp = SharedMut(y.as_mut_ptr());
         self.tiles(b, ho, wo)
             .into_par_iter()
-            .for_each_init(Vec::new, |cols, (bi, r0, r1)| {
+            .for_each(|(bi, r0, r1)| {
                 let t = (r1 - r0) * wo;
-                cols.resize(ckk * t, 0.0);
-                self.build_cols(
-                    &x[bi * c * h * w..(bi + 1) * c * h * w],
-                    c,
-                    h,
-                    w,
-                    wo,
-                    (r0, r1),
-                    cols,
-                );
-                // y[bi, o, r0*wo + i] (t x O) = cols^T (t x CKK) x W^T (CKK x O); tiles write disjoint pixels.
-                unsafe {
-                    gemm::gemm(
-                        t,
-                        o,
-                        ckk,
-                        yp.get().add(bi * o * hw + r0 * wo),
-                        hw as isize,
-                        1,
-                        false,
-                        cols.as_ptr(),
-                        t as isize,
-                        1,
-                        wt.as_ptr(),
-                        ckk as isize,
-                        1,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
+                with_scratch(ckk * t, |cols, _| {
+                    self.build_cols(
+                        &x[bi * c * h * w..(bi + 1) * c * h * w],
+                        c,
+                        h,
+                        w,
+                        wo,
+                        (r0, r1),
+                        cols,
                     );
-                }
+                    // y[bi, o, r0*wo + i] (t x O) = cols^T (t x CKK) x W^T (CKK x O); tiles write disjoint pixels.
+                    unsafe {
+                        gemm::gemm(
+                            t,
+                            o,
+                            ckk,
+                            yp.get().add(bi * o * hw + r0 * wo),
+                            hw as isize,
+                            1,
+                            false,
+                            cols.as_ptr(),
+                            t as isize,
+                            1,
+                            wt.as_ptr(),
+                            ckk as isize,
+                            1,
+                            0.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
+                        );
+                    }
+                })
             });
         Ok((CpuStorage::F32(y), Shape::from((b, o, ho, wo))))
     }
@@ -283,80 +322,79 @@ impl CustomOp2 for TiledConv {
             let part = mine
                 .into_par_iter()
                 .fold(
-                    || (vec![0f32; o * ckk], Vec::new(), Vec::new()),
-                    |(mut gw_part, mut cols, mut gcols), (bi, r0, r1)| {
+                    || vec![0f32; o * ckk],
+                    |mut gw_part, (bi, r0, r1)| {
                         let t = (r1 - r0) * wo;
-                        cols.resize(ckk * t, 0.0);
-                        gcols.resize(ckk * t, 0.0);
-                        self.build_cols(
-                            &xv[bi * c * h * w..(bi + 1) * c * h * w],
-                            c,
-                            h,
-                            w,
-                            wo,
-                            (r0, r1),
-                            &mut cols,
-                        );
-                        let gyt = gyv[bi * o * hw + r0 * wo..].as_ptr();
-                        unsafe {
-                            // gW (O x CKK) += dy (O x t) x cols^T (t x CKK).
-                            gemm::gemm(
-                                o,
-                                ckk,
-                                t,
-                                gw_part.as_mut_ptr(),
-                                1,
-                                ckk as isize,
-                                true,
-                                gyt,
-                                1,
-                                hw as isize,
-                                cols.as_ptr(),
-                                t as isize,
-                                1,
-                                1.0,
-                                1.0,
-                                false,
-                                false,
-                                false,
-                                gemm::Parallelism::None,
-                            );
-                            // dcols (CKK x t) = W^T (CKK x O) x dy (O x t), then col2im.
-                            gemm::gemm(
-                                ckk,
-                                t,
-                                o,
-                                gcols.as_mut_ptr(),
-                                1,
-                                t as isize,
-                                false,
-                                wv.as_ptr(),
-                                ckk as isize,
-                                1,
-                                gyt,
-                                1,
-                                hw as isize,
-                                0.0,
-                                1.0,
-                                false,
-                                false,
-                                false,
-                                gemm::Parallelism::None,
-                            );
-                            self.scatter_cols(
-                                &gcols,
-                                gxp.get().add(bi * c * h * w),
+                        with_scratch(ckk * t, |cols, gcols| {
+                            self.build_cols(
+                                &xv[bi * c * h * w..(bi + 1) * c * h * w],
                                 c,
                                 h,
                                 w,
                                 wo,
                                 (r0, r1),
+                                cols,
                             );
-                        }
-                        (gw_part, cols, gcols)
+                            let gyt = gyv[bi * o * hw + r0 * wo..].as_ptr();
+                            unsafe {
+                                // gW (O x CKK) += dy (O x t) x cols^T (t x CKK).
+                                gemm::gemm(
+                                    o,
+                                    ckk,
+                                    t,
+                                    gw_part.as_mut_ptr(),
+                                    1,
+                                    ckk as isize,
+                                    true,
+                                    gyt,
+                                    1,
+                                    hw as isize,
+                                    cols.as_ptr(),
+                                    t as isize,
+                                    1,
+                                    1.0,
+                                    1.0,
+                                    false,
+                                    false,
+                                    false,
+                                    gemm::Parallelism::None,
+                                );
+                                // dcols (CKK x t) = W^T (CKK x O) x dy (O x t), then col2im.
+                                gemm::gemm(
+                                    ckk,
+                                    t,
+                                    o,
+                                    gcols.as_mut_ptr(),
+                                    1,
+                                    t as isize,
+                                    false,
+                                    wv.as_ptr(),
+                                    ckk as isize,
+                                    1,
+                                    gyt,
+                                    1,
+                                    hw as isize,
+                                    0.0,
+                                    1.0,
+                                    false,
+                                    false,
+                                    false,
+                                    gemm::Parallelism::None,
+                                );
+                                self.scatter_cols(
+                                    gcols,
+                                    gxp.get().add(bi * c * h * w),
+                                    c,
+                                    h,
+                                    w,
+                                    wo,
+                                    (r0, r1),
+                                );
+                            }
+                        });
+                        gw_part
                     },
                 )
-                .map(|(g, _, _)| g)
                 .reduce(
                     || vec![0f32; o * ckk],
                     |mut a, b| {
