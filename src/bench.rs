@@ -52,9 +52,6 @@ pub fn bench_conv(shape: ConvShape, runs: usize) -> Result<serde_json::Value> {
     let flops = 2.0 * (b * ho * wo) as f64 * (c * k * k) as f64 * o as f64;
     let mut row = serde_json::json!({"shape": format!("{b}x{c}x{h}x{w} -> {o}, {k}x{k}, stride {stride}"), "gflop": flops / 1e9});
     for (label, stock) in [("stock", true), ("ours", false)] {
-        if stock && std::env::var("MSDER_TMP_OURS").is_ok() {
-            continue;
-        }
         set_stock_conv(stock);
         let fwd = time_it(runs, || conv.forward(x.as_tensor()).map(|_| ()).map_err(ce))?;
         let fb = time_it(runs, || {
