@@ -112,14 +112,33 @@ pub fn radius_downsample(points: &[[f64; 3]], r: f64, seed: u64) -> Vec<[f64; 3]
         return shuffled;
     }
     let index = PointIndex::new(&shuffled);
-    let neighbours: Vec<Vec<usize>> = shuffled.par_iter().map(|p| index.within(p, r)).collect();
+    // A kept point only ever drops points after it in the visiting order, so only those neighbours are stored.
+    // The radius searches run in Morton order (neighbouring queries share the tree's nodes in cache); the greedy
+    // sweep then goes through the shuffled order as the protocol says.
+    let order = crate::nn::morton_order(&shuffled);
+    let found: Vec<Vec<u32>> = order
+        .par_iter()
+        .map(|&i| {
+            let mut nb: Vec<u32> = index
+                .within(&shuffled[i], r)
+                .into_iter()
+                .filter(|&j| j > i)
+                .map(|j| j as u32)
+                .collect();
+            nb.shrink_to_fit();
+            nb
+        })
+        .collect();
+    let mut neighbours: Vec<Vec<u32>> = vec![Vec::new(); shuffled.len()];
+    for (&i, nb) in order.iter().zip(found) {
+        neighbours[i] = nb;
+    }
     let mut keep = vec![true; shuffled.len()];
     for (i, nb) in neighbours.iter().enumerate() {
         if keep[i] {
             for &j in nb {
-                keep[j] = false;
+                keep[j as usize] = false;
             }
-            keep[i] = true;
         }
     }
     shuffled
@@ -187,10 +206,10 @@ pub fn score(pred: &[[f64; 3]], gt: &[[f64; 3]], masks: &DtuMasks, p: &DtuParams
         "dtu: downsampled and masked at {:.2} s",
         clock.elapsed().as_secs_f64()
     );
-    let gt_index = PointIndex::new(gt);
+    // Tree construction is serial: build both at once.
+    let (gt_index, pred_index) = rayon::join(|| PointIndex::new(gt), || PointIndex::new(&data_in));
     // Distances at or beyond max_dist are dropped by the protocol (and coloured alike): bounded searches suffice.
     let d2s = gt_index.distances_within(&data_obs, p.max_dist);
-    let pred_index = PointIndex::new(&data_in);
     let s2d = pred_index.distances_within(&gt_above, p.max_dist);
     log::debug!("dtu: distances at {:.2} s", clock.elapsed().as_secs_f64());
     let (acc, n_acc) = mean_below(&d2s, p.max_dist);

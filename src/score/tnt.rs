@@ -95,8 +95,12 @@ pub fn read_matrix(path: &Path) -> Result<Matrix4<f64>> {
 }
 
 pub fn transform(points: &[[f64; 3]], m: &Matrix4<f64>) -> Vec<[f64; 3]> {
+    use rayon::prelude::*;
+    if *m == Matrix4::identity() {
+        return points.to_vec();
+    }
     points
-        .iter()
+        .par_iter()
         .map(|p| {
             let q = m * nalgebra::Vector4::new(p[0], p[1], p[2], 1.0);
             [q.x / q.w, q.y / q.w, q.z / q.w]
@@ -117,31 +121,50 @@ pub fn voxel_downsample(points: &[[f64; 3]], v: f64) -> Vec<[f64; 3]> {
         }
     }
     let origin = lo.map(|x| x - 0.5 * v);
-    // Cell keys in parallel, a stable sort by key (a cell's points stay in input order, so the sums are
-    // accumulated in open3d's order), then one mean per run of equal keys; cells come out in key order.
-    let mut keyed: Vec<([i64; 3], usize)> = points
-        .par_iter()
-        .enumerate()
-        .map(|(i, p)| {
-            (
-                [0, 1, 2].map(|a| ((p[a] - origin[a]) / v).floor() as i64),
-                i,
-            )
-        })
-        .collect();
-    keyed.par_sort_by_key(|k| k.0);
-    keyed
-        .chunk_by(|a, b| a.0 == b.0)
-        .map(|cell| {
-            let mut sum = [0.0; 3];
-            for &(_, i) in cell {
-                for a in 0..3 {
-                    sum[a] += points[i][a];
-                }
+    let cell = |p: &[f64; 3]| [0, 1, 2].map(|a| ((p[a] - origin[a]) / v).floor() as i64);
+    let mean_of = |members: &mut dyn Iterator<Item = usize>| {
+        let (mut sum, mut n) = ([0.0; 3], 0usize);
+        for i in members {
+            for a in 0..3 {
+                sum[a] += points[i][a];
             }
-            sum.map(|x| x / cell.len() as f64)
-        })
-        .collect()
+            n += 1;
+        }
+        sum.map(|x| x / n as f64)
+    };
+    // Cell keys in parallel, sorted by (cell, input index): a cell's points stay in input order, so the sums are
+    // accumulated in open3d's order; then one mean per run of equal keys; cells come out in (x, y, z) order.
+    let max_cell = points
+        .iter()
+        .map(cell)
+        .fold(0i64, |m, c| m.max(c[0]).max(c[1]).max(c[2]));
+    if max_cell < 1 << 21 && points.len() <= u32::MAX as usize {
+        // Usual case: the three cell indices packed into one u64 (the same order), 12-byte sort items.
+        let mut keyed: Vec<(u64, u32)> = points
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let c = cell(p).map(|x| x as u64);
+                ((c[0] << 42) | (c[1] << 21) | c[2], i as u32)
+            })
+            .collect();
+        keyed.par_sort_unstable();
+        keyed
+            .chunk_by(|a, b| a.0 == b.0)
+            .map(|run| mean_of(&mut run.iter().map(|&(_, i)| i as usize)))
+            .collect()
+    } else {
+        let mut keyed: Vec<([i64; 3], usize)> = points
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| (cell(p), i))
+            .collect();
+        keyed.par_sort_unstable();
+        keyed
+            .chunk_by(|a, b| a.0 == b.0)
+            .map(|run| mean_of(&mut run.iter().map(|&(_, i)| i)))
+            .collect()
+    }
 }
 
 /// Point-to-point ICP with scale (Umeyama): returns the transform that maps `src` onto `dst`.
@@ -255,27 +278,31 @@ pub fn score(
 ) -> TntDetail {
     let clock = std::time::Instant::now();
     let cut = |pts: &[[f64; 3]]| -> Vec<[f64; 3]> {
+        use rayon::prelude::*;
         match crop {
-            Some(c) => pts.iter().filter(|p| c.contains(p)).copied().collect(),
+            Some(c) => pts.par_iter().filter(|p| c.contains(p)).copied().collect(),
             None => pts.to_vec(),
         }
     };
-    let (p, g) = (cut(pred), cut(gt));
-    let (p, g) = if downsample {
-        (
-            voxel_downsample(&p, tau / 2.0),
-            voxel_downsample(&g, tau / 2.0),
-        )
-    } else {
-        (p, g)
+    // The two clouds go through crop and downsampling side by side (parts of each step are serial).
+    let prepare = |pts: &[[f64; 3]]| {
+        let kept = cut(pts);
+        if downsample {
+            voxel_downsample(&kept, tau / 2.0)
+        } else {
+            kept
+        }
     };
+    let (p, g) = rayon::join(|| prepare(pred), || prepare(gt));
     log::debug!(
         "tnt: cropped and downsampled at {:.2} s",
         clock.elapsed().as_secs_f64()
     );
     // Every output (P/R, curves to 5 tau, clouds saturating at 3 tau) only needs distances below 5 tau.
-    let d_pred = PointIndex::new(&g).distances_within(&p, 5.0 * tau);
-    let d_gt = PointIndex::new(&p).distances_within(&g, 5.0 * tau);
+    // Tree construction is serial: build both at once.
+    let (g_index, p_index) = rayon::join(|| PointIndex::new(&g), || PointIndex::new(&p));
+    let d_pred = g_index.distances_within(&p, 5.0 * tau);
+    let d_gt = p_index.distances_within(&g, 5.0 * tau);
     log::debug!("tnt: distances at {:.2} s", clock.elapsed().as_secs_f64());
     let share = |d: &[f64], t: f64| {
         if d.is_empty() {
@@ -291,6 +318,24 @@ pub fn score(
         0.0
     };
     let thresholds: Vec<f64> = (0..=100).map(|i| 5.0 * tau * i as f64 / 100.0).collect();
+    // Cumulative curves from sorted copies: each threshold is one binary search, not a pass over all distances
+    // (101 passes over two clouds took longer than the nearest-neighbour searches).
+    let curve = |d: &[f64]| -> Vec<f64> {
+        use rayon::prelude::*;
+        let mut sorted = d.to_vec();
+        sorted.par_sort_unstable_by(f64::total_cmp);
+        thresholds
+            .iter()
+            .map(|&t| {
+                if sorted.is_empty() {
+                    0.0
+                } else {
+                    sorted.partition_point(|&x| x < t) as f64 / sorted.len() as f64
+                }
+            })
+            .collect()
+    };
+    let (precision_curve, recall_curve) = rayon::join(|| curve(&d_pred), || curve(&d_gt));
     TntDetail {
         scores: TntScores {
             tau,
@@ -301,8 +346,8 @@ pub fn score(
             gt_points: gt.len(),
             pred_evaluated: p.len(),
             gt_evaluated: g.len(),
-            precision_curve: thresholds.iter().map(|&t| share(&d_pred, t)).collect(),
-            recall_curve: thresholds.iter().map(|&t| share(&d_gt, t)).collect(),
+            precision_curve,
+            recall_curve,
             curve_thresholds: thresholds,
         },
         pred: p,
