@@ -905,6 +905,7 @@ pub fn run() -> Result<()> {
             masks,
             config,
         } => {
+            crate::purge_freed_memory_at_once();
             let cfg = PipelineConfig::load_or_default(config.as_deref())?;
             let loaded = Scene::load(&scene)?;
             let pairs = scene_pairs(&loaded, &depths, &cfg)?;
