@@ -708,14 +708,7 @@ pub fn run() -> Result<()> {
             texture_dirs,
             photo_share,
         } => {
-            let photos = if texture_dirs.is_empty() {
-                None
-            } else {
-                Some(std::sync::Arc::new(msder::synth::PhotoBank::load(
-                    &texture_dirs,
-                    512,
-                )?))
-            };
+            let photos = msder::synth::PhotoBank::load_dirs(&texture_dirs)?;
             let options = SynthOptions {
                 photos,
                 photo_share,
@@ -905,7 +898,6 @@ pub fn run() -> Result<()> {
             masks,
             config,
         } => {
-            crate::purge_freed_memory_at_once();
             let cfg = PipelineConfig::load_or_default(config.as_deref())?;
             let loaded = Scene::load(&scene)?;
             let pairs = scene_pairs(&loaded, &depths, &cfg)?;

@@ -5,6 +5,7 @@
 //! msder: calibrated photos to dense coloured point clouds with the MSDER-MVS network, and DTU /
 //! Tanks-and-Temples style scoring. Each pipeline stage is a module usable on its own.
 
+pub mod alloc;
 pub mod bench;
 pub mod camera;
 pub mod config;

@@ -205,6 +205,7 @@ pub fn fuse_with_masks(
     masks_dir: Option<&Path>,
 ) -> Result<Fused> {
     cfg.validate().map_err(Error::Config)?;
+    crate::alloc::purge_freed_memory_at_once();
     let all: Vec<usize> = (0..scene.len()).collect();
     let views = views.unwrap_or(&all);
     let cache = MapCache::new(scene, run, cfg.cache_views.max(cfg.num_sources + 2));

@@ -183,17 +183,18 @@ thread_local! {
     static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
-/// Runs `f` on this thread's two scratch buffers of `n` floats each (stale contents: callers overwrite them).
+/// Runs `f` on this thread's two scratch buffers of `na` and `nb` floats (stale contents: callers overwrite them).
 /// `f` must not re-enter rayon (a stolen task would borrow the same buffers).
-fn with_scratch<R>(n: usize, f: impl FnOnce(&mut [f32], &mut [f32]) -> R) -> R {
+fn with_scratch<R>(na: usize, nb: usize, f: impl FnOnce(&mut [f32], &mut [f32]) -> R) -> R {
     SCRATCH.with(|cell| {
         let mut bufs = cell.borrow_mut();
         let (a, b) = &mut *bufs;
-        if a.len() < n {
-            a.resize(n, 0.0);
-            b.resize(n, 0.0);
+        for (buf, n) in [(&mut *a, na), (&mut *b, nb)] {
+            if buf.len() < n {
+                buf.resize(n, 0.0);
+            }
         }
-        f(&mut a[..n], &mut b[..n])
+        f(&mut a[..na], &mut b[..nb])
     })
 }
 
@@ -241,7 +242,7 @@ impl CustomOp2 for TiledConv {
             .into_par_iter()
             .for_each(|(bi, r0, r1)| {
                 let t = (r1 - r0) * wo;
-                with_scratch(ckk * t, |cols, _| {
+                with_scratch(ckk * t, 0, |cols, _| {
                     self.build_cols(
                         &x[bi * c * h * w..(bi + 1) * c * h * w],
                         c,
@@ -325,7 +326,7 @@ impl CustomOp2 for TiledConv {
                     || vec![0f32; o * ckk],
                     |mut gw_part, (bi, r0, r1)| {
                         let t = (r1 - r0) * wo;
-                        with_scratch(ckk * t, |cols, gcols| {
+                        with_scratch(ckk * t, ckk * t, |cols, gcols| {
                             self.build_cols(
                                 &xv[bi * c * h * w..(bi + 1) * c * h * w],
                                 c,

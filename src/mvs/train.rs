@@ -342,18 +342,15 @@ pub fn train(
     } else {
         Some(super::data::FolderData::open(Path::new(&opts.data))?)
     };
-    let photos = if opts.texture_dirs.is_empty() {
-        None
-    } else {
-        if folder.is_some() {
-            return Err(Error::Config(
-                "--texture-dir textures generated scenes: it needs --data synthetic".into(),
-            ));
-        }
-        let bank = PhotoBank::load(&opts.texture_dirs, 512)?;
+    if folder.is_some() && !opts.texture_dirs.is_empty() {
+        return Err(Error::Config(
+            "--texture-dir textures generated scenes: it needs --data synthetic".into(),
+        ));
+    }
+    let photos = PhotoBank::load_dirs(&opts.texture_dirs)?;
+    if let Some(bank) = &photos {
         log::info!("texturing generated scenes with {:?}", bank);
-        Some(Arc::new(bank))
-    };
+    }
     let mut data_rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0xd47a);
     if !opts.width.is_multiple_of(8) || !opts.height.is_multiple_of(8) {
         return Err(Error::Config(format!(

@@ -114,30 +114,19 @@ pub fn voxel_downsample(points: &[[f64; 3]], v: f64) -> Vec<[f64; 3]> {
     if points.is_empty() || v <= 0.0 {
         return points.to_vec();
     }
-    let mut lo = [f64::INFINITY; 3];
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
     for p in points {
         for a in 0..3 {
             lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
         }
     }
     let origin = lo.map(|x| x - 0.5 * v);
     let cell = |p: &[f64; 3]| [0, 1, 2].map(|a| ((p[a] - origin[a]) / v).floor() as i64);
-    let mean_of = |members: &mut dyn Iterator<Item = usize>| {
-        let (mut sum, mut n) = ([0.0; 3], 0usize);
-        for i in members {
-            for a in 0..3 {
-                sum[a] += points[i][a];
-            }
-            n += 1;
-        }
-        sum.map(|x| x / n as f64)
-    };
     // Cell keys in parallel, sorted by (cell, input index): a cell's points stay in input order, so the sums are
     // accumulated in open3d's order; then one mean per run of equal keys; cells come out in (x, y, z) order.
-    let max_cell = points
-        .iter()
-        .map(cell)
-        .fold(0i64, |m, c| m.max(c[0]).max(c[1]).max(c[2]));
+    // The largest cell index is the bounding box corner's (floor and the division are monotonic).
+    let max_cell = cell(&hi).into_iter().max().unwrap_or(0);
     if max_cell < 1 << 21 && points.len() <= u32::MAX as usize {
         // Usual case: the three cell indices packed into one u64 (the same order), 12-byte sort items.
         let mut keyed: Vec<(u64, u32)> = points
@@ -151,7 +140,7 @@ pub fn voxel_downsample(points: &[[f64; 3]], v: f64) -> Vec<[f64; 3]> {
         keyed.par_sort_unstable();
         keyed
             .chunk_by(|a, b| a.0 == b.0)
-            .map(|run| mean_of(&mut run.iter().map(|&(_, i)| i as usize)))
+            .map(|run| mean_of(points, run.iter().map(|&(_, i)| i as usize)))
             .collect()
     } else {
         let mut keyed: Vec<([i64; 3], usize)> = points
@@ -162,9 +151,21 @@ pub fn voxel_downsample(points: &[[f64; 3]], v: f64) -> Vec<[f64; 3]> {
         keyed.par_sort_unstable();
         keyed
             .chunk_by(|a, b| a.0 == b.0)
-            .map(|run| mean_of(&mut run.iter().map(|&(_, i)| i)))
+            .map(|run| mean_of(points, run.iter().map(|&(_, i)| i)))
             .collect()
     }
+}
+
+/// The mean of `points[i]` over `members`, summed in the members' order.
+fn mean_of(points: &[[f64; 3]], members: impl Iterator<Item = usize>) -> [f64; 3] {
+    let (mut sum, mut n) = ([0.0; 3], 0usize);
+    for i in members {
+        for a in 0..3 {
+            sum[a] += points[i][a];
+        }
+        n += 1;
+    }
+    sum.map(|x| x / n as f64)
 }
 
 /// Point-to-point ICP with scale (Umeyama): returns the transform that maps `src` onto `dst`.

@@ -63,7 +63,18 @@ impl std::fmt::Debug for PhotoBank {
     }
 }
 
+/// Photos are downscaled to at most this many pixels on their long side when loaded.
+pub const PHOTO_MAX_DIM: u32 = 512;
+
 impl PhotoBank {
+    /// The bank for `--texture-dir` folders, shared between scenes; `None` when no folder is given.
+    pub fn load_dirs(dirs: &[PathBuf]) -> Result<Option<Arc<PhotoBank>>> {
+        if dirs.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some(Arc::new(PhotoBank::load(dirs, PHOTO_MAX_DIM)?)))
+    }
+
     /// Every .png / .jpg / .jpeg directly in each folder (sorted by name, so scenes are reproducible).
     pub fn load(dirs: &[PathBuf], max_dim: u32) -> Result<PhotoBank> {
         let mut photos = Vec::new();

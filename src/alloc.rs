@@ -1,0 +1,20 @@
+//! Hints to the global allocator. The `msder` binary runs on mimalloc (see src/main.rs); this library links it too,
+//! so the hints are harmless no-ops for programs that use another allocator.
+
+use mimalloc as _;
+
+extern "C" {
+    /// From the mimalloc library the `mimalloc` crate links (its Rust binding sits behind a feature).
+    fn mi_option_set(option: std::ffi::c_int, value: std::ffi::c_long);
+}
+
+/// `mi_option_purge_delay` in mimalloc's v2 and v3 headers (libmimalloc-sys 0.1.49).
+const MI_OPTION_PURGE_DELAY: std::ffi::c_int = 15;
+
+/// Fusion holds many same-size depth maps across rayon threads: with mimalloc's default 10 ms purge delay each
+/// thread keeps its freed maps, and a 49-view 1600x1200 fusion peaked at 5.6 GB in 41 s; returning freed memory
+/// at once gave 3.4 GB in 30-35 s (glibc: 3.8 GB, 36 s). Inference is the other way round (1.3 s/view with the
+/// delay, 1.9 without), so only the fusion stage asks for it.
+pub fn purge_freed_memory_at_once() {
+    unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, 0) }
+}
