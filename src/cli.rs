@@ -122,10 +122,13 @@ enum Command {
         /// Depths/, Rectified/) or MVSNet-layout scenes with gt_depth/.
         #[arg(long, default_value = "synthetic")]
         data: String,
-        /// Also texture generated scenes with crops of the photographs in this folder (repeatable; half the
-        /// surfaces take one). Validation scenes stay procedural.
+        /// Also texture generated scenes with crops of the photographs in this folder (repeatable).
+        /// Validation scenes stay procedural.
         #[arg(long = "texture-dir")]
         texture_dirs: Vec<PathBuf>,
+        /// Share of the surfaces (all but one weakly textured object) that take a photo texture.
+        #[arg(long, default_value_t = 0.5)]
+        photo_share: f64,
         /// The model file to write (a checkpoint with optimizer state goes beside it).
         #[arg(long)]
         out: PathBuf,
@@ -1082,10 +1085,12 @@ pub fn run() -> Result<()> {
             validation_samples,
             config,
             texture_dirs,
+            photo_share,
         } => {
             let cfg = PipelineConfig::load_or_default(config.as_deref())?;
             let opts = TrainOptions {
                 texture_dirs,
+                photo_share,
                 data,
                 out: out.clone(),
                 resume,

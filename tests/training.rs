@@ -239,6 +239,7 @@ fn folder_data_in_both_layouts_trains() {
             checkpoint_every: 3,
             validation_samples: 1,
             texture_dirs: vec![],
+            photo_share: 0.5,
             command: "test".into(),
         };
         let (err, _) = train(&opts, &cfg, |_, _, _, _| {}).unwrap();
@@ -272,6 +273,7 @@ fn resume_continues_from_the_checkpoint() {
         checkpoint_every: 2,
         validation_samples: 1,
         texture_dirs: vec![],
+        photo_share: 0.5,
         command: "test".into(),
     };
     train(&opts, &tiny(), |_, _, _, _| {}).unwrap();

@@ -35,6 +35,8 @@ pub struct TrainOptions {
     pub validation_samples: usize,
     /// Folders of photographs to texture generated scenes with (synthetic data only; validation scenes never are).
     pub texture_dirs: Vec<PathBuf>,
+    /// Share of the surfaces that take a photo texture when `texture_dirs` is given.
+    pub photo_share: f64,
     /// The command line, recorded in the model's metadata.
     pub command: String,
 }
@@ -54,7 +56,7 @@ pub fn synthetic_sample(
     views: usize,
     device: &Device,
 ) -> Result<Sample> {
-    synthetic_sample_with(seed, width, height, views, None, device)
+    synthetic_sample_with(seed, width, height, views, None, 0.0, device)
 }
 
 /// `synthetic_sample` whose surfaces may also be textured with crops of `photos` (`--texture-dir`).
@@ -64,6 +66,7 @@ pub fn synthetic_sample_with(
     height: u32,
     views: usize,
     photos: Option<&Arc<PhotoBank>>,
+    photo_share: f64,
     device: &Device,
 ) -> Result<Sample> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5151_7a7a);
@@ -98,7 +101,7 @@ pub fn synthetic_sample_with(
         gt_spacing: 10.0,
         lighting_jitter: rng.random_range(0.0..2.0),
         photos: photos.cloned(),
-        photo_share: 0.5,
+        photo_share,
     };
     let mut scene = SynthScene::build(&opts)?;
     if preset == Preset::Stereo {
@@ -502,6 +505,7 @@ pub fn train(
                     opts.height,
                     opts.views,
                     photos.as_ref(),
+                    opts.photo_share,
                     &device,
                 ),
                 Some(f) => f.sample(&mut data_rng, opts.width, opts.height, opts.views, &device),
