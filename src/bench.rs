@@ -27,6 +27,24 @@ pub fn time_it(runs: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     Ok(median(t))
 }
 
+/// Median seconds of each of `fs`, run in turn `runs` times: the machine's slow and fast phases fall on all of
+/// them alike. Each timed call follows an untimed one of the same function, so each is measured warm.
+pub fn time_interleaved(
+    runs: usize,
+    fs: &mut [&mut dyn FnMut() -> Result<()>],
+) -> Result<Vec<f64>> {
+    let mut times = vec![Vec::with_capacity(runs); fs.len()];
+    for _ in 0..runs {
+        for (f, t) in fs.iter_mut().zip(&mut times) {
+            f()?;
+            let s = Instant::now();
+            f()?;
+            t.push(s.elapsed().as_secs_f64());
+        }
+    }
+    Ok(times.into_iter().map(median).collect())
+}
+
 fn ce(e: candle_core::Error) -> Error {
     Error::Other(e.to_string())
 }
@@ -51,22 +69,39 @@ pub fn bench_conv(shape: ConvShape, runs: usize) -> Result<serde_json::Value> {
     );
     let flops = 2.0 * (b * ho * wo) as f64 * (c * k * k) as f64 * o as f64;
     let mut row = serde_json::json!({"shape": format!("{b}x{c}x{h}x{w} -> {o}, {k}x{k}, stride {stride}"), "gflop": flops / 1e9});
-    for (label, stock) in [("stock", true), ("ours", false)] {
+    let a = Tensor::randn(0f32, 1.0, (b * ho * wo, c * k * k), &dev).map_err(ce)?;
+    let m = Tensor::randn(0f32, 1.0, (c * k * k, o), &dev).map_err(ce)?;
+    let forward = |stock: bool| {
         set_stock_conv(stock);
-        let fwd = time_it(runs, || conv.forward(x.as_tensor()).map(|_| ()).map_err(ce))?;
-        let fb = time_it(runs, || {
-            let y = conv.forward(x.as_tensor()).map_err(ce)?;
-            y.sum_all().map_err(ce)?.backward().map_err(ce)?;
-            Ok(())
-        })?;
+        conv.forward(x.as_tensor()).map(|_| ()).map_err(ce)
+    };
+    let forward_backward = |stock: bool| {
+        set_stock_conv(stock);
+        let y = conv.forward(x.as_tensor()).map_err(ce)?;
+        y.sum_all().map_err(ce)?.backward().map_err(ce)?;
+        Ok(())
+    };
+    let times = time_interleaved(
+        runs,
+        &mut [
+            &mut || forward(true),
+            &mut || forward(false),
+            &mut || forward_backward(true),
+            &mut || forward_backward(false),
+            &mut || a.matmul(&m).map(|_| ()).map_err(ce),
+        ],
+    )?;
+    set_stock_conv(false);
+    for (label, fwd, fb) in [("stock", times[0], times[2]), ("ours", times[1], times[3])] {
         row[format!("{label}_forward_ms")] = (fwd * 1e3).into();
         row[format!("{label}_forward_gflops")] = (flops / fwd / 1e9).into();
         row[format!("{label}_fwd_bwd_ms")] = (fb * 1e3).into();
     }
-    set_stock_conv(false);
-    let a = Tensor::randn(0f32, 1.0, (b * ho * wo, c * k * k), &dev).map_err(ce)?;
-    let m = Tensor::randn(0f32, 1.0, (c * k * k, o), &dev).map_err(ce)?;
-    let g = time_it(runs, || a.matmul(&m).map(|_| ()).map_err(ce))?;
+    let g = times[4];
+    // The same two back to back (`runs` calls each): the gemm's best case, with its buffers hot in cache.
+    row["ours_forward_back_to_back_ms"] = (time_it(runs, || forward(false))? * 1e3).into();
+    row["gemm_back_to_back_ms"] =
+        (time_it(runs, || a.matmul(&m).map(|_| ()).map_err(ce))? * 1e3).into();
     row["gemm_ms"] = (g * 1e3).into();
     row["gemm_gflops"] = (flops / g / 1e9).into();
     Ok(row)

@@ -39,8 +39,9 @@ pub struct TiledConv {
     pub padding: usize,
 }
 
-/// Output pixels per tile: the columns of a tile (C*k*k x pixels) stay in L2 for the network's channel counts.
-const TILE_PIXELS: usize = 2048;
+/// Floats in one tile's columns (C*k*k x pixels, 512 KiB): they stay in L2 next to the gemm's packed operands.
+/// (Measured with `msder bench conv`: 2048 pixels for every shape was 10-20% slower on the wide layers.)
+const TILE_COL_FLOATS: usize = 1 << 17;
 
 /// A raw pointer shared by tiles that write disjoint parts of one buffer.
 #[derive(Clone, Copy)]
@@ -72,11 +73,12 @@ impl TiledConv {
         (lo.min(wo as i64) as usize, hi.max(lo) as usize)
     }
 
-    /// Output rows per tile: about TILE_PIXELS pixels, and at least enough rows that tiles two apart never touch
+    /// Output rows per tile: about TILE_COL_FLOATS / ckk pixels, and at least enough rows that tiles two apart never touch
     /// the same input rows (the backward pass scatters even tiles, then odd ones).
-    fn tile_rows(&self, wo: usize, ho: usize) -> usize {
+    fn tile_rows(&self, wo: usize, ho: usize, ckk: usize) -> usize {
         let min_rows = self.k.div_ceil(self.stride).max(1);
-        TILE_PIXELS.div_ceil(wo.max(1)).max(min_rows).min(ho.max(1))
+        let pixels = (TILE_COL_FLOATS / ckk.max(1)).clamp(256, 4096);
+        pixels.div_ceil(wo.max(1)).max(min_rows).min(ho.max(1))
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -93,39 +95,63 @@ impl TiledConv {
     ) {
         let (k, kk) = (self.k, self.k * self.k);
         let t = (rows.1 - rows.0) * wo;
-        for r in 0..c * kk {
-            let (ci, ky, kx) = (r / kk, (r % kk) / k, r % k);
+        let s = self.stride;
+        // Stride > 1: each input row is first split into its `s` column phases (phase q holds columns q, q+s, ...),
+        // so every tap copies one contiguous run, as for stride 1, instead of a strided gather per element.
+        let mut phases = vec![0f32; if s > 1 { w + s } else { 0 }];
+        let phase_len = w.div_ceil(s);
+        for ci in 0..c {
             let plane = &x[ci * h * w..(ci + 1) * h * w];
-            let (x0, x1) = self.valid_cols(kx, w, wo);
-            let dst_row = &mut cols[r * t..(r + 1) * t];
-            for (j, oy) in (rows.0..rows.1).enumerate() {
-                let d = &mut dst_row[j * wo..(j + 1) * wo];
-                let iy = (oy * self.stride + ky) as i64 - self.padding as i64;
-                if iy < 0 || iy as usize >= h {
-                    d.fill(0.0);
-                    continue;
-                }
-                let src = &plane[iy as usize * w..(iy as usize + 1) * w];
-                d[..x0].fill(0.0);
-                d[x1..].fill(0.0);
-                if self.stride == 1 {
-                    let off = x0 + kx - self.padding;
-                    d[x0..x1].copy_from_slice(&src[off..off + (x1 - x0)]);
-                } else if x1 > x0 {
-                    // Strided gather as whole chunks of `stride` inputs (vectorises; no bounds check per element);
-                    // the last tap may have fewer than `stride` inputs left after it.
-                    let first = x0 * self.stride + kx - self.padding;
-                    let n = x1 - x0;
-                    let full = ((src.len() - first) / self.stride).min(n);
-                    let dst = &mut d[x0..x1];
-                    for (v, chunk) in dst[..full]
-                        .iter_mut()
-                        .zip(src[first..].chunks_exact(self.stride))
-                    {
-                        *v = chunk[0];
+            for ky in 0..k {
+                for (j, oy) in (rows.0..rows.1).enumerate() {
+                    let iy = (oy * s + ky) as i64 - self.padding as i64;
+                    let inside = iy >= 0 && (iy as usize) < h;
+                    let src = if inside {
+                        &plane[iy as usize * w..(iy as usize + 1) * w]
+                    } else {
+                        &plane[..0]
+                    };
+                    if inside && s == 2 {
+                        let (even, odd) = phases.split_at_mut(phase_len);
+                        let pairs = src.chunks_exact(2);
+                        if let [last] = pairs.remainder() {
+                            even[w / 2] = *last;
+                        }
+                        for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(pairs) {
+                            *e = pair[0];
+                            *o = pair[1];
+                        }
+                    } else if inside && s > 2 {
+                        for q in 0..s {
+                            let dst = &mut phases[q * phase_len..(q + 1) * phase_len];
+                            for (v, x) in dst.iter_mut().zip(src.iter().skip(q).step_by(s)) {
+                                *v = *x;
+                            }
+                        }
                     }
-                    for (j, v) in dst.iter_mut().enumerate().skip(full) {
-                        *v = src[first + j * self.stride];
+                    for kx in 0..k {
+                        let r = ci * kk + ky * k + kx;
+                        let d = &mut cols[r * t + j * wo..r * t + (j + 1) * wo];
+                        if !inside {
+                            d.fill(0.0);
+                            continue;
+                        }
+                        let (x0, x1) = self.valid_cols(kx, w, wo);
+                        d[..x0].fill(0.0);
+                        d[x1..].fill(0.0);
+                        if x1 <= x0 {
+                            continue;
+                        }
+                        // Input column of output column ox: ox * s + e.
+                        let e = kx as i64 - self.padding as i64;
+                        let (q, shift) = (e.rem_euclid(s as i64) as usize, e.div_euclid(s as i64));
+                        let off = (x0 as i64 + shift) as usize;
+                        let run = if s == 1 {
+                            &src[off..off + (x1 - x0)]
+                        } else {
+                            &phases[q * phase_len + off..q * phase_len + off + (x1 - x0)]
+                        };
+                        d[x0..x1].copy_from_slice(run);
                     }
                 }
             }
@@ -146,27 +172,70 @@ impl TiledConv {
     ) {
         let (k, kk) = (self.k, self.k * self.k);
         let t = (rows.1 - rows.0) * wo;
-        for r in 0..c * kk {
-            let (ci, ky, kx) = (r / kk, (r % kk) / k, r % k);
-            let (x0, x1) = self.valid_cols(kx, w, wo);
-            let src_row = &gcols[r * t..(r + 1) * t];
-            for (j, oy) in (rows.0..rows.1).enumerate() {
-                let iy = (oy * self.stride + ky) as i64 - self.padding as i64;
-                if iy < 0 || iy as usize >= h {
-                    continue;
-                }
-                let dst = gx.add(ci * h * w + iy as usize * w);
-                let src = &src_row[j * wo..(j + 1) * wo];
-                for ox in x0..x1 {
-                    *dst.add(ox * self.stride + kx - self.padding) += src[ox];
+        let s = self.stride;
+        // Stride 2: the taps of one input row are summed into its two column phases (contiguous, vectorised
+        // adds), which are then interleaved into the row once.
+        let phase_len = w.div_ceil(2);
+        let mut phases = vec![0f32; if s == 2 { 2 * phase_len } else { 0 }];
+        for ci in 0..c {
+            for ky in 0..k {
+                for (j, oy) in (rows.0..rows.1).enumerate() {
+                    let iy = (oy * s + ky) as i64 - self.padding as i64;
+                    if iy < 0 || iy as usize >= h {
+                        continue;
+                    }
+                    let dst = gx.add(ci * h * w + iy as usize * w);
+                    if s == 2 {
+                        phases.fill(0.0);
+                    }
+                    for kx in 0..k {
+                        let r = ci * kk + ky * k + kx;
+                        let (x0, x1) = self.valid_cols(kx, w, wo);
+                        if x1 <= x0 {
+                            continue;
+                        }
+                        let src = &gcols[r * t + j * wo + x0..r * t + j * wo + x1];
+                        let e = kx as i64 - self.padding as i64;
+                        if s == 1 {
+                            let d = std::slice::from_raw_parts_mut(
+                                dst.add((x0 as i64 + e) as usize),
+                                x1 - x0,
+                            );
+                            for (d, v) in d.iter_mut().zip(src) {
+                                *d += v;
+                            }
+                        } else if s == 2 {
+                            let (q, shift) = (e.rem_euclid(2) as usize, e.div_euclid(2));
+                            let off = q * phase_len + (x0 as i64 + shift) as usize;
+                            for (d, v) in phases[off..off + (x1 - x0)].iter_mut().zip(src) {
+                                *d += v;
+                            }
+                        } else {
+                            for (i, v) in src.iter().enumerate() {
+                                *dst.add((((x0 + i) * s) as i64 + e) as usize) += v;
+                            }
+                        }
+                    }
+                    if s == 2 {
+                        let row = std::slice::from_raw_parts_mut(dst, w);
+                        let (even, odd) = phases.split_at(phase_len);
+                        let mut pairs = row.chunks_exact_mut(2);
+                        for ((pair, e), o) in (&mut pairs).zip(even).zip(odd) {
+                            pair[0] += e;
+                            pair[1] += o;
+                        }
+                        if let [last] = pairs.into_remainder() {
+                            *last += even[w / 2];
+                        }
+                    }
                 }
             }
         }
     }
 
     /// The tiles (image, first output row, end row) of a (B, ., Ho, Wo) output.
-    fn tiles(&self, b: usize, ho: usize, wo: usize) -> Vec<(usize, usize, usize)> {
-        let rows = self.tile_rows(wo, ho);
+    fn tiles(&self, b: usize, ho: usize, wo: usize, ckk: usize) -> Vec<(usize, usize, usize)> {
+        let rows = self.tile_rows(wo, ho, ckk);
         (0..b)
             .flat_map(|bi| {
                 (0..ho)
@@ -238,7 +307,7 @@ impl CustomOp2 for TiledConv {
             y.set_len(b * o * hw)
         };
         let yp = SharedMut(y.as_mut_ptr());
-        self.tiles(b, ho, wo)
+        self.tiles(b, ho, wo, ckk)
             .into_par_iter()
             .for_each(|(bi, r0, r1)| {
                 let t = (r1 - r0) * wo;
@@ -310,8 +379,8 @@ impl CustomOp2 for TiledConv {
         let gyv = slice_of(gs, gl, "output gradient")?;
         let mut gx = vec![0f32; b * c * h * w];
         let gxp = SharedMut(gx.as_mut_ptr());
-        let tiles = self.tiles(b, ho, wo);
-        let rows = self.tile_rows(wo, ho);
+        let tiles = self.tiles(b, ho, wo, ckk);
+        let rows = self.tile_rows(wo, ho, ckk);
         let mut gw = vec![0f32; o * ckk];
         // Even tiles, then odd: tiles of one parity never scatter into the same input rows.
         for parity in 0..2 {
@@ -499,9 +568,11 @@ mod tests {
             (2, 5, 3, 8, 10, 3, 2),
             (3, 4, 6, 6, 6, 1, 1),
             (2, 2, 3, 7, 9, 3, 2),
-            // Several tiles per image (TILE_PIXELS = 2048): the tile seams and the even/odd scatter.
+            // Several tiles per image (TILE_COL_FLOATS / (C*k*k) pixels each): the tile seams and the even/odd
+            // scatter, with odd widths for the stride-2 column phases.
             (2, 3, 4, 50, 90, 3, 1),
-            (1, 4, 5, 121, 83, 3, 2),
+            (1, 4, 5, 181, 163, 3, 2),
+            (1, 16, 3, 63, 61, 3, 2),
             (1, 2, 3, 9, 700, 3, 1),
         ] {
             let x = Var::from_vec(rand_vec(b * c * h * w, &mut rng), (b, c, h, w), &dev).unwrap();
