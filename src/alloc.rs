@@ -18,3 +18,17 @@ const MI_OPTION_PURGE_DELAY: std::ffi::c_int = 15;
 pub fn purge_freed_memory_at_once() {
     unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, 0) }
 }
+
+/// Turns transparent huge pages off for this process. mimalloc asks the kernel for huge pages
+/// (`madvise(MADV_HUGEPAGE)`), and on a machine whose memory another program has just fragmented (the scorer
+/// benchmark alternates with open3d) each huge-page fault compacts memory first: one `msder score tnt` at 1e6
+/// points spent 0.69 s in the kernel instead of 0.06 s, and the alternating benchmark ran 0.91 s instead of 0.66 s.
+/// Returns whether the kernel accepted it (Linux only).
+pub fn disable_transparent_huge_pages() -> bool {
+    #[cfg(target_os = "linux")]
+    unsafe {
+        libc::prctl(libc::PR_SET_THP_DISABLE, 1, 0, 0, 0) == 0
+    }
+    #[cfg(not(target_os = "linux"))]
+    false
+}

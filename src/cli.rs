@@ -408,6 +408,9 @@ fn progress_bar(len: u64, stage: &str) -> indicatif::ProgressBar {
 }
 
 fn score_command(kind: ScoreKind) -> Result<()> {
+    // Scoring is short and allocates its clouds and trees once: small pages fault in cheaply, where huge pages
+    // may first make the kernel compact memory (see the function). Inference and training keep them (TLB reach).
+    msder::alloc::disable_transparent_huge_pages();
     use msder::score::{check_cloud, dtu, mat, report, tnt};
     match kind {
         ScoreKind::Dtu {

@@ -57,8 +57,11 @@ def main():
         ("tnt", lambda: msder("tnt", "--pred", pp, "--gt", gp, "--tau", "1.0"),
          lambda: tnt_open3d(*read_both(), 1.0, True)),
     ]:
-        t_ours = statistics.median(timed(ours) for _ in range(a.runs))
-        t_theirs = statistics.median(timed(theirs) for _ in range(a.runs))
+        # Alternating (after one untimed call of each), so that the machine's slow and fast phases fall on both.
+        ours(), theirs()
+        times = [(timed(ours), timed(theirs)) for _ in range(a.runs)]
+        t_ours = statistics.median(t for t, _ in times)
+        t_theirs = statistics.median(t for _, t in times)
         rows.append((name, t_ours, t_theirs))
         print(f"{name}: msder {t_ours:.2f} s, open3d {t_theirs:.2f} s, speed-up {t_theirs / t_ours:.1f}x (medians of {a.runs})")
 
