@@ -138,7 +138,7 @@ pub fn check_view(
     };
     // The fused depth map, then points from it (normals need the neighbours' fused depths).
     let mut fused = FloatImage::new(w, h, 1);
-    let mut colour = vec![[0f64; 3]; w * h];
+    let mut colour = vec![[0u8; 3]; w * h];
     let mut support = vec![0u32; w * h];
     let warps: Vec<(ViewWarp, ViewWarp)> = sources
         .iter()
@@ -301,12 +301,18 @@ pub fn check_view(
                         }
                     }
                     fused.data[i] = (sum / n) as f32;
-                    colour[i] = c.map(|v| v / n);
+                    colour[i] = c.map(|v| (v / n).round().clamp(0.0, 255.0) as u8);
                     support[i] = n as u32;
                 }
             }
         }
     }
+    // Exact capacities: growing by doubling would fault in (and copy) about twice the memory.
+    let n = stats.geometric;
+    cloud.positions.reserve_exact(n);
+    cloud.normals.as_mut().expect("normals").reserve_exact(n);
+    cloud.colors.as_mut().expect("colours").reserve_exact(n);
+    cloud.extras[0].1.reserve_exact(n);
     for y in 0..h {
         for x in 0..w {
             let fd = fused.get(x, y) as f64;
@@ -325,7 +331,7 @@ pub fn check_view(
                 .colors
                 .as_mut()
                 .expect("colours")
-                .push(colour[y * w + x].map(|v| v.round().clamp(0.0, 255.0) as u8));
+                .push(colour[y * w + x]);
             cloud.extras[0].1.push(support[y * w + x] as f32);
             stats.kept += 1;
         }

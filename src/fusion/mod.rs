@@ -50,7 +50,7 @@ impl Default for FusionConfig {
             dynamic: false,
             num_sources: 10,
             voxel_size: 0.0,
-            cache_views: 24,
+            cache_views: 64,
         }
     }
 }
@@ -85,6 +85,8 @@ pub struct MapCache<'a> {
     run: PathBuf,
     cap: usize,
     inner: Mutex<(HashMap<usize, Arc<ViewMaps>>, VecDeque<usize>)>,
+    /// How many maps were read from disk (a view evicted and needed again counts twice).
+    pub loads: std::sync::atomic::AtomicUsize,
 }
 
 impl<'a> MapCache<'a> {
@@ -94,12 +96,23 @@ impl<'a> MapCache<'a> {
             run: run.to_path_buf(),
             cap,
             inner: Mutex::new((HashMap::new(), VecDeque::new())),
+            loads: Default::default(),
         }
     }
 
     pub fn get(&self, v: usize) -> Result<Arc<ViewMaps>> {
-        if let Some(m) = self.inner.lock().expect("cache lock").0.get(&v) {
-            return Ok(m.clone());
+        {
+            // Least recently used first out: a hit moves the view to the back.
+            let mut guard = self.inner.lock().expect("cache lock");
+            let (map, order) = &mut *guard;
+            if let Some(m) = map.get(&v) {
+                let m = m.clone();
+                if let Some(pos) = order.iter().position(|&o| o == v) {
+                    order.remove(pos);
+                    order.push_back(v);
+                }
+                return Ok(m);
+            }
         }
         let maps = Arc::new(self.load(v)?);
         let mut guard = self.inner.lock().expect("cache lock");
@@ -117,6 +130,8 @@ impl<'a> MapCache<'a> {
     }
 
     fn load(&self, v: usize) -> Result<ViewMaps> {
+        self.loads
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let path = depth_path(&self.run, v);
         if !path.is_file() {
             return Err(Error::format(
@@ -209,64 +224,77 @@ pub fn fuse_with_masks(
     let all: Vec<usize> = (0..scene.len()).collect();
     let views = views.unwrap_or(&all);
     let cache = MapCache::new(scene, run, cfg.cache_views.max(cfg.num_sources + 2));
-    let results: Vec<Result<(PointCloud, ViewStats)>> = views
-        .par_iter()
-        .map(|&r| {
-            let sources: Vec<usize> = pairs
-                .iter()
-                .find(|p| p.reference == r)
-                .map(|p| {
-                    p.sources
-                        .iter()
-                        .map(|s| s.0)
-                        .filter(|&s| s != r && s < scene.len())
-                        .take(cfg.num_sources)
-                        .collect()
-                })
-                .unwrap_or_default();
-            let conf_path = confidence_path(run, r);
-            let conf = if conf_path.is_file() {
-                Some(read_pfm(&conf_path)?)
-            } else {
-                None
-            };
-            let reference = cache.get(r)?;
-            if let Some(c) = &conf {
-                if (c.width, c.height) != (reference.depth.width, reference.depth.height) {
-                    return Err(Error::format(
-                        &conf_path,
-                        "confidence map size differs from the depth map's",
-                    ));
-                }
-            } else if cfg.conf_threshold > 0.0 {
+    let fuse_one = |r: usize| -> Result<(PointCloud, ViewStats)> {
+        let sources: Vec<usize> = pairs
+            .iter()
+            .find(|p| p.reference == r)
+            .map(|p| {
+                p.sources
+                    .iter()
+                    .map(|s| s.0)
+                    .filter(|&s| s != r && s < scene.len())
+                    .take(cfg.num_sources)
+                    .collect()
+            })
+            .unwrap_or_default();
+        let conf_path = confidence_path(run, r);
+        let conf = if conf_path.is_file() {
+            Some(read_pfm(&conf_path)?)
+        } else {
+            None
+        };
+        let reference = cache.get(r)?;
+        if let Some(c) = &conf {
+            if (c.width, c.height) != (reference.depth.width, reference.depth.height) {
                 return Err(Error::format(
                     &conf_path,
-                    "confidence map is missing (set fusion.conf_threshold = 0 to fuse without it)",
+                    "confidence map size differs from the depth map's",
                 ));
             }
-            let src: Vec<Arc<ViewMaps>> = sources
-                .iter()
-                .map(|&s| cache.get(s))
-                .collect::<Result<_>>()?;
-            let (cloud, stats, kept) = check_view(r, &reference, conf.as_ref(), &src, cfg);
-            if let Some(dir) = masks_dir {
-                let (w, h) = (reference.depth.width as u32, reference.depth.height as u32);
-                let img = image::GrayImage::from_vec(
-                    w,
-                    h,
-                    kept.iter().map(|&k| if k { 255 } else { 0 }).collect(),
-                )
-                .expect("mask size matches the map");
-                crate::io::save_png(
-                    &dir.join(format!("{r:08}.png")),
-                    &image::DynamicImage::ImageLuma8(img),
-                )?;
-            }
-            on_view();
-            Ok((cloud, stats))
-        })
+        } else if cfg.conf_threshold > 0.0 {
+            return Err(Error::format(
+                &conf_path,
+                "confidence map is missing (set fusion.conf_threshold = 0 to fuse without it)",
+            ));
+        }
+        let src: Vec<Arc<ViewMaps>> = sources
+            .iter()
+            .map(|&s| cache.get(s))
+            .collect::<Result<_>>()?;
+        let (cloud, stats, kept) = check_view(r, &reference, conf.as_ref(), &src, cfg);
+        if let Some(dir) = masks_dir {
+            let (w, h) = (reference.depth.width as u32, reference.depth.height as u32);
+            let img = image::GrayImage::from_vec(
+                w,
+                h,
+                kept.iter().map(|&k| if k { 255 } else { 0 }).collect(),
+            )
+            .expect("mask size matches the map");
+            crate::io::save_png(
+                &dir.join(format!("{r:08}.png")),
+                &image::DynamicImage::ImageLuma8(img),
+            )?;
+        }
+        on_view();
+        Ok((cloud, stats))
+    };
+    // Reference views are handed out in order (par_bridge), so the threads work on neighbouring views whose
+    // sources overlap in the cache (split halves thrashed it: 187 map loads for 49 views, 3.8 per view).
+    let mut results: Vec<(usize, Result<(PointCloud, ViewStats)>)> = views
+        .iter()
+        .copied()
+        .enumerate()
+        .par_bridge()
+        .map(|(index, r)| (index, fuse_one(r)))
         .collect();
-    let results: Vec<(PointCloud, ViewStats)> = results.into_iter().collect::<Result<_>>()?;
+    results.sort_by_key(|(index, _)| *index);
+    let results: Vec<(PointCloud, ViewStats)> =
+        results.into_iter().map(|(_, r)| r).collect::<Result<_>>()?;
+    log::debug!(
+        "fusion: {} views, {} map loads",
+        views.len(),
+        cache.loads.load(std::sync::atomic::Ordering::Relaxed)
+    );
     // Exact capacities: the per-view parts are freed as they are appended, so the points are held about once.
     let total: usize = results.iter().map(|(c, _)| c.len()).sum();
     let mut cloud = PointCloud {
