@@ -5,7 +5,9 @@ kept-pixel masks.
 
 By default: a generated 49-view 1600x1200 DTU-like scene, its exact depth with 0.1% Gaussian noise and 5% outliers,
 confidence 1. Usage: python tools/bench_fusion.py [--views 49] [--size 1600x1200] [--msder target/release/msder]
-Prints wall times, peak RSS, the speed-up and the mask agreement.
+Prints wall times, peak RSS, the speed-up and the mask agreement. The reference runs twice: for the masks alone, and
+with the eval scripts' output stage (world points with the reference image's colours, written as a binary PLY), which
+is the job `msder fuse` does (msder also estimates normals and averages colours over the consistent views).
 """
 import argparse
 import os
@@ -84,8 +86,22 @@ def check_geometric_consistency(depth_ref, k_ref, e_ref, depth_src, k_src, e_src
     return mask, depth_re
 
 
-def reference_fusion(scene, run, views, pairs, num_src=10, min_views=3, conf_thr=0.5):
-    masks, points = {}, 0
+def write_ply_xyz_rgb(path, xyz, rgb):
+    """Binary little-endian PLY with float x y z and uchar red green blue, as the eval scripts' plyfile output
+    (written with one numpy structured array: faster than plyfile, so the reference is not slowed by it)."""
+    vertex = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    vertex["x"], vertex["y"], vertex["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    vertex["red"], vertex["green"], vertex["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    with open(path, "wb") as f:
+        f.write(b"ply\nformat binary_little_endian 1.0\nelement vertex %d\nproperty float x\nproperty float y\n"
+                b"property float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n" % len(xyz))
+        vertex.tofile(f)
+
+
+def reference_fusion(scene, run, views, pairs, num_src=10, min_views=3, conf_thr=0.5, out_ply=None):
+    """Masks and point count; with `out_ply`, also the fused points in world coordinates with the reference image's
+    colours, written as a PLY (the eval scripts' output stage)."""
+    masks, points, xyz_all, rgb_all = {}, 0, [], []
     cams = {v: read_cam(os.path.join(scene, "cams", f"{v:08}_cam.txt")) for v in range(views)}
     for r in range(views):
         k_ref, e_ref = cams[r]
@@ -103,7 +119,19 @@ def reference_fusion(scene, run, views, pairs, num_src=10, min_views=3, conf_thr
         final = np.logical_and(photo, geo) & (depth_ref > 0)
         masks[r] = final
         points += int(final.sum())
-        _ = fused[final]
+        if out_ply is None:
+            _ = fused[final]
+            continue
+        img = cv2.imread(os.path.join(scene, "images", f"{r:08}.png"))[:, :, ::-1]
+        h, w = depth_ref.shape
+        x, y = np.meshgrid(np.arange(0, w), np.arange(0, h))
+        x, y, d = x[final], y[final], fused[final]
+        xyz_ref = np.matmul(np.linalg.inv(k_ref), np.vstack((x, y, np.ones_like(x))) * d)
+        xyz_world = np.matmul(np.linalg.inv(e_ref), np.vstack((xyz_ref, np.ones_like(x))))[:3]
+        xyz_all.append(xyz_world.T.astype(np.float32))
+        rgb_all.append(img[final])
+    if out_ply is not None:
+        write_ply_xyz_rgb(out_ply, np.concatenate(xyz_all), np.concatenate(rgb_all))
     return masks, points
 
 
@@ -150,7 +178,12 @@ def bench(a, scene, run):
     rss_msder = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     t = time.perf_counter()
     ref_masks, ref_points = reference_fusion(scene, run, a.views, pairs)
+    t_ref_masks = time.perf_counter() - t
+    ref_ply = os.path.join(run, "reference.ply")
+    t = time.perf_counter()
+    reference_fusion(scene, run, a.views, pairs, out_ply=ref_ply)
     t_ref = time.perf_counter() - t
+    os.remove(ref_ply)
     rss_ref = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     same = diff = 0
     for v in range(a.views):
@@ -161,8 +194,9 @@ def bench(a, scene, run):
             only_ours, only_ref = int((ours & ~ref_masks[v]).sum()), int((~ours & ref_masks[v]).sum())
     total_kept = sum(int(m.sum()) for m in ref_masks.values())
     print(f"msder fuse: {t_msder:.1f} s, peak RSS {rss_msder:.0f} MB (the largest child process)")
-    print(f"NumPy/OpenCV reference: {t_ref:.1f} s, peak RSS {rss_ref:.0f} MB; {ref_points} points")
-    print(f"speed-up {t_ref / t_msder:.1f}x")
+    print(f"NumPy/OpenCV reference: {t_ref:.1f} s with its PLY output ({t_ref_masks:.1f} s for the masks alone), "
+          f"peak RSS {rss_ref:.0f} MB; {ref_points} points")
+    print(f"speed-up {t_ref / t_msder:.1f}x ({t_ref_masks / t_msder:.1f}x against the masks alone)")
     print(f"kept-pixel masks: {diff} of {same + diff} pixels differ ({100 * diff / max(total_kept, 1):.4f}% of the {total_kept} kept); view 0: {only_ours} only msder, {only_ref} only the reference")
 
 

@@ -48,11 +48,11 @@ fn remap_fast(data: &[f32], w: usize, h: usize, u: f64, v: f64) -> f64 {
 /// Colour of the pixel nearest to (u, v) in a raw RGB buffer (the round trip put (u, v) inside the source). Nearest,
 /// not bilinear: the colour is averaged over the consistent views anyway, and this is a third of the loads.
 #[inline(always)]
-fn sample_rgb_nearest(rgb: &[u8], w: usize, h: usize, u: f64, v: f64) -> [f64; 3] {
+fn sample_rgb_nearest(rgb: &[u8], w: usize, h: usize, u: f64, v: f64) -> [u8; 3] {
     let x = ((u + 0.5).max(0.0) as usize).min(w - 1);
     let y = ((v + 0.5).max(0.0) as usize).min(h - 1);
     let i = 3 * (y * w + x);
-    [rgb[i] as f64, rgb[i + 1] as f64, rgb[i + 2] as f64]
+    [rgb[i], rgb[i + 1], rgb[i + 2]]
 }
 
 /// Prefetches the source-map and colour cache lines that reference tile (x0, y0, tw, th) will sample: every second
@@ -109,8 +109,8 @@ struct Trip {
     pix2: f32,
     rel: f32,
     depth: f32,
-    su: f32,
-    sv: f32,
+    /// The source's colour at the projected pixel (nearest), read here while that part of the source is in cache.
+    rgb: [u8; 3],
 }
 
 /// Filters reference view `r` against its sources and returns its fused points, statistics and kept-pixel mask.
@@ -213,6 +213,7 @@ pub fn check_view(
                 let (to_src, to_ref) = (&warps[k].0, &warps[k].1);
                 let (sw, sh) = (s.depth.width, s.depth.height);
                 let sdata = &s.depth.data[..];
+                let srgb = s.image.as_raw();
                 // Prefetch the next tile's patch of this source (depth and colour) while this one is computed:
                 // the patches are short row segments, which the hardware prefetchers do not follow.
                 prefetch_patch(depth, w, h, nx0, ny0, TILE_W, TILE_H, to_src, s);
@@ -249,8 +250,7 @@ pub fn check_view(
                             pix2: if ok { pix2 as f32 } else { f32::INFINITY },
                             rel: ((z2 - d).abs() / d) as f32,
                             depth: z2 as f32,
-                            su: u as f32,
-                            sv: v as f32,
+                            rgb: sample_rgb_nearest(srgb, sw, sh, u, v),
                         };
                     }
                 }
@@ -287,16 +287,8 @@ pub fn check_view(
                         if r.pix2 < pix_thr && r.rel < rel_thr {
                             sum += r.depth as f64;
                             n += 1.0;
-                            let img = &sources[k].image;
-                            let s = sample_rgb_nearest(
-                                img.as_raw(),
-                                img.width() as usize,
-                                img.height() as usize,
-                                r.su as f64,
-                                r.sv as f64,
-                            );
                             for a in 0..3 {
-                                c[a] += s[a];
+                                c[a] += r.rgb[a] as f64;
                             }
                         }
                     }
