@@ -295,6 +295,7 @@ pub fn fuse_with_masks(
         views.len(),
         cache.loads.load(std::sync::atomic::Ordering::Relaxed)
     );
+    let merge_start = std::time::Instant::now();
     // Exact capacities: the per-view parts are freed as they are appended, so the points are held about once.
     let total: usize = results.iter().map(|(c, _)| c.len()).sum();
     let mut cloud = PointCloud {
@@ -322,6 +323,10 @@ pub fn fuse_with_masks(
             .extend(c.extras.into_iter().next().map(|e| e.1).unwrap_or_default());
         stats.push(s);
     }
+    log::debug!(
+        "fusion: merged in {:.2} s",
+        merge_start.elapsed().as_secs_f64()
+    );
     if cfg.voxel_size > 0.0 {
         cloud = voxel_average(&cloud, cfg.voxel_size);
     }

@@ -339,11 +339,13 @@ pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
         use rayon::prelude::*;
         use std::io::Write;
         w.write_all(header.as_bytes())?;
-        // Records are encoded in parallel, a batch of chunks at a time (bounded memory), then written in order.
+        // Records are encoded in parallel, a batch of chunks at a time (bounded memory), then written in order. The
+        // batch's buffers are reused: fresh ones would fault in (and zero) the whole file's size in new pages.
         const CHUNK: usize = 1 << 15;
         const BATCH: usize = 64;
-        let encode = |range: std::ops::Range<usize>| -> Vec<u8> {
-            let mut buf = Vec::with_capacity(range.len() * 32);
+        let encode = |buf: &mut Vec<u8>, range: std::ops::Range<usize>| {
+            buf.clear();
+            buf.reserve(range.len() * 32);
             for i in range {
                 for v in cloud.positions[i] {
                     buf.extend_from_slice(&(v as f32).to_le_bytes());
@@ -360,20 +362,22 @@ pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
                     buf.extend_from_slice(&e[i].to_le_bytes());
                 }
             }
-            buf
         };
         let n = cloud.len();
+        let mut bufs: Vec<Vec<u8>> = vec![Vec::new(); BATCH.min(n.div_ceil(CHUNK))];
         let mut start = 0;
         while start < n {
             let end = (start + CHUNK * BATCH).min(n);
-            let chunks: Vec<Vec<u8>> = (start..end)
-                .step_by(CHUNK)
-                .collect::<Vec<_>>()
-                .into_par_iter()
-                .map(|s| encode(s..(s + CHUNK).min(end)))
-                .collect();
-            for c in chunks {
-                w.write_all(&c)?;
+            let used = (end - start).div_ceil(CHUNK);
+            bufs[..used]
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(j, buf)| {
+                    let s = start + j * CHUNK;
+                    encode(buf, s..(s + CHUNK).min(end))
+                });
+            for c in &bufs[..used] {
+                w.write_all(c)?;
             }
             start = end;
         }
