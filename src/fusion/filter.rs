@@ -113,6 +113,89 @@ struct Trip {
     rgb: [u8; 3],
 }
 
+/// The round trips of one row segment of a tile (at most 64 reference pixels) through one source.
+struct RowTrips<'a> {
+    depth: &'a [f32],
+    x0: usize,
+    y: f64,
+    active: &'a [bool],
+    to_src: &'a ViewWarp,
+    to_ref: &'a ViewWarp,
+    sdata: &'a [f32],
+    srgb: &'a [u8],
+    sw: usize,
+    sh: usize,
+}
+
+impl RowTrips<'_> {
+    fn run(&self, avx2: bool, out: &mut [Trip]) {
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: the caller checked that this CPU has AVX2.
+            return unsafe { self.run_avx2(out) };
+        }
+        let _ = avx2;
+        self.run_generic(out)
+    }
+
+    /// The same code compiled for AVX2 (4 f64 lanes instead of SSE2's 2). Rust never fuses a multiply and an add
+    /// on its own, so the results are the same bits as the generic version's.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_avx2(&self, out: &mut [Trip]) {
+        self.run_generic(out)
+    }
+
+    /// Three passes, so that the two projections vectorise and only the gathers stay scalar: project every pixel
+    /// into the source; sample the source's depth (bilinear) and colour (nearest) for the active pixels in front of
+    /// it; project the sampled points back and measure the errors. Inactive pixels get values nobody reads.
+    #[inline(always)]
+    fn run_generic(&self, out: &mut [Trip]) {
+        const N: usize = 64;
+        let n = self.depth.len().min(N).min(out.len());
+        let (to_src, to_ref) = (self.to_src, self.to_ref);
+        let (mut u, mut v, mut ds) = ([0f64; N], [0f64; N], [0f64; N]);
+        let mut front = [false; N];
+        let mut rgb = [[0u8; 3]; N];
+        for j in 0..n {
+            let xf = (self.x0 + j) as i32 as f64;
+            let d = self.depth[j] as f64;
+            let a = to_src.ray(xf, self.y);
+            let x2 = a[2] * d + to_src.b[2];
+            front[j] = x2 > 1e-9;
+            u[j] = (a[0] * d + to_src.b[0]) / x2;
+            v[j] = (a[1] * d + to_src.b[1]) / x2;
+        }
+        for j in 0..n {
+            if self.active[j] && front[j] {
+                ds[j] = remap_fast(self.sdata, self.sw, self.sh, u[j], v[j]);
+                rgb[j] = sample_rgb_nearest(self.srgb, self.sw, self.sh, u[j], v[j]);
+            }
+        }
+        for j in 0..n {
+            let xf = (self.x0 + j) as i32 as f64;
+            let d = self.depth[j] as f64;
+            // Branch-free: a branch on the sampled depth would mispredict often (holes, edges).
+            let hit = ds[j] > 0.0;
+            let dsj = if hit { ds[j] } else { 1.0 };
+            let a2 = to_ref.ray(u[j], v[j]);
+            // The third homogeneous coordinate of K x is the camera-space depth.
+            let z2 = a2[2] * dsj + to_ref.b[2];
+            let ok = front[j] && hit && z2 > 1e-9;
+            let inv = 1.0 / if ok { z2 } else { 1.0 };
+            let u2 = (a2[0] * dsj + to_ref.b[0]) * inv;
+            let v2 = (a2[1] * dsj + to_ref.b[1]) * inv;
+            let pix2 = (u2 - xf).powi(2) + (v2 - self.y).powi(2);
+            out[j] = Trip {
+                pix2: if ok { pix2 as f32 } else { f32::INFINITY },
+                rel: ((z2 - d).abs() / d) as f32,
+                depth: z2 as f32,
+                rgb: rgb[j],
+            };
+        }
+    }
+}
+
 /// Filters reference view `r` against its sources and returns its fused points, statistics and kept-pixel mask.
 ///
 /// Tile by tile and, within a tile, source by source (a tile samples a compact patch of each source map, which stays
@@ -177,6 +260,10 @@ pub fn check_view(
         )]
     };
     let ref_rgb = reference.image.as_raw();
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx2 = false;
     let depth = &reference.depth.data;
     for y0 in (0..h).step_by(TILE_H) {
         for x0 in (0..w).step_by(TILE_W) {
@@ -219,40 +306,19 @@ pub fn check_view(
                 prefetch_patch(depth, w, h, nx0, ny0, TILE_W, TILE_H, to_src, s);
                 let out = &mut trips[k * tile..(k + 1) * tile];
                 for ty in 0..th {
-                    let yf = (y0 + ty) as f64;
-                    for tx in 0..tw {
-                        let t = ty * TILE_W + tx;
-                        if !active[t] {
-                            continue;
-                        }
-                        let x = x0 + tx;
-                        let d = depth[(y0 + ty) * w + x] as f64;
-                        let xf = x as f64;
-                        out[t] = failed;
-                        let a = to_src.ray(xf, yf);
-                        let Some((u, v)) = to_src.project(&a, d) else {
-                            continue;
-                        };
-                        // Branch-free from here: a branch on the sampled depth would wait for its load and
-                        // mispredict often (holes, edges), serialising the loads.
-                        let ds = remap_fast(sdata, sw, sh, u, v);
-                        let hit = ds > 0.0;
-                        let ds = if hit { ds } else { 1.0 };
-                        let a2 = to_ref.ray(u, v);
-                        // The third homogeneous coordinate of K x is the camera-space depth.
-                        let z2 = a2[2] * ds + to_ref.b[2];
-                        let ok = hit && z2 > 1e-9;
-                        let inv = 1.0 / if ok { z2 } else { 1.0 };
-                        let u2 = (a2[0] * ds + to_ref.b[0]) * inv;
-                        let v2 = (a2[1] * ds + to_ref.b[1]) * inv;
-                        let pix2 = (u2 - xf).powi(2) + (v2 - yf).powi(2);
-                        out[t] = Trip {
-                            pix2: if ok { pix2 as f32 } else { f32::INFINITY },
-                            rel: ((z2 - d).abs() / d) as f32,
-                            depth: z2 as f32,
-                            rgb: sample_rgb_nearest(srgb, sw, sh, u, v),
-                        };
-                    }
+                    let row = RowTrips {
+                        depth: &depth[(y0 + ty) * w + x0..(y0 + ty) * w + x0 + tw],
+                        x0,
+                        y: (y0 + ty) as f64,
+                        active: &active[ty * TILE_W..ty * TILE_W + tw],
+                        to_src,
+                        to_ref,
+                        sdata,
+                        srgb,
+                        sw,
+                        sh,
+                    };
+                    row.run(avx2, &mut out[ty * TILE_W..ty * TILE_W + tw]);
                 }
             }
             for ty in 0..th {
