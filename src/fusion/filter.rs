@@ -433,4 +433,58 @@ mod tests {
             "NaN samples nothing"
         );
     }
+
+    /// The AVX2 build of the round trips gives the same bits as the generic one (no fused multiply-adds).
+    #[test]
+    fn round_trips_are_the_same_bits_with_and_without_avx2() {
+        use nalgebra::Vector3;
+        let (w, h) = (64usize, 48usize);
+        let up = Vector3::new(0.0, 1.0, 0.0);
+        let target = Vector3::new(0.0, 0.0, 500.0);
+        let rc = Camera::look_at(Vector3::zeros(), target, up, 60.0, w as u32, h as u32);
+        let sc = Camera::look_at(
+            Vector3::new(40.0, 5.0, 0.0),
+            target,
+            up,
+            62.0,
+            w as u32,
+            h as u32,
+        );
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let depth: Vec<f32> = (0..w).map(|_| rng.random_range(450.0..550.0)).collect();
+        let sdata: Vec<f32> = (0..w * h).map(|_| rng.random_range(450.0..550.0)).collect();
+        let srgb: Vec<u8> = (0..3 * w * h).map(|_| rng.random()).collect();
+        let active: Vec<bool> = (0..w).map(|j| j % 7 != 3).collect();
+        let (to_src, to_ref) = (ViewWarp::new(&rc, &sc), ViewWarp::new(&sc, &rc));
+        let row = RowTrips {
+            depth: &depth,
+            x0: 0,
+            y: 20.0,
+            active: &active,
+            to_src: &to_src,
+            to_ref: &to_ref,
+            sdata: &sdata,
+            srgb: &srgb,
+            sw: w,
+            sh: h,
+        };
+        let (mut a, mut b) = (vec![Trip::default(); w], vec![Trip::default(); w]);
+        row.run(false, &mut a);
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = std::arch::is_x86_feature_detected!("avx2");
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx2 = false;
+        row.run(avx2, &mut b);
+        let mut consistent = 0;
+        for j in (0..w).filter(|&j| active[j]) {
+            let (x, y) = (a[j], b[j]);
+            assert_eq!(
+                (x.pix2.to_bits(), x.rel.to_bits(), x.depth.to_bits(), x.rgb),
+                (y.pix2.to_bits(), y.rel.to_bits(), y.depth.to_bits(), y.rgb),
+                "pixel {j}"
+            );
+            consistent += (x.pix2.is_finite()) as usize;
+        }
+        assert!(consistent > w / 2, "{consistent} finite round trips");
+    }
 }

@@ -573,6 +573,8 @@ mod tests {
             (2, 3, 4, 50, 90, 3, 1),
             (1, 4, 5, 181, 163, 3, 2),
             (1, 16, 3, 63, 61, 3, 2),
+            // The generic strided path (the network uses strides 1 and 2 only).
+            (1, 2, 3, 10, 13, 3, 3),
             (1, 2, 3, 9, 700, 3, 1),
         ] {
             let x = Var::from_vec(rand_vec(b * c * h * w, &mut rng), (b, c, h, w), &dev).unwrap();
