@@ -220,9 +220,16 @@ pub fn check_view(
         ..Default::default()
     };
     // The fused depth map, then points from it (normals need the neighbours' fused depths).
-    let mut fused = FloatImage::new(w, h, 1);
-    let mut colour = vec![[0u8; 3]; w * h];
-    let mut support = vec![0u32; w * h];
+    // This thread's per-view maps from its previous view: fresh ones would fault in (and have the kernel zero)
+    // 21 MB per 1600x1200 view, since fusion returns freed memory at once. Only `fused` needs clearing: colour
+    // and support are read where it is set, and set there.
+    let (mut fused_data, mut colour, mut support) =
+        VIEW_SCRATCH.with(|c| std::mem::take(&mut *c.borrow_mut()));
+    fused_data.clear();
+    fused_data.resize(w * h, 0.0);
+    colour.resize(w * h, [0; 3]);
+    support.resize(w * h, 0);
+    let mut fused = FloatImage::from_vec(w, h, fused_data);
     let warps: Vec<(ViewWarp, ViewWarp)> = sources
         .iter()
         .map(|s| (ViewWarp::new(rc, &s.camera), ViewWarp::new(&s.camera, rc)))
@@ -395,7 +402,14 @@ pub fn check_view(
         }
     }
     let kept = fused.data.iter().map(|&d| d > 0.0).collect();
+    VIEW_SCRATCH.with(|c| *c.borrow_mut() = (fused.data, colour, support));
     (cloud, stats, kept)
+}
+
+thread_local! {
+    /// The fused depth, colour and support maps of `check_view`, kept between the views one thread fuses.
+    static VIEW_SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<[u8; 3]>, Vec<u32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
 }
 
 #[cfg(test)]
