@@ -72,9 +72,10 @@ fn reconstruct_and_score_a_generated_scene() {
         s.completeness,
         s.overall
     );
-    // Measured with the shipped model: 14,450 points, accuracy 0.857 mm, completeness 9.049 mm (see the issue
-    // note); a worse model or a broken stage fails this.
-    assert!(fused.len() > 13_000, "{} points", fused.len());
+    // Measured with the shipped model (run 7, models/README.md): 11,497 points, accuracy 0.855 mm, completeness
+    // 8.933 mm (the previous one, run 3: 14,450 points, 0.857 / 9.049 mm: more points, worse on both scores); a
+    // worse model or a broken stage fails this.
+    assert!(fused.len() > 10_300, "{} points", fused.len());
     assert!(
         s.accuracy < 0.95 && s.completeness < 10.0,
         "accuracy {} completeness {}",
