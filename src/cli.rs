@@ -1,6 +1,6 @@
 use clap::{Parser, Subcommand};
 use msder::config::PipelineConfig;
-use msder::io::{read_ply, write_ply};
+use msder::io::read_ply;
 use msder::mvs::infer::{infer_view, write_view};
 use msder::mvs::model::Weights;
 use msder::mvs::train::{train, TrainOptions};
@@ -922,7 +922,7 @@ pub fn run() -> Result<()> {
             bar.finish_and_clear();
             let filtered_s = start.elapsed().as_secs_f64();
             let out = out.unwrap_or_else(|| depths.join("fused.ply"));
-            write_ply(&out, &fused.cloud)?;
+            fused.write_ply(&out)?;
             log::info!(
                 "filtering and fusion {filtered_s:.1} s, writing {} {:.1} s",
                 out.display(),
@@ -930,7 +930,7 @@ pub fn run() -> Result<()> {
             );
             let kept: usize = fused.stats.iter().map(|s| s.kept).sum();
             let valid: usize = fused.stats.iter().map(|s| s.valid).sum();
-            if fused.cloud.is_empty() {
+            if fused.is_empty() {
                 log::warn!(
                     "no pixel passed the filters: {} is an empty cloud",
                     out.display()
@@ -940,7 +940,7 @@ pub fn run() -> Result<()> {
                 "fused {} views in {:.1} s: {} points ({:.1}% of the {} depth pixels) -> {}",
                 range.len(),
                 start.elapsed().as_secs_f64(),
-                fused.cloud.len(),
+                fused.len(),
                 100.0 * kept as f64 / valid.max(1) as f64,
                 valid,
                 out.display()

@@ -6,7 +6,6 @@
 use crate::config::PipelineConfig;
 use crate::error::{write_atomic, Error, Result};
 use crate::fusion::{confidence_path, depth_path, fuse};
-use crate::io::write_ply;
 use crate::mvs::infer::{infer_view, write_view};
 use crate::mvs::model::Weights;
 use crate::scene::{mvsnet, Scene, ViewPairs};
@@ -219,11 +218,11 @@ pub fn reconstruct(
             },
         )?;
         let ply = opts.out.join("fused.ply");
-        write_ply(&ply, &fused.cloud)?;
-        if fused.cloud.is_empty() {
+        fused.write_ply(&ply)?;
+        if fused.is_empty() {
             warnings.push("no pixel passed the fusion filters: fused.ply is empty".into());
         }
-        points = Some(fused.cloud.len());
+        points = Some(fused.len());
         fused_ply = Some(ply.display().to_string());
         stages.push(StageTime {
             stage: "fuse".into(),

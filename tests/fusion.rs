@@ -67,7 +67,7 @@ fn fusing_ground_truth_keeps_the_surface_accurately() {
         .unwrap()
         .pairs;
     let fused = fuse(&scene, &pairs, &run, &FusionConfig::default(), None, &|| {}).unwrap();
-    let cloud = &fused.cloud;
+    let cloud = &fused.cloud();
     assert!(cloud.len() > 50_000, "{} points", cloud.len());
     let synth = SynthScene::build(&opts).unwrap();
     let gt = read_ply(&root.join("gt_points.ply")).unwrap();
@@ -147,7 +147,7 @@ fn kept_pixels(
     .unwrap();
     let cam = &scene.views[v].camera;
     let mut kept = vec![false; (cam.width * cam.height) as usize];
-    for p in &fused.cloud.positions {
+    for p in &fused.cloud().positions {
         let (u, vv, _) = cam
             .project(&nalgebra::Vector3::new(p[0], p[1], p[2]))
             .unwrap();
@@ -232,8 +232,8 @@ fn bad_input_and_empty_results() {
         ..Default::default()
     };
     let fused = fuse(&scene, &pairs, &run, &cfg, None, &|| {}).unwrap();
-    assert!(fused.cloud.is_empty());
+    assert!(fused.is_empty());
     let ply = run.join("empty.ply");
-    write_ply(&ply, &fused.cloud).unwrap();
+    fused.write_ply(&ply).unwrap();
     assert_eq!(read_ply(&ply).unwrap().len(), 0);
 }

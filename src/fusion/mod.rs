@@ -193,8 +193,67 @@ pub struct ViewStats {
 
 /// The fused cloud and what each view contributed.
 pub struct Fused {
-    pub cloud: PointCloud,
+    /// The fused points, one part per reference view in order (or one part after a voxel downsample): written as
+    /// one PLY without concatenating them (that copy was 2.7 GB of fresh memory on a 49-view 1600x1200 scene).
+    pub parts: Vec<PointCloud>,
     pub stats: Vec<ViewStats>,
+}
+
+impl Fused {
+    pub fn len(&self) -> usize {
+        self.parts.iter().map(|p| p.len()).sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// All parts as one cloud (a copy).
+    pub fn cloud(&self) -> PointCloud {
+        concatenate(&self.parts)
+    }
+
+    /// Writes the points as one binary PLY (atomically).
+    pub fn write_ply(&self, path: &Path) -> Result<()> {
+        crate::io::write_ply_parts(path, &self.parts)
+    }
+}
+
+/// The points of `parts` in order, with the first part's properties (the parts are fusion's, which all have them).
+fn concatenate(parts: &[PointCloud]) -> PointCloud {
+    let total: usize = parts.iter().map(|c| c.len()).sum();
+    let first = parts.first();
+    let mut cloud = PointCloud {
+        positions: Vec::with_capacity(total),
+        normals: first
+            .and_then(|c| c.normals.as_ref())
+            .map(|_| Vec::with_capacity(total)),
+        colors: first
+            .and_then(|c| c.colors.as_ref())
+            .map(|_| Vec::with_capacity(total)),
+        extras: first
+            .map(|c| {
+                c.extras
+                    .iter()
+                    .map(|(n, _)| (n.clone(), Vec::with_capacity(total)))
+                    .collect()
+            })
+            .unwrap_or_default(),
+        ..Default::default()
+    };
+    for c in parts {
+        cloud.positions.extend_from_slice(&c.positions);
+        if let (Some(all), Some(n)) = (cloud.normals.as_mut(), c.normals.as_ref()) {
+            all.extend_from_slice(n);
+        }
+        if let (Some(all), Some(n)) = (cloud.colors.as_mut(), c.colors.as_ref()) {
+            all.extend_from_slice(n);
+        }
+        for ((_, all), (_, e)) in cloud.extras.iter_mut().zip(&c.extras) {
+            all.extend_from_slice(e);
+        }
+    }
+    cloud
 }
 
 /// Fuses the depth maps of `views` (default all) of a run.
@@ -295,42 +354,20 @@ pub fn fuse_with_masks(
         views.len(),
         cache.loads.load(std::sync::atomic::Ordering::Relaxed)
     );
-    let merge_start = std::time::Instant::now();
-    // Exact capacities: the per-view parts are freed as they are appended, so the points are held about once.
-    let total: usize = results.iter().map(|(c, _)| c.len()).sum();
-    let mut cloud = PointCloud {
-        positions: Vec::with_capacity(total),
-        normals: Some(Vec::with_capacity(total)),
-        colors: Some(Vec::with_capacity(total)),
-        extras: vec![("views".into(), Vec::with_capacity(total))],
-        ..Default::default()
-    };
-    let mut stats = Vec::new();
-    for (c, s) in results {
-        cloud.positions.extend(c.positions);
-        cloud
-            .normals
-            .as_mut()
-            .expect("normals")
-            .extend(c.normals.unwrap_or_default());
-        cloud
-            .colors
-            .as_mut()
-            .expect("colours")
-            .extend(c.colors.unwrap_or_default());
-        cloud.extras[0]
-            .1
-            .extend(c.extras.into_iter().next().map(|e| e.1).unwrap_or_default());
-        stats.push(s);
+    let (mut parts, stats): (Vec<PointCloud>, Vec<ViewStats>) = results.into_iter().unzip();
+    if parts.is_empty() {
+        // No views: one empty part, so the written PLY still has fusion's properties.
+        parts.push(PointCloud {
+            normals: Some(Vec::new()),
+            colors: Some(Vec::new()),
+            extras: vec![("views".into(), Vec::new())],
+            ..Default::default()
+        });
     }
-    log::debug!(
-        "fusion: merged in {:.2} s",
-        merge_start.elapsed().as_secs_f64()
-    );
     if cfg.voxel_size > 0.0 {
-        cloud = voxel_average(&cloud, cfg.voxel_size);
+        parts = vec![voxel_average(&concatenate(&parts), cfg.voxel_size)];
     }
-    Ok(Fused { cloud, stats })
+    Ok(Fused { parts, stats })
 }
 
 /// Averages points (positions, normals renormalised, colours, extras) that fall into the same voxel.

@@ -311,12 +311,36 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
 /// writer needs one property-map object per vertex, which for a fused DTU scene (tens of millions of points) costs
 /// gigabytes, so this one writer is written here; files are read back with ply-rs-bw (see the tests).
 pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
-    cloud
-        .validate()
-        .map_err(|m| Error::Other(format!("{}: refusing to write: {m}", path.display())))?;
+    write_ply_parts(path, std::slice::from_ref(cloud))
+}
+
+/// Writes the points of `parts`, in order, as one cloud (as `write_ply` of their concatenation, without building
+/// it). The parts must have the same properties; the first one's name them (no parts: a cloud of positions only).
+pub fn write_ply_parts(path: &Path, parts: &[PointCloud]) -> Result<()> {
+    let empty = PointCloud::default();
+    let cloud = parts.first().unwrap_or(&empty);
+    let extras: Vec<&str> = cloud.extras.iter().map(|(n, _)| n.as_str()).collect();
+    for part in parts {
+        part.validate()
+            .map_err(|m| Error::Other(format!("{}: refusing to write: {m}", path.display())))?;
+        let same = part.normals.is_some() == cloud.normals.is_some()
+            && part.colors.is_some() == cloud.colors.is_some()
+            && part
+                .extras
+                .iter()
+                .map(|(n, _)| n.as_str())
+                .eq(extras.iter().copied());
+        if !same {
+            return Err(Error::Other(format!(
+                "{}: refusing to write: the parts of the cloud have different properties",
+                path.display()
+            )));
+        }
+    }
+    let total: usize = parts.iter().map(|p| p.len()).sum();
     let mut header = format!(
         "ply\nformat binary_little_endian 1.0\ncomment written by msder\nelement vertex {}\n",
-        cloud.len()
+        total
     );
     header += "property float x\nproperty float y\nproperty float z\n";
     if cloud.normals.is_some() {
@@ -343,7 +367,7 @@ pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
         // batch's buffers are reused: fresh ones would fault in (and zero) the whole file's size in new pages.
         const CHUNK: usize = 1 << 15;
         const BATCH: usize = 64;
-        let encode = |buf: &mut Vec<u8>, range: std::ops::Range<usize>| {
+        let encode = |buf: &mut Vec<u8>, cloud: &PointCloud, range: std::ops::Range<usize>| {
             buf.clear();
             buf.reserve(range.len() * 32);
             for i in range {
@@ -363,23 +387,26 @@ pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
                 }
             }
         };
-        let n = cloud.len();
-        let mut bufs: Vec<Vec<u8>> = vec![Vec::new(); BATCH.min(n.div_ceil(CHUNK))];
-        let mut start = 0;
-        while start < n {
-            let end = (start + CHUNK * BATCH).min(n);
-            let used = (end - start).div_ceil(CHUNK);
-            bufs[..used]
-                .par_iter_mut()
-                .enumerate()
-                .for_each(|(j, buf)| {
-                    let s = start + j * CHUNK;
-                    encode(buf, s..(s + CHUNK).min(end))
-                });
-            for c in &bufs[..used] {
-                w.write_all(c)?;
+        let largest = parts.iter().map(|p| p.len()).max().unwrap_or(0);
+        let mut bufs: Vec<Vec<u8>> = vec![Vec::new(); BATCH.min(largest.div_ceil(CHUNK))];
+        for cloud in parts {
+            let n = cloud.len();
+            let mut start = 0;
+            while start < n {
+                let end = (start + CHUNK * BATCH).min(n);
+                let used = (end - start).div_ceil(CHUNK);
+                bufs[..used]
+                    .par_iter_mut()
+                    .enumerate()
+                    .for_each(|(j, buf)| {
+                        let s = start + j * CHUNK;
+                        encode(buf, cloud, s..(s + CHUNK).min(end))
+                    });
+                for c in &bufs[..used] {
+                    w.write_all(c)?;
+                }
+                start = end;
             }
-            start = end;
         }
         Ok(())
     })
@@ -397,6 +424,26 @@ mod tests {
             extras: vec![("views".into(), vec![3.0, 5.0])],
             faces: vec![],
         }
+    }
+
+    #[test]
+    fn parts_write_the_same_bytes_as_their_concatenation() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (sample(), sample());
+        let mut joined = sample();
+        joined.positions.extend(&b.positions);
+        joined.normals.as_mut().unwrap().extend(b.normals.as_ref().unwrap());
+        joined.colors.as_mut().unwrap().extend(b.colors.as_ref().unwrap());
+        joined.extras[0].1.extend(&b.extras[0].1);
+        let (p1, p2) = (dir.path().join("parts.ply"), dir.path().join("one.ply"));
+        write_ply_parts(&p1, &[a, b]).unwrap();
+        write_ply(&p2, &joined).unwrap();
+        assert_eq!(std::fs::read(&p1).unwrap(), std::fs::read(&p2).unwrap());
+        let mut other = sample();
+        other.colors = None;
+        let err = write_ply_parts(&dir.path().join("bad.ply"), &[sample(), other]).unwrap_err();
+        assert!(err.to_string().contains("different properties"), "{err}");
+        assert!(!dir.path().join("bad.ply").exists());
     }
 
     #[test]
