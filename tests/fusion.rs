@@ -4,7 +4,7 @@
 mod common;
 
 use msder::fusion::{fuse, FusionConfig};
-use msder::io::{read_pfm, read_ply, write_pfm, write_ply, FloatImage};
+use msder::io::{read_pfm, read_ply, write_pfm, FloatImage};
 use msder::nn::PointIndex;
 use msder::scene::Scene;
 use msder::select::{select_views, SelectConfig};
