@@ -432,8 +432,16 @@ mod tests {
         let (a, b) = (sample(), sample());
         let mut joined = sample();
         joined.positions.extend(&b.positions);
-        joined.normals.as_mut().unwrap().extend(b.normals.as_ref().unwrap());
-        joined.colors.as_mut().unwrap().extend(b.colors.as_ref().unwrap());
+        joined
+            .normals
+            .as_mut()
+            .unwrap()
+            .extend(b.normals.as_ref().unwrap());
+        joined
+            .colors
+            .as_mut()
+            .unwrap()
+            .extend(b.colors.as_ref().unwrap());
         joined.extras[0].1.extend(&b.extras[0].1);
         let (p1, p2) = (dir.path().join("parts.ply"), dir.path().join("one.ply"));
         write_ply_parts(&p1, &[a, b]).unwrap();
