@@ -196,6 +196,16 @@ impl RowTrips<'_> {
     }
 }
 
+/// A cloud with fusion's properties (normals, colours, the supporting view count) and no points.
+pub fn empty_fused_cloud() -> PointCloud {
+    PointCloud {
+        normals: Some(Vec::new()),
+        colors: Some(Vec::new()),
+        extras: vec![("views".into(), Vec::new())],
+        ..Default::default()
+    }
+}
+
 /// Filters reference view `r` against its sources and returns its fused points, statistics and kept-pixel mask.
 ///
 /// Tile by tile and, within a tile, source by source (a tile samples a compact patch of each source map, which stays
@@ -213,12 +223,7 @@ pub fn check_view(
         view: r,
         ..Default::default()
     };
-    let mut cloud = PointCloud {
-        normals: Some(Vec::new()),
-        colors: Some(Vec::new()),
-        extras: vec![("views".into(), Vec::new())],
-        ..Default::default()
-    };
+    let mut cloud = empty_fused_cloud();
     // The fused depth map, then points from it (normals need the neighbours' fused depths).
     // This thread's per-view maps from its previous view: fresh ones would fault in (and have the kernel zero)
     // 21 MB per 1600x1200 view, since fusion returns freed memory at once. Only `fused` needs clearing: colour

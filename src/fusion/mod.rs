@@ -86,7 +86,7 @@ pub struct MapCache<'a> {
     cap: usize,
     inner: Mutex<(HashMap<usize, Arc<ViewMaps>>, VecDeque<usize>)>,
     /// How many maps were read from disk (a view evicted and needed again counts twice).
-    pub loads: std::sync::atomic::AtomicUsize,
+    loads: std::sync::atomic::AtomicUsize,
 }
 
 impl<'a> MapCache<'a> {
@@ -210,50 +210,13 @@ impl Fused {
 
     /// All parts as one cloud (a copy).
     pub fn cloud(&self) -> PointCloud {
-        concatenate(&self.parts)
+        PointCloud::concat(&self.parts)
     }
 
     /// Writes the points as one binary PLY (atomically).
     pub fn write_ply(&self, path: &Path) -> Result<()> {
         crate::io::write_ply_parts(path, &self.parts)
     }
-}
-
-/// The points of `parts` in order, with the first part's properties (the parts are fusion's, which all have them).
-fn concatenate(parts: &[PointCloud]) -> PointCloud {
-    let total: usize = parts.iter().map(|c| c.len()).sum();
-    let first = parts.first();
-    let mut cloud = PointCloud {
-        positions: Vec::with_capacity(total),
-        normals: first
-            .and_then(|c| c.normals.as_ref())
-            .map(|_| Vec::with_capacity(total)),
-        colors: first
-            .and_then(|c| c.colors.as_ref())
-            .map(|_| Vec::with_capacity(total)),
-        extras: first
-            .map(|c| {
-                c.extras
-                    .iter()
-                    .map(|(n, _)| (n.clone(), Vec::with_capacity(total)))
-                    .collect()
-            })
-            .unwrap_or_default(),
-        ..Default::default()
-    };
-    for c in parts {
-        cloud.positions.extend_from_slice(&c.positions);
-        if let (Some(all), Some(n)) = (cloud.normals.as_mut(), c.normals.as_ref()) {
-            all.extend_from_slice(n);
-        }
-        if let (Some(all), Some(n)) = (cloud.colors.as_mut(), c.colors.as_ref()) {
-            all.extend_from_slice(n);
-        }
-        for ((_, all), (_, e)) in cloud.extras.iter_mut().zip(&c.extras) {
-            all.extend_from_slice(e);
-        }
-    }
-    cloud
 }
 
 /// Fuses the depth maps of `views` (default all) of a run.
@@ -357,15 +320,10 @@ pub fn fuse_with_masks(
     let (mut parts, stats): (Vec<PointCloud>, Vec<ViewStats>) = results.into_iter().unzip();
     if parts.is_empty() {
         // No views: one empty part, so the written PLY still has fusion's properties.
-        parts.push(PointCloud {
-            normals: Some(Vec::new()),
-            colors: Some(Vec::new()),
-            extras: vec![("views".into(), Vec::new())],
-            ..Default::default()
-        });
+        parts.push(filter::empty_fused_cloud());
     }
     if cfg.voxel_size > 0.0 {
-        parts = vec![voxel_average(&concatenate(&parts), cfg.voxel_size)];
+        parts = vec![voxel_average(&PointCloud::concat(&parts), cfg.voxel_size)];
     }
     Ok(Fused { parts, stats })
 }

@@ -59,6 +59,43 @@ impl PointCloud {
         Ok(())
     }
 
+    /// The points of `parts` in order, with the first part's properties (faces are dropped).
+    pub fn concat(parts: &[PointCloud]) -> PointCloud {
+        let total: usize = parts.iter().map(|c| c.len()).sum();
+        let first = parts.first();
+        let mut cloud = PointCloud {
+            positions: Vec::with_capacity(total),
+            normals: first
+                .and_then(|c| c.normals.as_ref())
+                .map(|_| Vec::with_capacity(total)),
+            colors: first
+                .and_then(|c| c.colors.as_ref())
+                .map(|_| Vec::with_capacity(total)),
+            extras: first
+                .map(|c| {
+                    c.extras
+                        .iter()
+                        .map(|(n, _)| (n.clone(), Vec::with_capacity(total)))
+                        .collect()
+                })
+                .unwrap_or_default(),
+            ..Default::default()
+        };
+        for c in parts {
+            cloud.positions.extend_from_slice(&c.positions);
+            if let (Some(all), Some(n)) = (cloud.normals.as_mut(), c.normals.as_ref()) {
+                all.extend_from_slice(n);
+            }
+            if let (Some(all), Some(n)) = (cloud.colors.as_mut(), c.colors.as_ref()) {
+                all.extend_from_slice(n);
+            }
+            for ((_, all), (_, e)) in cloud.extras.iter_mut().zip(&c.extras) {
+                all.extend_from_slice(e);
+            }
+        }
+        cloud
+    }
+
     /// Keeps the points whose flag is set (faces are dropped).
     pub fn select(&self, keep: &[bool]) -> PointCloud {
         let pick = |i: usize| keep[i];
