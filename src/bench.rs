@@ -136,3 +136,70 @@ pub fn bench_infer(
         "threads": rayon::current_num_threads(),
     }))
 }
+
+/// One reference view's filtering and fusion (`fusion::filter::check_view_into`) on one thread, its maps loaded
+/// once beforehand: the kernel of `msder fuse` without the disk, the thread pool and the PLY writer.
+pub fn bench_fuse_view(
+    scene: &crate::scene::Scene,
+    pairs: &[crate::scene::ViewPairs],
+    run: &std::path::Path,
+    cfg: &crate::fusion::FusionConfig,
+    view: usize,
+    runs: usize,
+) -> Result<serde_json::Value> {
+    use crate::fusion::{confidence_path, filter, MapCache};
+    if view >= scene.len() {
+        return Err(Error::Other(format!(
+            "view {view} is not in the scene ({} views)",
+            scene.len()
+        )));
+    }
+    let cache = MapCache::new(scene, run, cfg.num_sources + 2);
+    let sources: Vec<usize> = pairs
+        .iter()
+        .find(|p| p.reference == view)
+        .map(|p| {
+            p.sources
+                .iter()
+                .map(|s| s.0)
+                .take(cfg.num_sources)
+                .collect()
+        })
+        .unwrap_or_default();
+    let reference = cache.get(view)?;
+    let src = sources
+        .iter()
+        .map(|&s| cache.get(s))
+        .collect::<Result<Vec<_>>>()?;
+    let conf_path = confidence_path(run, view);
+    let conf = if conf_path.is_file() {
+        Some(crate::io::read_pfm(&conf_path)?)
+    } else {
+        None
+    };
+    let mut cloud = filter::empty_fused_cloud();
+    let mut stats = None;
+    let seconds = time_it(runs, || {
+        stats = Some(filter::check_view_into(
+            view,
+            &reference,
+            conf.as_ref(),
+            &src,
+            cfg,
+            &mut cloud,
+        ));
+        Ok(())
+    })?;
+    let (stats, _) = stats.expect("timed at least once");
+    let trips = stats.photometric * src.len();
+    Ok(serde_json::json!({
+        "bench": "fuse_view",
+        "view": view,
+        "sources": src.len(),
+        "pixels": reference.depth.width * reference.depth.height,
+        "photometric": stats.photometric,
+        "kept": stats.kept,
+        "median_s": seconds,
+        "ns_per_round_trip": seconds * 1e9 / trips.max(1) as f64,
+    }))
+}

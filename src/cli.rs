@@ -253,6 +253,19 @@ enum BenchKind {
         #[arg(long)]
         only: Option<usize>,
     },
+    /// Filtering and fusion of one reference view on one thread, its maps loaded first (`msder fuse`'s kernel).
+    Fuse {
+        scene: PathBuf,
+        /// The run folder with depth/ and confidence/ (as for `msder fuse`).
+        #[arg(long)]
+        depths: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        view: usize,
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -910,7 +923,8 @@ pub fn run() -> Result<()> {
             let range: Vec<usize> = parse_views(views.as_deref(), loaded.len())?.collect();
             let bar = progress_bar(range.len() as u64, "fuse");
             let start = std::time::Instant::now();
-            let fused = msder::fusion::fuse_with_masks(
+            let out = out.unwrap_or_else(|| depths.join("fused.ply"));
+            let fused = msder::fusion::fuse_to_ply(
                 &loaded,
                 &pairs,
                 &depths,
@@ -918,19 +932,12 @@ pub fn run() -> Result<()> {
                 Some(&range),
                 &|| bar.inc(1),
                 masks.as_deref(),
+                &out,
             )?;
             bar.finish_and_clear();
-            let filtered_s = start.elapsed().as_secs_f64();
-            let out = out.unwrap_or_else(|| depths.join("fused.ply"));
-            fused.write_ply(&out)?;
-            log::info!(
-                "filtering and fusion {filtered_s:.1} s, writing {} {:.1} s",
-                out.display(),
-                start.elapsed().as_secs_f64() - filtered_s
-            );
             let kept: usize = fused.stats.iter().map(|s| s.kept).sum();
             let valid: usize = fused.stats.iter().map(|s| s.valid).sum();
-            if fused.is_empty() {
+            if fused.points == 0 {
                 log::warn!(
                     "no pixel passed the filters: {} is an empty cloud",
                     out.display()
@@ -940,7 +947,7 @@ pub fn run() -> Result<()> {
                 "fused {} views in {:.1} s: {} points ({:.1}% of the {} depth pixels) -> {}",
                 range.len(),
                 start.elapsed().as_secs_f64(),
-                fused.len(),
+                fused.points,
                 100.0 * kept as f64 / valid.max(1) as f64,
                 valid,
                 out.display()
@@ -996,6 +1003,29 @@ pub fn run() -> Result<()> {
                     }
                     println!("{}", msder::bench::bench_conv(sh, runs)?);
                 }
+                Ok(())
+            }
+            BenchKind::Fuse {
+                scene,
+                depths,
+                view,
+                runs,
+                config,
+            } => {
+                let cfg = PipelineConfig::load_or_default(config.as_deref())?;
+                let loaded = Scene::load(&scene)?;
+                let pairs = scene_pairs(&loaded, &depths, &cfg)?;
+                println!(
+                    "{}",
+                    msder::bench::bench_fuse_view(
+                        &loaded,
+                        &pairs,
+                        &depths,
+                        &cfg.fusion,
+                        view,
+                        runs
+                    )?
+                );
                 Ok(())
             }
         },

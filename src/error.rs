@@ -54,6 +54,18 @@ impl Error {
     }
 }
 
+/// The temporary sibling a file is written to before it is renamed over `path` (its directory must exist).
+pub fn temp_sibling(path: &Path) -> Result<PathBuf> {
+    let file_name = path
+        .file_name()
+        .ok_or_else(|| Error::Other(format!("{}: not a file path", path.display())))?;
+    Ok(path.with_file_name(format!(
+        ".{}.tmp{}",
+        file_name.to_string_lossy(),
+        std::process::id()
+    )))
+}
+
 /// Writes a file atomically: the bytes go to a temporary sibling which is renamed over the target,
 /// so an interrupted run never leaves a half-written file behind.
 pub fn write_atomic(
@@ -66,14 +78,7 @@ pub fn write_atomic(
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         }
     }
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| Error::Other(format!("{}: not a file path", path.display())))?;
-    let tmp = path.with_file_name(format!(
-        ".{}.tmp{}",
-        file_name.to_string_lossy(),
-        std::process::id()
-    ));
+    let tmp = temp_sibling(path)?;
     let result = (|| {
         let file = std::fs::File::create(&tmp)?;
         let mut buf = std::io::BufWriter::new(file);

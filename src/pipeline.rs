@@ -5,7 +5,7 @@
 
 use crate::config::PipelineConfig;
 use crate::error::{write_atomic, Error, Result};
-use crate::fusion::{confidence_path, depth_path, fuse};
+use crate::fusion::{confidence_path, depth_path, fuse_to_ply};
 use crate::mvs::infer::{infer_view, write_view};
 use crate::mvs::model::Weights;
 use crate::scene::{mvsnet, Scene, ViewPairs};
@@ -206,7 +206,8 @@ pub fn reconstruct(
         let t = Instant::now();
         let done = std::sync::atomic::AtomicUsize::new(0);
         let n = scene.len();
-        let fused = fuse(
+        let ply = opts.out.join("fused.ply");
+        let fused = fuse_to_ply(
             &scene,
             &pairs,
             &opts.out,
@@ -216,13 +217,13 @@ pub fn reconstruct(
                 let k = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
                 progress("fuse", k, n);
             },
+            None,
+            &ply,
         )?;
-        let ply = opts.out.join("fused.ply");
-        fused.write_ply(&ply)?;
-        if fused.is_empty() {
+        if fused.points == 0 {
             warnings.push("no pixel passed the fusion filters: fused.ply is empty".into());
         }
-        points = Some(fused.len());
+        points = Some(fused.points);
         fused_ply = Some(ply.display().to_string());
         stages.push(StageTime {
             stage: "fuse".into(),

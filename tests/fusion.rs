@@ -3,7 +3,7 @@
 
 mod common;
 
-use msder::fusion::{fuse, FusionConfig};
+use msder::fusion::{fuse, fuse_to_ply, FusionConfig};
 use msder::io::{read_pfm, read_ply, write_pfm, FloatImage};
 use msder::nn::PointIndex;
 use msder::scene::Scene;
@@ -69,6 +69,28 @@ fn fusing_ground_truth_keeps_the_surface_accurately() {
     let fused = fuse(&scene, &pairs, &run, &FusionConfig::default(), None, &|| {}).unwrap();
     let cloud = &fused.cloud();
     assert!(cloud.len() > 50_000, "{} points", cloud.len());
+    // Streamed to the PLY view by view (what `msder fuse` does): the same bytes as the collected cloud's.
+    let (collected, streamed) = (
+        dir.path().join("collected.ply"),
+        dir.path().join("streamed.ply"),
+    );
+    fused.write_ply(&collected).unwrap();
+    let written = fuse_to_ply(
+        &scene,
+        &pairs,
+        &run,
+        &FusionConfig::default(),
+        None,
+        &|| {},
+        None,
+        &streamed,
+    )
+    .unwrap();
+    assert_eq!(written.points, cloud.len());
+    assert!(
+        std::fs::read(&collected).unwrap() == std::fs::read(&streamed).unwrap(),
+        "streamed and collected PLYs differ"
+    );
     let synth = SynthScene::build(&opts).unwrap();
     let gt = read_ply(&root.join("gt_points.ply")).unwrap();
     let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
@@ -214,6 +236,30 @@ fn bad_input_and_empty_results() {
         .unwrap()
         .to_string();
     assert!(e.contains("00000003.pfm") && e.contains("missing"), "{e}");
+    // Streamed: the same error, the existing output untouched and no temporary file left.
+    let out = dir.path().join("out.ply");
+    std::fs::write(&out, b"an earlier result").unwrap();
+    let e = fuse_to_ply(
+        &scene,
+        &pairs,
+        &run,
+        &FusionConfig::default(),
+        None,
+        &|| {},
+        None,
+        &out,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("00000003.pfm") && e.contains("missing"), "{e}");
+    assert_eq!(std::fs::read(&out).unwrap(), b"an earlier result");
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains(".tmp"))
+        .collect();
+    assert!(left.is_empty(), "temporary files left: {left:?}");
     // A map of another aspect ratio.
     write_pfm(
         &run.join("depth/00000003.pfm"),
@@ -236,4 +282,13 @@ fn bad_input_and_empty_results() {
     let ply = run.join("empty.ply");
     fused.write_ply(&ply).unwrap();
     assert_eq!(read_ply(&ply).unwrap().len(), 0);
+    let streamed = run.join("empty-streamed.ply");
+    let written = fuse_to_ply(&scene, &pairs, &run, &cfg, None, &|| {}, None, &streamed).unwrap();
+    assert_eq!(written.points, 0);
+    let back = read_ply(&streamed).unwrap();
+    assert!(back.is_empty() && back.normals.is_some() && back.colors.is_some());
+    assert_eq!(
+        std::fs::read(&ply).unwrap(),
+        std::fs::read(&streamed).unwrap()
+    );
 }

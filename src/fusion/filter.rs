@@ -1,11 +1,12 @@
 //! The per-view filters: photometric (confidence) and geometric (reprojection) consistency, as the MVSNet-family
 //! evaluation scripts do it, and the fused points of one reference view.
 
-use super::normals::normal_at;
+use super::normals::normal_from;
 use super::{FusionConfig, ViewStats};
 use crate::camera::Camera;
 use crate::io::{FloatImage, PointCloud};
 use crate::mvs::warp::ViewWarp;
+use nalgebra::Vector3;
 
 /// A view's depth map, its image resized to the map, and the camera at the map's resolution.
 pub struct ViewMaps {
@@ -14,12 +15,21 @@ pub struct ViewMaps {
     pub camera: Camera,
 }
 
-/// Bilinear sample of a map like cv2.remap(INTER_LINEAR, BORDER_CONSTANT = 0), taps outside counting as 0, written
-/// for the hot loop: no `floor` call (truncation of a positive
-/// number) and no data-dependent branch (taps are clamped into the map and weighted 0 when outside), so the
-/// four loads of successive samples overlap.
+/// Bilinear sample of a depth map like cv2.remap(INTER_LINEAR, BORDER_CONSTANT = 0), taps outside counting as 0,
+/// and the colour of the pixel nearest to (u, v) (only meaningful where the depth is not 0). Written for the hot
+/// loop: no `floor` call (truncation of a positive number), no data-dependent branch (taps are clamped into the map
+/// and weighted 0 when outside) and no bounds checks, so the loads of successive samples overlap. Nearest, not bilinear: the colour is averaged over the consistent views
+/// anyway, and this is a third of the loads. Needs `data.len() >= w * h` and `rgb.len() >= 3 * w * h`.
 #[inline(always)]
-fn remap_fast(data: &[f32], w: usize, h: usize, u: f64, v: f64) -> f64 {
+fn remap_with_colour(
+    data: &[f32],
+    rgb: &[u8],
+    w: usize,
+    h: usize,
+    u: f64,
+    v: f64,
+) -> (f64, [u8; 3]) {
+    debug_assert!(data.len() >= w * h && rgb.len() >= 3 * w * h);
     let inside = u > -1.0 && v > -1.0 && u < w as f64 && v < h as f64;
     let (u1, v1) = if inside {
         (u + 1.0, v + 1.0)
@@ -29,30 +39,32 @@ fn remap_fast(data: &[f32], w: usize, h: usize, u: f64, v: f64) -> f64 {
     // u1 > 0, so truncation is floor(u) + 1: the taps are columns xi - 1 and xi.
     let xi = u1 as usize;
     let yi = v1 as usize;
-    let fx = (u1 - xi as f64) as f32;
-    let fy = (v1 - yi as f64) as f32;
+    let (fx64, fy64) = (u1 - xi as f64, v1 - yi as f64);
+    let (fx, fy) = (fx64 as f32, fy64 as f32);
     let ok = |c: bool| if c { 1.0f32 } else { 0.0 };
     let (wx0, wx1) = ((1.0 - fx) * ok(xi >= 1), fx * ok(xi < w));
     let (wy0, wy1) = ((1.0 - fy) * ok(yi >= 1), fy * ok(yi < h));
     let (x0, x1) = (xi.saturating_sub(1), xi.min(w - 1));
     let (y0, y1) = (yi.saturating_sub(1) * w, yi.min(h - 1) * w);
-    let s = (data[y0 + x0] * wx0 + data[y0 + x1] * wx1) * wy0
-        + (data[y1 + x0] * wx0 + data[y1 + x1] * wx1) * wy1;
-    if inside {
-        s as f64
-    } else {
-        0.0
-    }
-}
-
-/// Colour of the pixel nearest to (u, v) in a raw RGB buffer (the round trip put (u, v) inside the source). Nearest,
-/// not bilinear: the colour is averaged over the consistent views anyway, and this is a third of the loads.
-#[inline(always)]
-fn sample_rgb_nearest(rgb: &[u8], w: usize, h: usize, u: f64, v: f64) -> [u8; 3] {
-    let x = ((u + 0.5).max(0.0) as usize).min(w - 1);
-    let y = ((v + 0.5).max(0.0) as usize).min(h - 1);
-    let i = 3 * (y * w + x);
-    [rgb[i], rgb[i + 1], rgb[i + 2]]
+    // The nearest pixel: floor(u + 1/2), clamped into the map.
+    let xn = (xi + (fx64 >= 0.5) as usize).saturating_sub(1).min(w - 1);
+    let yn = (yi + (fy64 >= 0.5) as usize).saturating_sub(1).min(h - 1);
+    let c = 3 * (yn * w + xn);
+    // SAFETY: x0, x1, xn < w and y0, y1, yn < h (clamped above), and the buffers hold w * h pixels (asserted by
+    // `RowTrips::run`): every index is in bounds. Unchecked, the hot loop loses seven compare-and-branch pairs.
+    let (s, colour) = unsafe {
+        let t = |i: usize| *data.get_unchecked(i);
+        (
+            (t(y0 + x0) * wx0 + t(y0 + x1) * wx1) * wy0
+                + (t(y1 + x0) * wx0 + t(y1 + x1) * wx1) * wy1,
+            [
+                *rgb.get_unchecked(c),
+                *rgb.get_unchecked(c + 1),
+                *rgb.get_unchecked(c + 2),
+            ],
+        )
+    };
+    (if inside { s as f64 } else { 0.0 }, colour)
 }
 
 /// Prefetches the source-map and colour cache lines that reference tile (x0, y0, tw, th) will sample: every second
@@ -102,15 +114,22 @@ fn prefetch_patch(
     let _ = (depth, w, h, x0, y0, tw, th, to_src, src);
 }
 
-/// One source's round trip for one reference pixel, kept in a tile buffer.
-#[derive(Clone, Copy, Default)]
-struct Trip {
+/// The round trips of a tile through each source, one array per quantity (so the back projection vectorises).
+struct TileTrips {
     /// Squared pixel error of the round trip (infinite where the trip failed).
-    pix2: f32,
-    rel: f32,
-    depth: f32,
-    /// The source's colour at the projected pixel (nearest), read here while that part of the source is in cache.
-    rgb: [u8; 3],
+    pix2: Vec<f32>,
+    rel: Vec<f32>,
+    depth: Vec<f32>,
+    /// The source's colour at the projected pixel (nearest), read while that part of the source is in cache.
+    rgb: Vec<[u8; 3]>,
+}
+
+/// One row segment's slice of a `TileTrips`.
+struct TripsOut<'a> {
+    pix2: &'a mut [f32],
+    rel: &'a mut [f32],
+    depth: &'a mut [f32],
+    rgb: &'a mut [[u8; 3]],
 }
 
 /// The round trips of one row segment of a tile (at most 64 reference pixels) through one source.
@@ -128,7 +147,13 @@ struct RowTrips<'a> {
 }
 
 impl RowTrips<'_> {
-    fn run(&self, avx2: bool, out: &mut [Trip]) {
+    fn run(&self, avx2: bool, out: TripsOut) {
+        assert!(
+            self.sdata.len() >= self.sw * self.sh
+                && self.srgb.len() >= 3 * self.sw * self.sh
+                && 3 * self.sw * self.sh < i32::MAX as usize,
+            "source maps hold their pixels, and their indices fit in i32"
+        );
         #[cfg(target_arch = "x86_64")]
         if avx2 {
             // SAFETY: the caller checked that this CPU has AVX2.
@@ -142,21 +167,22 @@ impl RowTrips<'_> {
     /// on its own, so the results are the same bits as the generic version's.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn run_avx2(&self, out: &mut [Trip]) {
+    unsafe fn run_avx2(&self, out: TripsOut) {
         self.run_generic(out)
     }
 
     /// Three passes, so that the two projections vectorise and only the gathers stay scalar: project every pixel
     /// into the source; sample the source's depth (bilinear) and colour (nearest) for the active pixels in front of
     /// it; project the sampled points back and measure the errors. Inactive pixels get values nobody reads.
+    /// (A fourth pass that worked out the taps' indices and weights vectorised, leaving only the loads scalar, was
+    /// 2-11% slower: the loads, not the arithmetic, are what this waits on.)
     #[inline(always)]
-    fn run_generic(&self, out: &mut [Trip]) {
+    fn run_generic(&self, out: TripsOut) {
         const N: usize = 64;
-        let n = self.depth.len().min(N).min(out.len());
+        let n = self.depth.len().min(N).min(out.pix2.len());
         let (to_src, to_ref) = (self.to_src, self.to_ref);
         let (mut u, mut v, mut ds) = ([0f64; N], [0f64; N], [0f64; N]);
         let mut front = [false; N];
-        let mut rgb = [[0u8; 3]; N];
         for j in 0..n {
             let xf = (self.x0 + j) as i32 as f64;
             let d = self.depth[j] as f64;
@@ -166,12 +192,14 @@ impl RowTrips<'_> {
             u[j] = (a[0] * d + to_src.b[0]) / x2;
             v[j] = (a[1] * d + to_src.b[1]) / x2;
         }
+        let rgb = &mut out.rgb[..n];
         for j in 0..n {
             if self.active[j] && front[j] {
-                ds[j] = remap_fast(self.sdata, self.sw, self.sh, u[j], v[j]);
-                rgb[j] = sample_rgb_nearest(self.srgb, self.sw, self.sh, u[j], v[j]);
+                (ds[j], rgb[j]) =
+                    remap_with_colour(self.sdata, self.srgb, self.sw, self.sh, u[j], v[j]);
             }
         }
+        let (pix2, rel, depth) = (&mut out.pix2[..n], &mut out.rel[..n], &mut out.depth[..n]);
         for j in 0..n {
             let xf = (self.x0 + j) as i32 as f64;
             let d = self.depth[j] as f64;
@@ -185,13 +213,10 @@ impl RowTrips<'_> {
             let inv = 1.0 / if ok { z2 } else { 1.0 };
             let u2 = (a2[0] * dsj + to_ref.b[0]) * inv;
             let v2 = (a2[1] * dsj + to_ref.b[1]) * inv;
-            let pix2 = (u2 - xf).powi(2) + (v2 - self.y).powi(2);
-            out[j] = Trip {
-                pix2: if ok { pix2 as f32 } else { f32::INFINITY },
-                rel: ((z2 - d).abs() / d) as f32,
-                depth: z2 as f32,
-                rgb: rgb[j],
-            };
+            let e2 = (u2 - xf) * (u2 - xf) + (v2 - self.y) * (v2 - self.y);
+            pix2[j] = if ok { e2 as f32 } else { f32::INFINITY };
+            rel[j] = ((z2 - d).abs() / d) as f32;
+            depth[j] = z2 as f32;
         }
     }
 }
@@ -217,13 +242,43 @@ pub fn check_view(
     sources: &[std::sync::Arc<ViewMaps>],
     cfg: &FusionConfig,
 ) -> (PointCloud, ViewStats, Vec<bool>) {
+    let mut cloud = empty_fused_cloud();
+    let (stats, kept) = check_view_into(r, reference, conf, sources, cfg, &mut cloud);
+    (cloud, stats, kept)
+}
+
+/// As `check_view`, filling `cloud` (emptied first; it must have fusion's properties) so that its buffers can be
+/// reused from view to view: fresh ones fault in (and have the kernel zero) 55 MB per 1600x1200 view.
+pub fn check_view_into(
+    r: usize,
+    reference: &ViewMaps,
+    conf: Option<&FloatImage>,
+    sources: &[std::sync::Arc<ViewMaps>],
+    cfg: &FusionConfig,
+    cloud: &mut PointCloud,
+) -> (ViewStats, Vec<bool>) {
     let (w, h) = (reference.depth.width, reference.depth.height);
     let rc = &reference.camera;
     let mut stats = ViewStats {
         view: r,
         ..Default::default()
     };
-    let mut cloud = empty_fused_cloud();
+    cloud.positions.clear();
+    cloud
+        .normals
+        .as_mut()
+        .expect("fusion's cloud has normals")
+        .clear();
+    cloud
+        .colors
+        .as_mut()
+        .expect("fusion's cloud has colours")
+        .clear();
+    assert!(
+        cloud.extras.len() == 1 && cloud.faces.is_empty(),
+        "fusion's cloud has one extra (views)"
+    );
+    cloud.extras[0].1.clear();
     // The fused depth map, then points from it (normals need the neighbours' fused depths).
     // This thread's per-view maps from its previous view: fresh ones would fault in (and have the kernel zero)
     // 21 MB per 1600x1200 view, since fusion returns freed memory at once. Only `fused` needs clearing: colour
@@ -240,16 +295,22 @@ pub fn check_view(
         .map(|s| (ViewWarp::new(rc, &s.camera), ViewWarp::new(&s.camera, rc)))
         .collect();
     let ns = sources.len();
-    let failed = Trip {
-        pix2: f32::INFINITY,
-        ..Default::default()
-    };
     // Tiles of the reference: a tile's round trips land in a compact patch of each source map (a whole row would
     // sweep a long slanted band of it, missing cache and TLB on every sample).
     const TILE_W: usize = 64;
     const TILE_H: usize = 16;
     let tile = TILE_W * TILE_H;
-    let mut trips = vec![failed; ns * tile];
+    let mut trips = TileTrips {
+        pix2: vec![f32::INFINITY; ns * tile],
+        rel: vec![0.0; ns * tile],
+        depth: vec![0.0; ns * tile],
+        rgb: vec![[0; 3]; ns * tile],
+    };
+    // Per tile pixel: consistent sources, and the sums of the fused depth and colour.
+    let mut count = vec![0u32; tile];
+    let mut depth_sum = vec![0f64; tile];
+    let mut colour_sum = vec![[0u32; 3]; tile];
+    let mut views = vec![0u32; tile];
     let mut active = vec![false; tile];
     // Dynamic levels i = 2..10: (squared pixel threshold, relative threshold, views needed).
     // Compared in f32: the round trip is computed in f64 and stored as f32 (half the buffer, which shares the cache
@@ -316,7 +377,12 @@ pub fn check_view(
                 // Prefetch the next tile's patch of this source (depth and colour) while this one is computed:
                 // the patches are short row segments, which the hardware prefetchers do not follow.
                 prefetch_patch(depth, w, h, nx0, ny0, TILE_W, TILE_H, to_src, s);
-                let out = &mut trips[k * tile..(k + 1) * tile];
+                let range = k * tile..(k + 1) * tile;
+                let (pix2, rel) = (
+                    &mut trips.pix2[range.clone()],
+                    &mut trips.rel[range.clone()],
+                );
+                let (tdepth, trgb) = (&mut trips.depth[range.clone()], &mut trips.rgb[range]);
                 for ty in 0..th {
                     let row = RowTrips {
                         depth: &depth[(y0 + ty) * w + x0..(y0 + ty) * w + x0 + tw],
@@ -330,8 +396,70 @@ pub fn check_view(
                         sw,
                         sh,
                     };
-                    row.run(avx2, &mut out[ty * TILE_W..ty * TILE_W + tw]);
+                    let seg = ty * TILE_W..ty * TILE_W + tw;
+                    row.run(
+                        avx2,
+                        TripsOut {
+                            pix2: &mut pix2[seg.clone()],
+                            rel: &mut rel[seg.clone()],
+                            depth: &mut tdepth[seg.clone()],
+                            rgb: &mut trgb[seg],
+                        },
+                    );
                 }
+            }
+            if let [(pix_thr, rel_thr, min_views)] = levels[..] {
+                // Fixed thresholds: count, then sum, source by source over the whole tile (vectorised); entries of
+                // inactive pixels and of columns beyond the tile's width are computed and never read.
+                let consistent = |k: usize, t: usize| {
+                    trips.pix2[k * tile + t] < pix_thr && trips.rel[k * tile + t] < rel_thr
+                };
+                count.fill(0);
+                for k in 0..ns {
+                    for (t, c) in count.iter_mut().enumerate() {
+                        *c += consistent(k, t) as u32;
+                    }
+                }
+                for ty in 0..th {
+                    for tx in 0..tw {
+                        let (t, i) = (ty * TILE_W + tx, (y0 + ty) * w + x0 + tx);
+                        depth_sum[t] = depth[i] as f64;
+                        let px = &ref_rgb[3 * i..3 * i + 3];
+                        colour_sum[t] = [px[0] as u32, px[1] as u32, px[2] as u32];
+                        views[t] = 1;
+                    }
+                }
+                // The same additions in the same order as one pixel at a time (the reference depth, then the
+                // consistent sources in order; adding 0.0 leaves a positive sum as it is), so the same bits.
+                for k in 0..ns {
+                    let row = k * tile..(k + 1) * tile;
+                    let (p2, rl) = (&trips.pix2[row.clone()], &trips.rel[row.clone()]);
+                    let (dp, rgb) = (&trips.depth[row.clone()], &trips.rgb[row]);
+                    for t in 0..tile {
+                        let m = p2[t] < pix_thr && rl[t] < rel_thr;
+                        depth_sum[t] += if m { dp[t] as f64 } else { 0.0 };
+                        views[t] += m as u32;
+                        for a in 0..3 {
+                            colour_sum[t][a] += if m { rgb[t][a] as u32 } else { 0 };
+                        }
+                    }
+                }
+                for ty in 0..th {
+                    for tx in 0..tw {
+                        let t = ty * TILE_W + tx;
+                        if !active[t] || (count[t] as usize) < min_views {
+                            continue;
+                        }
+                        stats.geometric += 1;
+                        let i = (y0 + ty) * w + x0 + tx;
+                        let n = views[t];
+                        fused.data[i] = (depth_sum[t] / n as f64) as f32;
+                        // Rounded half up, in integers: the same as f64 round() of sum / n for these sums.
+                        colour[i] = colour_sum[t].map(|c| ((2 * c + n) / (2 * n)).min(255) as u8);
+                        support[i] = n;
+                    }
+                }
+                continue;
             }
             for ty in 0..th {
                 for tx in 0..tw {
@@ -342,12 +470,11 @@ pub fn check_view(
                     let count = |pix2: f32, rel: f32| {
                         (0..ns)
                             .filter(|&k| {
-                                let r = &trips[k * tile + t];
-                                r.pix2 < pix2 && r.rel < rel
+                                trips.pix2[k * tile + t] < pix2 && trips.rel[k * tile + t] < rel
                             })
                             .count()
                     };
-                    // The thresholds a pixel passes at: fixed, or the tightest dynamic level that has its count.
+                    // The tightest dynamic level that has its count.
                     let Some(&(pix_thr, rel_thr, _)) =
                         levels.iter().find(|&&(p, r, n)| count(p, r) >= n)
                     else {
@@ -357,22 +484,22 @@ pub fn check_view(
                     let i = (y0 + ty) * w + x0 + tx;
                     let d = depth[i] as f64;
                     let px = &ref_rgb[3 * i..3 * i + 3];
-                    let mut c = [px[0] as f64, px[1] as f64, px[2] as f64];
+                    let mut c = [px[0] as u32, px[1] as u32, px[2] as u32];
                     let mut sum = d;
-                    let mut n = 1.0;
+                    let mut n = 1u32;
                     for k in 0..ns {
-                        let r = &trips[k * tile + t];
-                        if r.pix2 < pix_thr && r.rel < rel_thr {
-                            sum += r.depth as f64;
-                            n += 1.0;
+                        let j = k * tile + t;
+                        if trips.pix2[j] < pix_thr && trips.rel[j] < rel_thr {
+                            sum += trips.depth[j] as f64;
+                            n += 1;
                             for a in 0..3 {
-                                c[a] += r.rgb[a] as f64;
+                                c[a] += trips.rgb[j][a] as u32;
                             }
                         }
                     }
-                    fused.data[i] = (sum / n) as f32;
-                    colour[i] = c.map(|v| (v / n).round().clamp(0.0, 255.0) as u8);
-                    support[i] = n as u32;
+                    fused.data[i] = (sum / n as f64) as f32;
+                    colour[i] = c.map(|c| ((2 * c + n) / (2 * n)).min(255) as u8);
+                    support[i] = n;
                 }
             }
         }
@@ -383,14 +510,36 @@ pub fn check_view(
     cloud.normals.as_mut().expect("normals").reserve_exact(n);
     cloud.colors.as_mut().expect("colours").reserve_exact(n);
     cloud.extras[0].1.reserve_exact(n);
+    // Each fused pixel is back-projected once, a row ahead (normals need the rows above and below).
+    let center = rc.center();
+    let back_project_row = |y: usize, out: &mut Vec<Option<Vector3<f64>>>| {
+        out.clear();
+        out.extend((0..w).map(|x| {
+            let d = fused.get(x, y) as f64;
+            (d > 0.0).then(|| rc.back_project(x as f64, y as f64, d))
+        }));
+    };
+    let (mut above, mut row, mut below) = (Vec::new(), Vec::new(), Vec::new());
+    if h > 0 {
+        back_project_row(0, &mut row);
+    }
     for y in 0..h {
+        if y + 1 < h {
+            back_project_row(y + 1, &mut below);
+        } else {
+            below.clear();
+        }
         for x in 0..w {
-            let fd = fused.get(x, y) as f64;
-            if fd <= 0.0 {
+            let Some(p) = row[x] else {
                 continue;
-            }
-            let p = rc.back_project(x as f64, y as f64, fd);
-            let nrm = normal_at(&fused, rc, x, y).unwrap_or_else(|| -rc.axis());
+            };
+            let neighbours = [
+                if x > 0 { row[x - 1] } else { None },
+                row.get(x + 1).copied().flatten(),
+                above.get(x).copied().flatten(),
+                below.get(x).copied().flatten(),
+            ];
+            let nrm = normal_from(p, neighbours, &center).unwrap_or_else(|| -rc.axis());
             cloud.positions.push([p.x, p.y, p.z]);
             cloud.normals.as_mut().expect("normals").push([
                 nrm.x as f32,
@@ -405,10 +554,13 @@ pub fn check_view(
             cloud.extras[0].1.push(support[y * w + x] as f32);
             stats.kept += 1;
         }
+        // Rotate: this row becomes the one above, the one below this row.
+        std::mem::swap(&mut above, &mut row);
+        std::mem::swap(&mut row, &mut below);
     }
     let kept = fused.data.iter().map(|&d| d > 0.0).collect();
     VIEW_SCRATCH.with(|c| *c.borrow_mut() = (fused.data, colour, support));
-    (cloud, stats, kept)
+    (stats, kept)
 }
 
 thread_local! {
@@ -422,7 +574,7 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    /// The straightforward version, through the warp module's taps: the reference for `remap_fast`.
+    /// The straightforward version, through the warp module's taps: the reference for `remap_with_colour`.
     fn remap_linear(map: &FloatImage, u: f64, v: f64) -> f64 {
         let taps = crate::mvs::warp::bilinear_taps(u, v, map.height, map.width);
         taps.iter()
@@ -435,22 +587,30 @@ mod tests {
         let (w, h) = (7usize, 5usize);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let data: Vec<f32> = (0..w * h).map(|_| rng.random_range(1.0..2.0)).collect();
+        let rgb: Vec<u8> = (0..3 * w * h).map(|_| rng.random()).collect();
         let map = FloatImage::from_vec(w, h, data.clone());
+        let fast = |u: f64, v: f64| remap_with_colour(&data, &rgb, w, h, u, v);
+        let mut coloured = 0;
         for _ in 0..20_000 {
             let u = rng.random_range(-2.0..w as f64 + 1.0);
             let v = rng.random_range(-2.0..h as f64 + 1.0);
             let a = remap_linear(&map, u, v);
-            let b = remap_fast(&data, w, h, u, v);
+            let (b, colour) = fast(u, v);
             assert!((a - b).abs() < 1e-6, "({u}, {v}): {a} vs {b}");
+            if b > 0.0 {
+                // The nearest pixel, clamped into the map.
+                let x = ((u + 0.5).floor().max(0.0) as usize).min(w - 1);
+                let y = ((v + 0.5).floor().max(0.0) as usize).min(h - 1);
+                let i = 3 * (y * w + x);
+                assert_eq!(colour, [rgb[i], rgb[i + 1], rgb[i + 2]], "({u}, {v})");
+                coloured += 1;
+            }
         }
+        assert!(coloured > 10_000, "{coloured} samples inside");
         for (u, v) in [(0.0, 0.0), (6.0, 4.0), (-1.0, 2.0), (6.5, 4.5)] {
-            assert!((remap_linear(&map, u, v) - remap_fast(&data, w, h, u, v)).abs() < 1e-6);
+            assert!((remap_linear(&map, u, v) - fast(u, v).0).abs() < 1e-6);
         }
-        assert_eq!(
-            remap_fast(&data, w, h, f64::NAN, 1.0),
-            0.0,
-            "NaN samples nothing"
-        );
+        assert_eq!(fast(f64::NAN, 1.0).0, 0.0, "NaN samples nothing");
     }
 
     /// The AVX2 build of the round trips gives the same bits as the generic one (no fused multiply-adds).
@@ -487,22 +647,42 @@ mod tests {
             sw: w,
             sh: h,
         };
-        let (mut a, mut b) = (vec![Trip::default(); w], vec![Trip::default(); w]);
-        row.run(false, &mut a);
+        let run = |avx2: bool| {
+            let mut t = TileTrips {
+                pix2: vec![0.0; w],
+                rel: vec![0.0; w],
+                depth: vec![0.0; w],
+                rgb: vec![[0; 3]; w],
+            };
+            row.run(
+                avx2,
+                TripsOut {
+                    pix2: &mut t.pix2,
+                    rel: &mut t.rel,
+                    depth: &mut t.depth,
+                    rgb: &mut t.rgb,
+                },
+            );
+            t
+        };
+        let a = run(false);
         #[cfg(target_arch = "x86_64")]
         let avx2 = std::arch::is_x86_feature_detected!("avx2");
         #[cfg(not(target_arch = "x86_64"))]
         let avx2 = false;
-        row.run(avx2, &mut b);
+        let b = run(avx2);
         let mut consistent = 0;
         for j in (0..w).filter(|&j| active[j]) {
-            let (x, y) = (a[j], b[j]);
-            assert_eq!(
-                (x.pix2.to_bits(), x.rel.to_bits(), x.depth.to_bits(), x.rgb),
-                (y.pix2.to_bits(), y.rel.to_bits(), y.depth.to_bits(), y.rgb),
-                "pixel {j}"
-            );
-            consistent += (x.pix2.is_finite()) as usize;
+            let bits = |t: &TileTrips| {
+                (
+                    t.pix2[j].to_bits(),
+                    t.rel[j].to_bits(),
+                    t.depth[j].to_bits(),
+                    t.rgb[j],
+                )
+            };
+            assert_eq!(bits(&a), bits(&b), "pixel {j}");
+            consistent += (a.pix2[j].is_finite()) as usize;
         }
         assert!(consistent > w / 2, "{consistent} finite round trips");
     }

@@ -10,7 +10,7 @@ use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::io::{read_pfm, FloatImage, PointCloud};
 use crate::scene::Scene;
-use filter::{check_view, ViewMaps};
+use filter::{check_view_into, ViewMaps};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, VecDeque};
@@ -232,6 +232,7 @@ pub fn fuse(
 }
 
 /// As `fuse`, also writing each view's kept pixels as `masks_dir/%08d.png` (255 = kept) when asked.
+#[allow(clippy::too_many_arguments)]
 pub fn fuse_with_masks(
     scene: &Scene,
     pairs: &[crate::scene::ViewPairs],
@@ -241,12 +242,148 @@ pub fn fuse_with_masks(
     on_view: &(dyn Fn() + Sync),
     masks_dir: Option<&Path>,
 ) -> Result<Fused> {
+    let n = views.map_or(scene.len(), |v| v.len());
+    let collected: Mutex<Vec<Option<PointCloud>>> = Mutex::new(vec![None; n]);
+    let stats = fuse_views(
+        scene,
+        pairs,
+        run,
+        cfg,
+        views,
+        on_view,
+        masks_dir,
+        &|index, cloud| {
+            if let Some(cloud) = cloud {
+                collected.lock().expect("fusion results")[index] =
+                    Some(std::mem::replace(cloud, filter::empty_fused_cloud()));
+            }
+        },
+    )?;
+    let mut parts: Vec<PointCloud> = collected
+        .into_inner()
+        .expect("fusion results")
+        .into_iter()
+        .map(|p| p.expect("every view succeeded"))
+        .collect();
+    if parts.is_empty() {
+        // No views: one empty part, so the written PLY still has fusion's properties.
+        parts.push(filter::empty_fused_cloud());
+    }
+    if cfg.voxel_size > 0.0 {
+        parts = vec![voxel_average(&PointCloud::concat(&parts), cfg.voxel_size)];
+    }
+    Ok(Fused { parts, stats })
+}
+
+/// What `fuse_to_ply` wrote.
+pub struct FusedPly {
+    pub points: usize,
+    pub stats: Vec<ViewStats>,
+}
+
+/// Fuses as `fuse_with_masks` and writes the points to `path` as one binary PLY (atomically). Without a voxel
+/// downsample each view's points are written as soon as they and the views before them are done, so the cloud is
+/// never held whole (2.7 GB on a 49-view 1600x1200 scene) and the writing runs beside the filtering.
+#[allow(clippy::too_many_arguments)]
+pub fn fuse_to_ply(
+    scene: &Scene,
+    pairs: &[crate::scene::ViewPairs],
+    run: &Path,
+    cfg: &FusionConfig,
+    views: Option<&[usize]>,
+    on_view: &(dyn Fn() + Sync),
+    masks_dir: Option<&Path>,
+    path: &Path,
+) -> Result<FusedPly> {
+    if cfg.voxel_size > 0.0 {
+        let fused = fuse_with_masks(scene, pairs, run, cfg, views, on_view, masks_dir)?;
+        fused.write_ply(path)?;
+        return Ok(FusedPly {
+            points: fused.len(),
+            stats: fused.stats,
+        });
+    }
+    /// Views done out of order wait here (encoded) for the ones before them.
+    struct InOrder {
+        stream: crate::io::PlyStream,
+        next: usize,
+        /// Encoded records and their count; None for a view that failed (its error is returned at the end).
+        pending: std::collections::BTreeMap<usize, Option<(Vec<u8>, usize)>>,
+        spare: Vec<Vec<u8>>,
+        error: Option<Error>,
+    }
+    let layout = crate::io::PlyLayout::of(&filter::empty_fused_cloud());
+    let state = Mutex::new(InOrder {
+        stream: crate::io::PlyStream::create(path, layout.clone())?,
+        next: 0,
+        pending: Default::default(),
+        spare: Vec::new(),
+        error: None,
+    });
+    let stats = fuse_views(
+        scene,
+        pairs,
+        run,
+        cfg,
+        views,
+        on_view,
+        masks_dir,
+        &|index, cloud| {
+            // Encoded by the thread that fused the view, outside the lock; only the write is serial.
+            let encoded = cloud.map(|cloud| {
+                let mut buf = state
+                    .lock()
+                    .expect("ply writer")
+                    .spare
+                    .pop()
+                    .unwrap_or_default();
+                buf.clear();
+                layout.encode(cloud, 0..cloud.len(), &mut buf);
+                (buf, cloud.len())
+            });
+            let mut guard = state.lock().expect("ply writer");
+            let s = &mut *guard;
+            s.pending.insert(index, encoded);
+            while let Some(ready) = s.pending.remove(&s.next) {
+                if let Some((buf, n)) = ready {
+                    if s.error.is_none() {
+                        if let Err(e) = s.stream.write_records(&buf, n) {
+                            s.error = Some(e);
+                        }
+                    }
+                    s.spare.push(buf);
+                }
+                s.next += 1;
+            }
+        },
+    )?;
+    let state = state.into_inner().expect("ply writer");
+    if let Some(e) = state.error {
+        return Err(e);
+    }
+    let points = state.stream.finish()?;
+    Ok(FusedPly { points, stats })
+}
+
+/// Runs the filters over `views` (default all), handing each view's points to `deliver` with the view's index in
+/// `views` (None where the view failed; the first error in view order is returned after all have run).
+#[allow(clippy::too_many_arguments)]
+fn fuse_views(
+    scene: &Scene,
+    pairs: &[crate::scene::ViewPairs],
+    run: &Path,
+    cfg: &FusionConfig,
+    views: Option<&[usize]>,
+    on_view: &(dyn Fn() + Sync),
+    masks_dir: Option<&Path>,
+    deliver: &(dyn Fn(usize, Option<&mut PointCloud>) + Sync),
+) -> Result<Vec<ViewStats>> {
     cfg.validate().map_err(Error::Config)?;
     crate::alloc::purge_freed_memory_at_once();
     let all: Vec<usize> = (0..scene.len()).collect();
     let views = views.unwrap_or(&all);
     let cache = MapCache::new(scene, run, cfg.cache_views.max(cfg.num_sources + 2));
-    let fuse_one = |r: usize| -> Result<(PointCloud, ViewStats)> {
+    let fuse_one = |r: usize, cloud: &mut PointCloud| -> Result<ViewStats> {
         let sources: Vec<usize> = pairs
             .iter()
             .find(|p| p.reference == r)
@@ -283,7 +420,7 @@ pub fn fuse_with_masks(
             .iter()
             .map(|&s| cache.get(s))
             .collect::<Result<_>>()?;
-        let (cloud, stats, kept) = check_view(r, &reference, conf.as_ref(), &src, cfg);
+        let (stats, kept) = check_view_into(r, &reference, conf.as_ref(), &src, cfg, cloud);
         if let Some(dir) = masks_dir {
             let (w, h) = (reference.depth.width as u32, reference.depth.height as u32);
             let img = image::GrayImage::from_vec(
@@ -298,34 +435,39 @@ pub fn fuse_with_masks(
             )?;
         }
         on_view();
-        Ok((cloud, stats))
+        Ok(stats)
     };
     // Reference views are handed out in order (par_bridge), so the threads work on neighbouring views whose
     // sources overlap in the cache (split halves thrashed it: 187 map loads for 49 views, 3.8 per view).
-    let mut results: Vec<(usize, Result<(PointCloud, ViewStats)>)> = views
+    let mut results: Vec<(usize, Result<ViewStats>)> = views
         .iter()
         .copied()
         .enumerate()
         .par_bridge()
-        .map(|(index, r)| (index, fuse_one(r)))
+        .map(|(index, r)| {
+            // Each thread fills the same cloud view after view (a consumer that keeps it takes it out).
+            let mut cloud = FUSED_CLOUD
+                .with(|c| c.borrow_mut().take())
+                .unwrap_or_else(filter::empty_fused_cloud);
+            let result = fuse_one(r, &mut cloud);
+            deliver(index, result.is_ok().then_some(&mut cloud));
+            FUSED_CLOUD.with(|c| *c.borrow_mut() = Some(cloud));
+            (index, result)
+        })
         .collect();
     results.sort_by_key(|(index, _)| *index);
-    let results: Vec<(PointCloud, ViewStats)> =
-        results.into_iter().map(|(_, r)| r).collect::<Result<_>>()?;
+    let stats: Vec<ViewStats> = results.into_iter().map(|(_, r)| r).collect::<Result<_>>()?;
     log::debug!(
         "fusion: {} views, {} map loads",
         views.len(),
         cache.loads.load(std::sync::atomic::Ordering::Relaxed)
     );
-    let (mut parts, stats): (Vec<PointCloud>, Vec<ViewStats>) = results.into_iter().unzip();
-    if parts.is_empty() {
-        // No views: one empty part, so the written PLY still has fusion's properties.
-        parts.push(filter::empty_fused_cloud());
-    }
-    if cfg.voxel_size > 0.0 {
-        parts = vec![voxel_average(&PointCloud::concat(&parts), cfg.voxel_size)];
-    }
-    Ok(Fused { parts, stats })
+    Ok(stats)
+}
+
+thread_local! {
+    /// The cloud `fuse_views` fills on this thread, kept between views.
+    static FUSED_CLOUD: std::cell::RefCell<Option<PointCloud>> = const { std::cell::RefCell::new(None) };
 }
 
 /// Averages points (positions, normals renormalised, colours, extras) that fall into the same voxel.

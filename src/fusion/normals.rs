@@ -13,6 +13,22 @@ pub fn normal_at(depth: &FloatImage, cam: &Camera, x: usize, y: usize) -> Option
     };
     let c = point(x, y)?;
     let (w, h) = (depth.width, depth.height);
+    let left = (x > 0).then(|| point(x - 1, y)).flatten();
+    let right = (x + 1 < w).then(|| point(x + 1, y)).flatten();
+    let up = (y > 0).then(|| point(x, y - 1)).flatten();
+    let down = (y + 1 < h).then(|| point(x, y + 1)).flatten();
+    normal_from(c, [left, right, up, down], &cam.center())
+}
+
+/// The normal at point `c` from its back-projected neighbours (left, right, up, down; None where they have no
+/// depth or are outside the map), oriented towards the camera centre: what `normal_at` computes, for callers that
+/// back-project each pixel once.
+#[inline]
+pub fn normal_from(
+    c: Vector3<f64>,
+    [left, right, up, down]: [Option<Vector3<f64>>; 4],
+    camera_center: &Vector3<f64>,
+) -> Option<Vector3<f64>> {
     let along = |a: Option<Vector3<f64>>, b: Option<Vector3<f64>>| -> Option<Vector3<f64>> {
         match (a, b) {
             (Some(a), Some(b)) => Some(b - a),
@@ -21,10 +37,6 @@ pub fn normal_at(depth: &FloatImage, cam: &Camera, x: usize, y: usize) -> Option
             (None, None) => None,
         }
     };
-    let left = (x > 0).then(|| point(x - 1, y)).flatten();
-    let right = (x + 1 < w).then(|| point(x + 1, y)).flatten();
-    let up = (y > 0).then(|| point(x, y - 1)).flatten();
-    let down = (y + 1 < h).then(|| point(x, y + 1)).flatten();
     let du = along(left, right)?;
     let dv = along(up, down)?;
     let n = du.cross(&dv);
@@ -34,7 +46,7 @@ pub fn normal_at(depth: &FloatImage, cam: &Camera, x: usize, y: usize) -> Option
     }
     let n = n / len;
     // Towards the camera.
-    Some(if n.dot(&(cam.center() - c)) < 0.0 {
+    Some(if n.dot(&(camera_center - c)) < 0.0 {
         -n
     } else {
         n

@@ -5,7 +5,7 @@ pub mod ply;
 pub mod preview;
 
 pub use pfm::{read_pfm, write_pfm, FloatImage};
-pub use ply::{read_ply, write_ply, write_ply_parts, PointCloud};
+pub use ply::{read_ply, write_ply, write_ply_parts, PlyLayout, PlyStream, PointCloud};
 
 use crate::error::{write_atomic, Error, Result};
 use std::path::Path;

@@ -2,7 +2,7 @@
 //! Written as binary little endian with `float x y z`, `float nx ny nz`, `uchar red green blue`
 //! and optional float extras, which MeshLab, Open3D and CloudCompare open as they are.
 
-use crate::error::{write_atomic, Error, Result};
+use crate::error::{Error, Result};
 use ply_rs_bw::parser::{Parser, Reader};
 use ply_rs_bw::ply::{
     DefaultElement, Property, PropertyAccess, PropertyAccessResult, PropertyType,
@@ -354,99 +354,231 @@ pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
 /// Writes the points of `parts`, in order, as one cloud (as `write_ply` of their concatenation, without building
 /// it). The parts must have the same properties; the first one's name them (no parts: a cloud of positions only).
 pub fn write_ply_parts(path: &Path, parts: &[PointCloud]) -> Result<()> {
+    use rayon::prelude::*;
     let empty = PointCloud::default();
-    let cloud = parts.first().unwrap_or(&empty);
-    let extras: Vec<&str> = cloud.extras.iter().map(|(n, _)| n.as_str()).collect();
+    let layout = PlyLayout::of(parts.first().unwrap_or(&empty));
     for part in parts {
-        part.validate()
+        layout.check(path, part)?;
+    }
+    let mut stream = PlyStream::create(path, layout)?;
+    // Records are encoded in parallel, a batch of chunks at a time (bounded memory), then written in order. The
+    // batch's buffers are reused: fresh ones would fault in (and zero) the whole file's size in new pages.
+    const CHUNK: usize = 1 << 15;
+    const BATCH: usize = 64;
+    let largest = parts.iter().map(|p| p.len()).max().unwrap_or(0);
+    let mut bufs: Vec<Vec<u8>> = vec![Vec::new(); BATCH.min(largest.div_ceil(CHUNK))];
+    for cloud in parts {
+        let n = cloud.len();
+        let mut start = 0;
+        while start < n {
+            let end = (start + CHUNK * BATCH).min(n);
+            let used = (end - start).div_ceil(CHUNK);
+            let layout = &stream.layout;
+            bufs[..used]
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(j, buf)| {
+                    let s = start + j * CHUNK;
+                    buf.clear();
+                    layout.encode(cloud, s..(s + CHUNK).min(end), buf)
+                });
+            for (j, c) in bufs[..used].iter().enumerate() {
+                let s = start + j * CHUNK;
+                stream.write_records(c, (s + CHUNK).min(end) - s)?;
+            }
+            start = end;
+        }
+    }
+    stream.finish().map(|_| ())
+}
+
+/// The vertex properties of a PLY that msder writes: positions, then normals, colours and float extras as present.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlyLayout {
+    pub normals: bool,
+    pub colors: bool,
+    pub extras: Vec<String>,
+}
+
+impl PlyLayout {
+    pub fn of(cloud: &PointCloud) -> Self {
+        PlyLayout {
+            normals: cloud.normals.is_some(),
+            colors: cloud.colors.is_some(),
+            extras: cloud.extras.iter().map(|(n, _)| n.clone()).collect(),
+        }
+    }
+
+    /// Refuses a cloud that is invalid or has other properties than this layout.
+    pub fn check(&self, path: &Path, cloud: &PointCloud) -> Result<()> {
+        cloud
+            .validate()
             .map_err(|m| Error::Other(format!("{}: refusing to write: {m}", path.display())))?;
-        let same = part.normals.is_some() == cloud.normals.is_some()
-            && part.colors.is_some() == cloud.colors.is_some()
-            && part
-                .extras
-                .iter()
-                .map(|(n, _)| n.as_str())
-                .eq(extras.iter().copied());
-        if !same {
+        if PlyLayout::of(cloud) != *self {
             return Err(Error::Other(format!(
                 "{}: refusing to write: the parts of the cloud have different properties",
                 path.display()
             )));
         }
+        Ok(())
     }
-    let total: usize = parts.iter().map(|p| p.len()).sum();
-    let mut header = format!(
-        "ply\nformat binary_little_endian 1.0\ncomment written by msder\nelement vertex {}\n",
-        total
-    );
-    header += "property float x\nproperty float y\nproperty float z\n";
-    if cloud.normals.is_some() {
-        header += "property float nx\nproperty float ny\nproperty float nz\n";
+
+    /// Bytes per vertex record.
+    pub fn record_bytes(&self) -> usize {
+        12 + 12 * self.normals as usize + 3 * self.colors as usize + 4 * self.extras.len()
     }
-    if cloud.colors.is_some() {
-        header += "property uchar red\nproperty uchar green\nproperty uchar blue\n";
-    }
-    for (name, _) in &cloud.extras {
-        if name.is_empty() || name.contains(char::is_whitespace) {
-            return Err(Error::Other(format!(
-                "{}: property name {name:?} is not a PLY word",
-                path.display()
-            )));
+
+    /// The header for `n` vertices. Its length does not depend on `n` (the comment line is padded to the widest
+    /// count), so a streamed file can write it first and rewrite it with the final count.
+    fn header(&self, path: &Path, n: usize) -> Result<String> {
+        let count = n.to_string();
+        let pad = " ".repeat(usize::MAX.to_string().len() - count.len());
+        let mut header = format!(
+            "ply\nformat binary_little_endian 1.0\ncomment written by msder{pad}\nelement vertex {count}\n"
+        );
+        header += "property float x\nproperty float y\nproperty float z\n";
+        if self.normals {
+            header += "property float nx\nproperty float ny\nproperty float nz\n";
         }
-        header += &format!("property float {name}\n");
+        if self.colors {
+            header += "property uchar red\nproperty uchar green\nproperty uchar blue\n";
+        }
+        for name in &self.extras {
+            if name.is_empty() || name.contains(char::is_whitespace) {
+                return Err(Error::Other(format!(
+                    "{}: property name {name:?} is not a PLY word",
+                    path.display()
+                )));
+            }
+            header += &format!("property float {name}\n");
+        }
+        header += "end_header\n";
+        Ok(header)
     }
-    header += "end_header\n";
-    write_atomic(path, |w| {
-        use rayon::prelude::*;
+
+    /// Appends the records of `cloud[range]` (which must have this layout) to `buf`.
+    pub fn encode(&self, cloud: &PointCloud, range: std::ops::Range<usize>, buf: &mut Vec<u8>) {
+        buf.reserve(range.len() * self.record_bytes());
+        for i in range {
+            for v in cloud.positions[i] {
+                buf.extend_from_slice(&(v as f32).to_le_bytes());
+            }
+            if let Some(n) = &cloud.normals {
+                for v in n[i] {
+                    buf.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            if let Some(c) = &cloud.colors {
+                buf.extend_from_slice(&c[i]);
+            }
+            for (_, e) in &cloud.extras {
+                buf.extend_from_slice(&e[i].to_le_bytes());
+            }
+        }
+    }
+}
+
+/// A binary PLY written record by record (fusion writes each view's points as soon as they are ready): the header
+/// goes first with a placeholder count and is rewritten by `finish`, which then renames the temporary file over
+/// the target. Dropped unfinished (an error on the way), it removes the temporary file and leaves the target alone.
+pub struct PlyStream {
+    path: std::path::PathBuf,
+    tmp: std::path::PathBuf,
+    file: Option<std::fs::File>,
+    pub layout: PlyLayout,
+    points: usize,
+    written: u64,
+    /// Bytes already handed to the kernel's writeback (`sync_file_range`), so `finish`'s fsync has little left.
+    flushed: u64,
+}
+
+impl PlyStream {
+    pub fn create(path: &Path, layout: PlyLayout) -> Result<Self> {
         use std::io::Write;
-        w.write_all(header.as_bytes())?;
-        // Records are encoded in parallel, a batch of chunks at a time (bounded memory), then written in order. The
-        // batch's buffers are reused: fresh ones would fault in (and zero) the whole file's size in new pages.
-        const CHUNK: usize = 1 << 15;
-        const BATCH: usize = 64;
-        let encode = |buf: &mut Vec<u8>, cloud: &PointCloud, range: std::ops::Range<usize>| {
-            buf.clear();
-            buf.reserve(range.len() * 32);
-            for i in range {
-                for v in cloud.positions[i] {
-                    buf.extend_from_slice(&(v as f32).to_le_bytes());
-                }
-                if let Some(n) = &cloud.normals {
-                    for v in n[i] {
-                        buf.extend_from_slice(&v.to_le_bytes());
-                    }
-                }
-                if let Some(c) = &cloud.colors {
-                    buf.extend_from_slice(&c[i]);
-                }
-                for (_, e) in &cloud.extras {
-                    buf.extend_from_slice(&e[i].to_le_bytes());
-                }
+        let header = layout.header(path, 0)?;
+        if let Some(dir) = path.parent() {
+            if !dir.as_os_str().is_empty() {
+                std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
             }
+        }
+        let tmp = crate::error::temp_sibling(path)?;
+        let mut file = std::fs::File::create(&tmp).map_err(|e| Error::io(path, e))?;
+        let mut stream = PlyStream {
+            path: path.to_path_buf(),
+            tmp,
+            file: None,
+            layout,
+            points: 0,
+            written: header.len() as u64,
+            flushed: 0,
         };
-        let largest = parts.iter().map(|p| p.len()).max().unwrap_or(0);
-        let mut bufs: Vec<Vec<u8>> = vec![Vec::new(); BATCH.min(largest.div_ceil(CHUNK))];
-        for cloud in parts {
-            let n = cloud.len();
-            let mut start = 0;
-            while start < n {
-                let end = (start + CHUNK * BATCH).min(n);
-                let used = (end - start).div_ceil(CHUNK);
-                bufs[..used]
-                    .par_iter_mut()
-                    .enumerate()
-                    .for_each(|(j, buf)| {
-                        let s = start + j * CHUNK;
-                        encode(buf, cloud, s..(s + CHUNK).min(end))
-                    });
-                for c in &bufs[..used] {
-                    w.write_all(c)?;
-                }
-                start = end;
+        file.write_all(header.as_bytes())
+            .map_err(|e| Error::io(path, e))?;
+        stream.file = Some(file);
+        Ok(stream)
+    }
+
+    /// Appends `n` records encoded by `self.layout.encode`.
+    pub fn write_records(&mut self, bytes: &[u8], n: usize) -> Result<()> {
+        use std::io::Write;
+        debug_assert_eq!(bytes.len(), n * self.layout.record_bytes());
+        let file = self
+            .file
+            .as_mut()
+            .expect("an unfinished stream has its file");
+        file.write_all(bytes)
+            .map_err(|e| Error::io(&self.path, e))?;
+        self.points += n;
+        self.written += bytes.len() as u64;
+        // Start the disk writes of every 64 MB written, so they run beside the computation instead of in the
+        // final fsync (a fused 49-view scene is 2 GB).
+        #[cfg(target_os = "linux")]
+        if self.written - self.flushed >= 64 << 20 {
+            use std::os::fd::AsRawFd;
+            // SAFETY: a plain system call on our own open file; a failure only means less overlap.
+            unsafe {
+                libc::sync_file_range(
+                    file.as_raw_fd(),
+                    self.flushed as i64,
+                    (self.written - self.flushed) as i64,
+                    libc::SYNC_FILE_RANGE_WRITE,
+                );
             }
+            self.flushed = self.written;
         }
         Ok(())
-    })
+    }
+
+    pub fn points(&self) -> usize {
+        self.points
+    }
+
+    /// Writes the final header, syncs the file and renames it over the target. Returns the number of points.
+    pub fn finish(mut self) -> Result<usize> {
+        use std::io::{Seek, Write};
+        let header = self.layout.header(&self.path, self.points)?;
+        let mut file = self.file.take().expect("an unfinished stream has its file");
+        let result = (|| {
+            file.seek(std::io::SeekFrom::Start(0))?;
+            file.write_all(header.as_bytes())?;
+            file.sync_all()?;
+            drop(file);
+            std::fs::rename(&self.tmp, &self.path)
+        })();
+        if let Err(e) = result {
+            let _ = std::fs::remove_file(&self.tmp);
+            return Err(Error::io(&self.path, e));
+        }
+        Ok(self.points)
+    }
+}
+
+impl Drop for PlyStream {
+    fn drop(&mut self) {
+        if self.file.take().is_some() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
 }
 
 #[cfg(test)]
