@@ -303,65 +303,65 @@ pub fn fuse_to_ply(
             stats: fused.stats,
         });
     }
-    /// Views done out of order wait here (encoded) for the ones before them.
-    struct InOrder {
-        stream: crate::io::PlyStream,
-        next: usize,
-        /// Encoded records and their count; None for a view that failed (its error is returned at the end).
-        pending: std::collections::BTreeMap<usize, Option<(Vec<u8>, usize)>>,
-        spare: Vec<Vec<u8>>,
-        error: Option<Error>,
-    }
+    // The writes run on a thread of their own: under a lock shared with the workers, a worker that finished a view
+    // waited for the other's 40 MB write (about 70 ms into the page cache here) before it could hand its view over.
     let layout = crate::io::PlyLayout::of(&filter::empty_fused_cloud());
-    let state = Mutex::new(InOrder {
-        stream: crate::io::PlyStream::create(path, layout.clone())?,
-        next: 0,
-        pending: Default::default(),
-        spare: Vec::new(),
-        error: None,
-    });
-    let stats = fuse_views(
-        scene,
-        pairs,
-        run,
-        cfg,
-        views,
-        on_view,
-        masks_dir,
-        &|index, cloud| {
-            // Encoded by the thread that fused the view, outside the lock; only the write is serial.
-            let encoded = cloud.map(|cloud| {
-                let mut buf = state
-                    .lock()
-                    .expect("ply writer")
-                    .spare
-                    .pop()
-                    .unwrap_or_default();
-                buf.clear();
-                layout.encode(cloud, 0..cloud.len(), &mut buf);
-                (buf, cloud.len())
-            });
-            let mut guard = state.lock().expect("ply writer");
-            let s = &mut *guard;
-            s.pending.insert(index, encoded);
-            while let Some(ready) = s.pending.remove(&s.next) {
-                if let Some((buf, n)) = ready {
-                    if s.error.is_none() {
-                        if let Err(e) = s.stream.write_records(&buf, n) {
-                            s.error = Some(e);
+    let mut stream = crate::io::PlyStream::create(path, layout.clone())?;
+    let spare: Mutex<Vec<Vec<u8>>> = Mutex::new(Vec::new());
+    // Encoded records and their count by view index; None for a view that failed (its error is returned at the end).
+    type Encoded = Option<(Vec<u8>, usize)>;
+    let (send, receive) = std::sync::mpsc::sync_channel::<(usize, Encoded)>(4);
+    let (stats, written) = std::thread::scope(|scope| {
+        let spare = &spare;
+        let writer = scope.spawn(move || -> Result<crate::io::PlyStream> {
+            // Views done out of order wait here for the ones before them.
+            let mut pending = std::collections::BTreeMap::new();
+            let (mut next, mut error) = (0usize, None);
+            for (index, encoded) in receive {
+                pending.insert(index, encoded);
+                while let Some(ready) = pending.remove(&next) {
+                    if let Some((buf, n)) = ready {
+                        if error.is_none() {
+                            if let Err(e) = stream.write_records(&buf, n) {
+                                error = Some(e);
+                            }
                         }
+                        spare.lock().expect("spare buffers").push(buf);
                     }
-                    s.spare.push(buf);
+                    next += 1;
                 }
-                s.next += 1;
             }
-        },
-    )?;
-    let state = state.into_inner().expect("ply writer");
-    if let Some(e) = state.error {
-        return Err(e);
-    }
-    let points = state.stream.finish()?;
+            match error {
+                Some(e) => Err(e),
+                None => Ok(stream),
+            }
+        });
+        let stats = fuse_views(
+            scene,
+            pairs,
+            run,
+            cfg,
+            views,
+            on_view,
+            masks_dir,
+            &|index, cloud| {
+                // Encoded by the thread that fused the view, into a buffer the writer has finished with.
+                let encoded = cloud.map(|cloud| {
+                    let mut buf = spare.lock().expect("spare buffers").pop().unwrap_or_default();
+                    buf.clear();
+                    layout.encode(cloud, 0..cloud.len(), &mut buf);
+                    (buf, cloud.len())
+                });
+                // The writer only stops early by panicking, which the join below reports.
+                let _ = send.send((index, encoded));
+            },
+        );
+        drop(send);
+        let written = writer.join().expect("the PLY writer thread panicked");
+        (stats, written)
+    });
+    let stats = stats?;
+    let points = written?.finish()?;
     Ok(FusedPly { points, stats })
 }
 
