@@ -71,7 +71,7 @@ fn remap_with_colour(
 /// row and eighth column of the tile, projected at its own depth.
 #[allow(clippy::too_many_arguments)]
 #[inline]
-fn prefetch_patch(
+fn prefetch_patch<const HINT: i32>(
     depth: &[f32],
     w: usize,
     h: usize,
@@ -84,7 +84,7 @@ fn prefetch_patch(
 ) {
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+        use std::arch::x86_64::_mm_prefetch;
         let (sw, sh) = (src.depth.width, src.depth.height);
         let rgb = src.image.as_raw();
         for y in (y0..(y0 + th).min(h)).step_by(2) {
@@ -103,9 +103,9 @@ fn prefetch_patch(
                 let i = v as usize * sw + u as usize;
                 // SAFETY: prefetching is a hint; the addresses are inside the maps' buffers.
                 unsafe {
-                    _mm_prefetch::<_MM_HINT_T1>(src.depth.data.as_ptr().add(i) as *const i8);
-                    _mm_prefetch::<_MM_HINT_T1>(src.depth.data.as_ptr().add(i + sw) as *const i8);
-                    _mm_prefetch::<_MM_HINT_T1>(rgb.as_ptr().add(3 * i) as *const i8);
+                    _mm_prefetch::<HINT>(src.depth.data.as_ptr().add(i) as *const i8);
+                    _mm_prefetch::<HINT>(src.depth.data.as_ptr().add(i + sw) as *const i8);
+                    _mm_prefetch::<HINT>(rgb.as_ptr().add(3 * i) as *const i8);
                 }
             }
         }
@@ -113,6 +113,8 @@ fn prefetch_patch(
     #[cfg(not(target_arch = "x86_64"))]
     let _ = (depth, w, h, x0, y0, tw, th, to_src, src);
 }
+
+pub static EXP: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
 
 /// The round trips of a tile through each source, one array per quantity (so the back projection vectorises).
 struct TileTrips {
@@ -197,28 +199,54 @@ impl RowTrips<'_> {
             if self.active[j] && front[j] {
                 (ds[j], rgb[j]) =
                     remap_with_colour(self.sdata, self.srgb, self.sw, self.sh, u[j], v[j]);
+                if EXP.load(std::sync::atomic::Ordering::Relaxed) & 2 != 0 {
+                    std::hint::black_box(remap_with_colour(
+                        self.sdata,
+                        self.srgb,
+                        self.sw,
+                        self.sh,
+                        std::hint::black_box(u[j]),
+                        v[j],
+                    ));
+                }
             }
         }
         let (pix2, rel, depth) = (&mut out.pix2[..n], &mut out.rel[..n], &mut out.depth[..n]);
-        for j in 0..n {
-            let xf = (self.x0 + j) as i32 as f64;
-            let d = self.depth[j] as f64;
-            // Branch-free: a branch on the sampled depth would mispredict often (holes, edges).
-            let hit = ds[j] > 0.0;
-            let dsj = if hit { ds[j] } else { 1.0 };
-            let a2 = to_ref.ray(u[j], v[j]);
-            // The third homogeneous coordinate of K x is the camera-space depth.
-            let z2 = a2[2] * dsj + to_ref.b[2];
-            let ok = front[j] && hit && z2 > 1e-9;
-            let inv = 1.0 / if ok { z2 } else { 1.0 };
-            let u2 = (a2[0] * dsj + to_ref.b[0]) * inv;
-            let v2 = (a2[1] * dsj + to_ref.b[1]) * inv;
-            let e2 = (u2 - xf) * (u2 - xf) + (v2 - self.y) * (v2 - self.y);
-            pix2[j] = if ok { e2 as f32 } else { f32::INFINITY };
-            rel[j] = ((z2 - d).abs() / d) as f32;
-            depth[j] = z2 as f32;
+        let reps = if EXP.load(std::sync::atomic::Ordering::Relaxed) & 4 != 0 {
+            2
+        } else {
+            1
+        };
+        for _ in 0..reps {
+            let ds = std::hint::black_box(ds);
+            for j in 0..n {
+                let xf = (self.x0 + j) as i32 as f64;
+                let d = self.depth[j] as f64;
+                // Branch-free: a branch on the sampled depth would mispredict often (holes, edges).
+                let hit = ds[j] > 0.0;
+                let dsj = if hit { ds[j] } else { 1.0 };
+                let a2 = to_ref.ray(u[j], v[j]);
+                // The third homogeneous coordinate of K x is the camera-space depth.
+                let z2 = a2[2] * dsj + to_ref.b[2];
+                let ok = front[j] && hit && z2 > 1e-9;
+                let inv = 1.0 / if ok { z2 } else { 1.0 };
+                let u2 = (a2[0] * dsj + to_ref.b[0]) * inv;
+                let v2 = (a2[1] * dsj + to_ref.b[1]) * inv;
+                let e2 = (u2 - xf) * (u2 - xf) + (v2 - self.y) * (v2 - self.y);
+                pix2[j] = if ok { e2 as f32 } else { f32::INFINITY };
+                rel[j] = ((z2 - d).abs() / d) as f32;
+                depth[j] = z2 as f32;
+            }
         }
     }
+}
+
+/// The mean of `n` colour values summing to `sum`, rounded half up (as f64 `round` of sum / n): floor((2 sum + n) /
+/// 2n), with a multiplication instead of an integer division. The quotient is an integer or at least 1 / 2n away
+/// from one, and the product is within 1e-12 of it, so the 1e-9 nudge gives the exact floor.
+#[inline(always)]
+fn mean_colour(sum: u32, n: u32, half_inverse: &[f64]) -> u8 {
+    ((((2 * sum + n) as f64) * half_inverse[n as usize] + 1e-9) as u32).min(255) as u8
 }
 
 /// A cloud with fusion's properties (normals, colours, the supporting view count) and no points.
@@ -243,12 +271,22 @@ pub fn check_view(
     cfg: &FusionConfig,
 ) -> (PointCloud, ViewStats, Vec<bool>) {
     let mut cloud = empty_fused_cloud();
-    let (stats, kept) = check_view_into(r, reference, conf, sources, cfg, &mut cloud);
+    let mut kept = Vec::new();
+    let stats = check_view_into(
+        r,
+        reference,
+        conf,
+        sources,
+        cfg,
+        &mut cloud,
+        Some(&mut kept),
+    );
     (cloud, stats, kept)
 }
 
-/// As `check_view`, filling `cloud` (emptied first; it must have fusion's properties) so that its buffers can be
-/// reused from view to view: fresh ones fault in (and have the kernel zero) 55 MB per 1600x1200 view.
+/// As `check_view`, filling `cloud` (emptied first; it must have fusion's properties) and, when given, the kept-pixel
+/// mask, so that their buffers can be reused from view to view: fresh ones fault in (and have the kernel zero)
+/// 57 MB per 1600x1200 view.
 pub fn check_view_into(
     r: usize,
     reference: &ViewMaps,
@@ -256,7 +294,8 @@ pub fn check_view_into(
     sources: &[std::sync::Arc<ViewMaps>],
     cfg: &FusionConfig,
     cloud: &mut PointCloud,
-) -> (ViewStats, Vec<bool>) {
+    kept: Option<&mut Vec<bool>>,
+) -> ViewStats {
     let (w, h) = (reference.depth.width, reference.depth.height);
     let rc = &reference.camera;
     let mut stats = ViewStats {
@@ -310,7 +349,8 @@ pub fn check_view_into(
     let mut count = vec![0u32; tile];
     let mut depth_sum = vec![0f64; tile];
     let mut colour_sum = vec![[0u32; 3]; tile];
-    let mut views = vec![0u32; tile];
+    // 1 / (2 n) for the colour means of n views.
+    let half_inverse: Vec<f64> = (0..=ns + 1).map(|n| 0.5 / n.max(1) as f64).collect();
     let mut active = vec![false; tile];
     // Dynamic levels i = 2..10: (squared pixel threshold, relative threshold, views needed).
     // Compared in f32: the round trip is computed in f64 and stored as f32 (half the buffer, which shares the cache
@@ -376,7 +416,9 @@ pub fn check_view_into(
                 let srgb = s.image.as_raw();
                 // Prefetch the next tile's patch of this source (depth and colour) while this one is computed:
                 // the patches are short row segments, which the hardware prefetchers do not follow.
-                prefetch_patch(depth, w, h, nx0, ny0, TILE_W, TILE_H, to_src, s);
+                prefetch_patch::<{ std::arch::x86_64::_MM_HINT_T1 }>(
+                    depth, w, h, nx0, ny0, TILE_W, TILE_H, to_src, s,
+                );
                 let range = k * tile..(k + 1) * tile;
                 let (pix2, rel) = (
                     &mut trips.pix2[range.clone()],
@@ -384,6 +426,19 @@ pub fn check_view_into(
                 );
                 let (tdepth, trgb) = (&mut trips.depth[range.clone()], &mut trips.rgb[range]);
                 for ty in 0..th {
+                    if EXP.load(std::sync::atomic::Ordering::Relaxed) & 1 != 0 && ty + 1 < th {
+                        prefetch_patch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                            depth,
+                            w,
+                            h,
+                            x0,
+                            y0 + ty + 1,
+                            TILE_W,
+                            1,
+                            to_src,
+                            s,
+                        );
+                    }
                     let row = RowTrips {
                         depth: &depth[(y0 + ty) * w + x0..(y0 + ty) * w + x0 + tw],
                         x0,
@@ -409,39 +464,40 @@ pub fn check_view_into(
                 }
             }
             if let [(pix_thr, rel_thr, min_views)] = levels[..] {
-                // Fixed thresholds: count, then sum, source by source over the whole tile (vectorised); entries of
-                // inactive pixels and of columns beyond the tile's width are computed and never read.
-                let consistent = |k: usize, t: usize| {
-                    trips.pix2[k * tile + t] < pix_thr && trips.rel[k * tile + t] < rel_thr
-                };
-                count.fill(0);
-                for k in 0..ns {
-                    for (t, c) in count.iter_mut().enumerate() {
-                        *c += consistent(k, t) as u32;
-                    }
-                }
+                // Fixed thresholds: count and sum source by source over the whole tile, branch-free (a branch on
+                // consistency mispredicts on every outlier); entries of inactive pixels and of columns beyond the
+                // tile's width are computed and never read.
                 for ty in 0..th {
                     for tx in 0..tw {
                         let (t, i) = (ty * TILE_W + tx, (y0 + ty) * w + x0 + tx);
                         depth_sum[t] = depth[i] as f64;
                         let px = &ref_rgb[3 * i..3 * i + 3];
                         colour_sum[t] = [px[0] as u32, px[1] as u32, px[2] as u32];
-                        views[t] = 1;
                     }
                 }
+                count.fill(0);
                 // The same additions in the same order as one pixel at a time (the reference depth, then the
                 // consistent sources in order; adding 0.0 leaves a positive sum as it is), so the same bits.
                 for k in 0..ns {
                     let row = k * tile..(k + 1) * tile;
                     let (p2, rl) = (&trips.pix2[row.clone()], &trips.rel[row.clone()]);
                     let (dp, rgb) = (&trips.depth[row.clone()], &trips.rgb[row]);
-                    for t in 0..tile {
-                        let m = p2[t] < pix_thr && rl[t] < rel_thr;
-                        depth_sum[t] += if m { dp[t] as f64 } else { 0.0 };
-                        views[t] += m as u32;
-                        for a in 0..3 {
-                            colour_sum[t][a] += if m { rgb[t][a] as u32 } else { 0 };
-                        }
+                    let sums = count
+                        .iter_mut()
+                        .zip(depth_sum.iter_mut())
+                        .zip(colour_sum.iter_mut());
+                    for ((((c, ds), cs), (&p, &q)), (&d, rgb)) in
+                        sums.zip(p2.iter().zip(rl)).zip(dp.iter().zip(rgb))
+                    {
+                        let m = (p < pix_thr) & (q < rel_thr);
+                        *c += m as u32;
+                        *ds += if m { d as f64 } else { 0.0 };
+                        let mu = m as u32;
+                        *cs = [
+                            cs[0] + rgb[0] as u32 * mu,
+                            cs[1] + rgb[1] as u32 * mu,
+                            cs[2] + rgb[2] as u32 * mu,
+                        ];
                     }
                 }
                 for ty in 0..th {
@@ -452,10 +508,9 @@ pub fn check_view_into(
                         }
                         stats.geometric += 1;
                         let i = (y0 + ty) * w + x0 + tx;
-                        let n = views[t];
+                        let n = count[t] + 1;
                         fused.data[i] = (depth_sum[t] / n as f64) as f32;
-                        // Rounded half up, in integers: the same as f64 round() of sum / n for these sums.
-                        colour[i] = colour_sum[t].map(|c| ((2 * c + n) / (2 * n)).min(255) as u8);
+                        colour[i] = colour_sum[t].map(|c| mean_colour(c, n, &half_inverse));
                         support[i] = n;
                     }
                 }
@@ -498,7 +553,7 @@ pub fn check_view_into(
                         }
                     }
                     fused.data[i] = (sum / n as f64) as f32;
-                    colour[i] = c.map(|c| ((2 * c + n) / (2 * n)).min(255) as u8);
+                    colour[i] = c.map(|c| mean_colour(c, n, &half_inverse));
                     support[i] = n;
                 }
             }
@@ -558,9 +613,12 @@ pub fn check_view_into(
         std::mem::swap(&mut above, &mut row);
         std::mem::swap(&mut row, &mut below);
     }
-    let kept = fused.data.iter().map(|&d| d > 0.0).collect();
+    if let Some(kept) = kept {
+        kept.clear();
+        kept.extend(fused.data.iter().map(|&d| d > 0.0));
+    }
     VIEW_SCRATCH.with(|c| *c.borrow_mut() = (fused.data, colour, support));
-    (stats, kept)
+    stats
 }
 
 thread_local! {
@@ -611,6 +669,17 @@ mod tests {
             assert!((remap_linear(&map, u, v) - fast(u, v).0).abs() < 1e-6);
         }
         assert_eq!(fast(f64::NAN, 1.0).0, 0.0, "NaN samples nothing");
+    }
+
+    #[test]
+    fn mean_colour_rounds_like_f64_round() {
+        let half_inverse: Vec<f64> = (0..=12).map(|n| 0.5 / (n as f64).max(1.0)).collect();
+        for n in 1..=12u32 {
+            for sum in 0..=255 * n {
+                let want = (sum as f64 / n as f64).round().clamp(0.0, 255.0) as u8;
+                assert_eq!(mean_colour(sum, n, &half_inverse), want, "{sum} / {n}");
+            }
+        }
     }
 
     /// The AVX2 build of the round trips gives the same bits as the generic one (no fused multiply-adds).

@@ -347,7 +347,11 @@ pub fn fuse_to_ply(
             &|index, cloud| {
                 // Encoded by the thread that fused the view, into a buffer the writer has finished with.
                 let encoded = cloud.map(|cloud| {
-                    let mut buf = spare.lock().expect("spare buffers").pop().unwrap_or_default();
+                    let mut buf = spare
+                        .lock()
+                        .expect("spare buffers")
+                        .pop()
+                        .unwrap_or_default();
                     buf.clear();
                     layout.encode(cloud, 0..cloud.len(), &mut buf);
                     (buf, cloud.len())
@@ -420,8 +424,17 @@ fn fuse_views(
             .iter()
             .map(|&s| cache.get(s))
             .collect::<Result<_>>()?;
-        let (stats, kept) = check_view_into(r, &reference, conf.as_ref(), &src, cfg, cloud);
-        if let Some(dir) = masks_dir {
+        let mut kept = masks_dir.map(|_| KEPT_MASK.with(|k| std::mem::take(&mut *k.borrow_mut())));
+        let stats = check_view_into(
+            r,
+            &reference,
+            conf.as_ref(),
+            &src,
+            cfg,
+            cloud,
+            kept.as_mut(),
+        );
+        if let (Some(dir), Some(kept)) = (masks_dir, kept) {
             let (w, h) = (reference.depth.width as u32, reference.depth.height as u32);
             let img = image::GrayImage::from_vec(
                 w,
@@ -429,6 +442,7 @@ fn fuse_views(
                 kept.iter().map(|&k| if k { 255 } else { 0 }).collect(),
             )
             .expect("mask size matches the map");
+            KEPT_MASK.with(|k| *k.borrow_mut() = kept);
             crate::io::save_png(
                 &dir.join(format!("{r:08}.png")),
                 &image::DynamicImage::ImageLuma8(img),
@@ -466,6 +480,8 @@ fn fuse_views(
 }
 
 thread_local! {
+    /// The kept-pixel mask `fuse_views` fills on this thread when masks are written, kept between views.
+    static KEPT_MASK: std::cell::RefCell<Vec<bool>> = const { std::cell::RefCell::new(Vec::new()) };
     /// The cloud `fuse_views` fills on this thread, kept between views.
     static FUSED_CLOUD: std::cell::RefCell<Option<PointCloud>> = const { std::cell::RefCell::new(None) };
 }
