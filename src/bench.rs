@@ -179,41 +179,6 @@ pub fn bench_fuse_view(
     };
     let mut cloud = filter::empty_fused_cloud();
     let mut stats = None;
-    let bits: u32 = std::env::var("MSDER_EXP")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(0);
-    if bits != 0 {
-        let mut times = vec![Vec::new(), Vec::new()];
-        for _ in 0..runs {
-            for (k, b) in [0, bits].into_iter().enumerate() {
-                filter::EXP.store(b, std::sync::atomic::Ordering::Relaxed);
-                filter::check_view_into(
-                    view,
-                    &reference,
-                    conf.as_ref(),
-                    &src,
-                    cfg,
-                    &mut cloud,
-                    None,
-                );
-                let s = Instant::now();
-                filter::check_view_into(
-                    view,
-                    &reference,
-                    conf.as_ref(),
-                    &src,
-                    cfg,
-                    &mut cloud,
-                    None,
-                );
-                times[k].push(s.elapsed().as_secs_f64());
-            }
-        }
-        let (a, b) = (median(times[0].clone()), median(times[1].clone()));
-        eprintln!("exp 0: {a:.4} s, exp {bits}: {b:.4} s ({:.3}x)", a / b);
-        filter::EXP.store(0, std::sync::atomic::Ordering::Relaxed);
-    }
     let seconds = time_it(runs, || {
         stats = Some(filter::check_view_into(
             view,

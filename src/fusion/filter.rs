@@ -71,7 +71,7 @@ fn remap_with_colour(
 /// row and eighth column of the tile, projected at its own depth.
 #[allow(clippy::too_many_arguments)]
 #[inline]
-fn prefetch_patch<const HINT: i32>(
+fn prefetch_patch(
     depth: &[f32],
     w: usize,
     h: usize,
@@ -84,7 +84,7 @@ fn prefetch_patch<const HINT: i32>(
 ) {
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::x86_64::_mm_prefetch;
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
         let (sw, sh) = (src.depth.width, src.depth.height);
         let rgb = src.image.as_raw();
         for y in (y0..(y0 + th).min(h)).step_by(2) {
@@ -103,9 +103,9 @@ fn prefetch_patch<const HINT: i32>(
                 let i = v as usize * sw + u as usize;
                 // SAFETY: prefetching is a hint; the addresses are inside the maps' buffers.
                 unsafe {
-                    _mm_prefetch::<HINT>(src.depth.data.as_ptr().add(i) as *const i8);
-                    _mm_prefetch::<HINT>(src.depth.data.as_ptr().add(i + sw) as *const i8);
-                    _mm_prefetch::<HINT>(rgb.as_ptr().add(3 * i) as *const i8);
+                    _mm_prefetch::<_MM_HINT_T1>(src.depth.data.as_ptr().add(i) as *const i8);
+                    _mm_prefetch::<_MM_HINT_T1>(src.depth.data.as_ptr().add(i + sw) as *const i8);
+                    _mm_prefetch::<_MM_HINT_T1>(rgb.as_ptr().add(3 * i) as *const i8);
                 }
             }
         }
@@ -113,8 +113,6 @@ fn prefetch_patch<const HINT: i32>(
     #[cfg(not(target_arch = "x86_64"))]
     let _ = (depth, w, h, x0, y0, tw, th, to_src, src);
 }
-
-pub static EXP: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
 
 /// The round trips of a tile through each source, one array per quantity (so the back projection vectorises).
 struct TileTrips {
@@ -199,44 +197,26 @@ impl RowTrips<'_> {
             if self.active[j] && front[j] {
                 (ds[j], rgb[j]) =
                     remap_with_colour(self.sdata, self.srgb, self.sw, self.sh, u[j], v[j]);
-                if EXP.load(std::sync::atomic::Ordering::Relaxed) & 2 != 0 {
-                    std::hint::black_box(remap_with_colour(
-                        self.sdata,
-                        self.srgb,
-                        self.sw,
-                        self.sh,
-                        std::hint::black_box(u[j]),
-                        v[j],
-                    ));
-                }
             }
         }
         let (pix2, rel, depth) = (&mut out.pix2[..n], &mut out.rel[..n], &mut out.depth[..n]);
-        let reps = if EXP.load(std::sync::atomic::Ordering::Relaxed) & 4 != 0 {
-            2
-        } else {
-            1
-        };
-        for _ in 0..reps {
-            let ds = std::hint::black_box(ds);
-            for j in 0..n {
-                let xf = (self.x0 + j) as i32 as f64;
-                let d = self.depth[j] as f64;
-                // Branch-free: a branch on the sampled depth would mispredict often (holes, edges).
-                let hit = ds[j] > 0.0;
-                let dsj = if hit { ds[j] } else { 1.0 };
-                let a2 = to_ref.ray(u[j], v[j]);
-                // The third homogeneous coordinate of K x is the camera-space depth.
-                let z2 = a2[2] * dsj + to_ref.b[2];
-                let ok = front[j] && hit && z2 > 1e-9;
-                let inv = 1.0 / if ok { z2 } else { 1.0 };
-                let u2 = (a2[0] * dsj + to_ref.b[0]) * inv;
-                let v2 = (a2[1] * dsj + to_ref.b[1]) * inv;
-                let e2 = (u2 - xf) * (u2 - xf) + (v2 - self.y) * (v2 - self.y);
-                pix2[j] = if ok { e2 as f32 } else { f32::INFINITY };
-                rel[j] = ((z2 - d).abs() / d) as f32;
-                depth[j] = z2 as f32;
-            }
+        for j in 0..n {
+            let xf = (self.x0 + j) as i32 as f64;
+            let d = self.depth[j] as f64;
+            // Branch-free: a branch on the sampled depth would mispredict often (holes, edges).
+            let hit = ds[j] > 0.0;
+            let dsj = if hit { ds[j] } else { 1.0 };
+            let a2 = to_ref.ray(u[j], v[j]);
+            // The third homogeneous coordinate of K x is the camera-space depth.
+            let z2 = a2[2] * dsj + to_ref.b[2];
+            let ok = front[j] && hit && z2 > 1e-9;
+            let inv = 1.0 / if ok { z2 } else { 1.0 };
+            let u2 = (a2[0] * dsj + to_ref.b[0]) * inv;
+            let v2 = (a2[1] * dsj + to_ref.b[1]) * inv;
+            let e2 = (u2 - xf) * (u2 - xf) + (v2 - self.y) * (v2 - self.y);
+            pix2[j] = if ok { e2 as f32 } else { f32::INFINITY };
+            rel[j] = ((z2 - d).abs() / d) as f32;
+            depth[j] = z2 as f32;
         }
     }
 }
@@ -416,9 +396,7 @@ pub fn check_view_into(
                 let srgb = s.image.as_raw();
                 // Prefetch the next tile's patch of this source (depth and colour) while this one is computed:
                 // the patches are short row segments, which the hardware prefetchers do not follow.
-                prefetch_patch::<{ std::arch::x86_64::_MM_HINT_T1 }>(
-                    depth, w, h, nx0, ny0, TILE_W, TILE_H, to_src, s,
-                );
+                prefetch_patch(depth, w, h, nx0, ny0, TILE_W, TILE_H, to_src, s);
                 let range = k * tile..(k + 1) * tile;
                 let (pix2, rel) = (
                     &mut trips.pix2[range.clone()],
@@ -426,19 +404,6 @@ pub fn check_view_into(
                 );
                 let (tdepth, trgb) = (&mut trips.depth[range.clone()], &mut trips.rgb[range]);
                 for ty in 0..th {
-                    if EXP.load(std::sync::atomic::Ordering::Relaxed) & 1 != 0 && ty + 1 < th {
-                        prefetch_patch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-                            depth,
-                            w,
-                            h,
-                            x0,
-                            y0 + ty + 1,
-                            TILE_W,
-                            1,
-                            to_src,
-                            s,
-                        );
-                    }
                     let row = RowTrips {
                         depth: &depth[(y0 + ty) * w + x0..(y0 + ty) * w + x0 + tw],
                         x0,
