@@ -120,8 +120,9 @@ struct TileTrips {
     pix2: Vec<f32>,
     rel: Vec<f32>,
     depth: Vec<f32>,
-    /// The source's colour at the projected pixel (nearest), read while that part of the source is in cache.
-    rgb: Vec<[u8; 3]>,
+    /// The source's colour at the projected pixel (nearest; red, green, blue), read while that part of the source
+    /// is in cache.
+    rgb: [Vec<u8>; 3],
 }
 
 /// One row segment's slice of a `TileTrips`.
@@ -129,7 +130,7 @@ struct TripsOut<'a> {
     pix2: &'a mut [f32],
     rel: &'a mut [f32],
     depth: &'a mut [f32],
-    rgb: &'a mut [[u8; 3]],
+    rgb: [&'a mut [u8]; 3],
 }
 
 /// The round trips of one row segment of a tile (at most 64 reference pixels) through one source.
@@ -192,11 +193,14 @@ impl RowTrips<'_> {
             u[j] = (a[0] * d + to_src.b[0]) / x2;
             v[j] = (a[1] * d + to_src.b[1]) / x2;
         }
-        let rgb = &mut out.rgb[..n];
+        let [red, green, blue] = out.rgb;
+        let (red, green, blue) = (&mut red[..n], &mut green[..n], &mut blue[..n]);
         for j in 0..n {
             if self.active[j] && front[j] {
-                (ds[j], rgb[j]) =
+                let colour;
+                (ds[j], colour) =
                     remap_with_colour(self.sdata, self.srgb, self.sw, self.sh, u[j], v[j]);
+                [red[j], green[j], blue[j]] = colour;
             }
         }
         let (pix2, rel, depth) = (&mut out.pix2[..n], &mut out.rel[..n], &mut out.depth[..n]);
@@ -217,6 +221,80 @@ impl RowTrips<'_> {
             pix2[j] = if ok { e2 as f32 } else { f32::INFINITY };
             rel[j] = ((z2 - d).abs() / d) as f32;
             depth[j] = z2 as f32;
+        }
+    }
+}
+
+/// One source's round trips of a tile, read back to count and sum the consistent ones.
+struct SourceTrips<'a> {
+    pix2: &'a [f32],
+    rel: &'a [f32],
+    depth: &'a [f32],
+    rgb: [&'a [u8]; 3],
+}
+
+impl SourceTrips<'_> {
+    /// Adds the consistent round trips into each pixel's count, depth sum and colour sums (fixed thresholds).
+    #[allow(clippy::too_many_arguments)]
+    fn accumulate(
+        &self,
+        avx2: bool,
+        pix_thr: f32,
+        rel_thr: f32,
+        count: &mut [u32],
+        depth_sum: &mut [f64],
+        colour_sum: &mut [Vec<u32>; 3],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: the caller checked that this CPU has AVX2.
+            return unsafe { self.accumulate_avx2(pix_thr, rel_thr, count, depth_sum, colour_sum) };
+        }
+        let _ = avx2;
+        self.accumulate_generic(pix_thr, rel_thr, count, depth_sum, colour_sum)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn accumulate_avx2(
+        &self,
+        pix_thr: f32,
+        rel_thr: f32,
+        count: &mut [u32],
+        depth_sum: &mut [f64],
+        colour_sum: &mut [Vec<u32>; 3],
+    ) {
+        self.accumulate_generic(pix_thr, rel_thr, count, depth_sum, colour_sum)
+    }
+
+    /// Branch-free (a branch on consistency mispredicts on every outlier), so it vectorises. The depth sums get the
+    /// same additions in the same order as one pixel at a time would (the reference depth, then the consistent
+    /// sources in order); an inconsistent source adds +0.0 (its bits masked off: its depth may be NaN), which
+    /// leaves a positive sum as it is.
+    #[inline(always)]
+    fn accumulate_generic(
+        &self,
+        pix_thr: f32,
+        rel_thr: f32,
+        count: &mut [u32],
+        depth_sum: &mut [f64],
+        colour_sum: &mut [Vec<u32>; 3],
+    ) {
+        let n = count.len();
+        let (p2, rl, dp) = (&self.pix2[..n], &self.rel[..n], &self.depth[..n]);
+        let depth_sum = &mut depth_sum[..n];
+        let [cr, cg, cb] = colour_sum;
+        let (cr, cg, cb) = (&mut cr[..n], &mut cg[..n], &mut cb[..n]);
+        let (r, g, b) = (&self.rgb[0][..n], &self.rgb[1][..n], &self.rgb[2][..n]);
+        for t in 0..n {
+            let m = (p2[t] < pix_thr) & (rl[t] < rel_thr);
+            let mask = 0u64.wrapping_sub(m as u64);
+            count[t] += m as u32;
+            depth_sum[t] += f64::from_bits((dp[t] as f64).to_bits() & mask);
+            let mu = m as u32;
+            cr[t] += r[t] as u32 * mu;
+            cg[t] += g[t] as u32 * mu;
+            cb[t] += b[t] as u32 * mu;
         }
     }
 }
@@ -323,12 +401,12 @@ pub fn check_view_into(
         pix2: vec![f32::INFINITY; ns * tile],
         rel: vec![0.0; ns * tile],
         depth: vec![0.0; ns * tile],
-        rgb: vec![[0; 3]; ns * tile],
+        rgb: std::array::from_fn(|_| vec![0; ns * tile]),
     };
     // Per tile pixel: consistent sources, and the sums of the fused depth and colour.
     let mut count = vec![0u32; tile];
     let mut depth_sum = vec![0f64; tile];
-    let mut colour_sum = vec![[0u32; 3]; tile];
+    let mut colour_sum: [Vec<u32>; 3] = std::array::from_fn(|_| vec![0u32; tile]);
     // 1 / (2 n) for the colour means of n views.
     let half_inverse: Vec<f64> = (0..=ns + 1).map(|n| 0.5 / n.max(1) as f64).collect();
     let mut active = vec![false; tile];
@@ -402,7 +480,13 @@ pub fn check_view_into(
                     &mut trips.pix2[range.clone()],
                     &mut trips.rel[range.clone()],
                 );
-                let (tdepth, trgb) = (&mut trips.depth[range.clone()], &mut trips.rgb[range]);
+                let tdepth = &mut trips.depth[range.clone()];
+                let [tr, tg, tb] = &mut trips.rgb;
+                let (tr, tg, tb) = (
+                    &mut tr[range.clone()],
+                    &mut tg[range.clone()],
+                    &mut tb[range],
+                );
                 for ty in 0..th {
                     let row = RowTrips {
                         depth: &depth[(y0 + ty) * w + x0..(y0 + ty) * w + x0 + tw],
@@ -423,7 +507,7 @@ pub fn check_view_into(
                             pix2: &mut pix2[seg.clone()],
                             rel: &mut rel[seg.clone()],
                             depth: &mut tdepth[seg.clone()],
-                            rgb: &mut trgb[seg],
+                            rgb: [&mut tr[seg.clone()], &mut tg[seg.clone()], &mut tb[seg]],
                         },
                     );
                 }
@@ -437,33 +521,32 @@ pub fn check_view_into(
                         let (t, i) = (ty * TILE_W + tx, (y0 + ty) * w + x0 + tx);
                         depth_sum[t] = depth[i] as f64;
                         let px = &ref_rgb[3 * i..3 * i + 3];
-                        colour_sum[t] = [px[0] as u32, px[1] as u32, px[2] as u32];
+                        for a in 0..3 {
+                            colour_sum[a][t] = px[a] as u32;
+                        }
                     }
                 }
                 count.fill(0);
-                // The same additions in the same order as one pixel at a time (the reference depth, then the
-                // consistent sources in order; adding 0.0 leaves a positive sum as it is), so the same bits.
                 for k in 0..ns {
                     let row = k * tile..(k + 1) * tile;
-                    let (p2, rl) = (&trips.pix2[row.clone()], &trips.rel[row.clone()]);
-                    let (dp, rgb) = (&trips.depth[row.clone()], &trips.rgb[row]);
-                    let sums = count
-                        .iter_mut()
-                        .zip(depth_sum.iter_mut())
-                        .zip(colour_sum.iter_mut());
-                    for ((((c, ds), cs), (&p, &q)), (&d, rgb)) in
-                        sums.zip(p2.iter().zip(rl)).zip(dp.iter().zip(rgb))
-                    {
-                        let m = (p < pix_thr) & (q < rel_thr);
-                        *c += m as u32;
-                        *ds += if m { d as f64 } else { 0.0 };
-                        let mu = m as u32;
-                        *cs = [
-                            cs[0] + rgb[0] as u32 * mu,
-                            cs[1] + rgb[1] as u32 * mu,
-                            cs[2] + rgb[2] as u32 * mu,
-                        ];
-                    }
+                    let source = SourceTrips {
+                        pix2: &trips.pix2[row.clone()],
+                        rel: &trips.rel[row.clone()],
+                        depth: &trips.depth[row.clone()],
+                        rgb: [
+                            &trips.rgb[0][row.clone()],
+                            &trips.rgb[1][row.clone()],
+                            &trips.rgb[2][row],
+                        ],
+                    };
+                    source.accumulate(
+                        avx2,
+                        pix_thr,
+                        rel_thr,
+                        &mut count,
+                        &mut depth_sum,
+                        &mut colour_sum,
+                    );
                 }
                 for ty in 0..th {
                     for tx in 0..tw {
@@ -475,7 +558,8 @@ pub fn check_view_into(
                         let i = (y0 + ty) * w + x0 + tx;
                         let n = count[t] + 1;
                         fused.data[i] = (depth_sum[t] / n as f64) as f32;
-                        colour[i] = colour_sum[t].map(|c| mean_colour(c, n, &half_inverse));
+                        colour[i] =
+                            [0, 1, 2].map(|a| mean_colour(colour_sum[a][t], n, &half_inverse));
                         support[i] = n;
                     }
                 }
@@ -513,7 +597,7 @@ pub fn check_view_into(
                             sum += trips.depth[j] as f64;
                             n += 1;
                             for a in 0..3 {
-                                c[a] += trips.rgb[j][a] as u32;
+                                c[a] += trips.rgb[a][j] as u32;
                             }
                         }
                     }
@@ -686,7 +770,7 @@ mod tests {
                 pix2: vec![0.0; w],
                 rel: vec![0.0; w],
                 depth: vec![0.0; w],
-                rgb: vec![[0; 3]; w],
+                rgb: std::array::from_fn(|_| vec![0; w]),
             };
             row.run(
                 avx2,
@@ -694,7 +778,7 @@ mod tests {
                     pix2: &mut t.pix2,
                     rel: &mut t.rel,
                     depth: &mut t.depth,
-                    rgb: &mut t.rgb,
+                    rgb: t.rgb.each_mut().map(|c| &mut c[..]),
                 },
             );
             t
@@ -712,7 +796,7 @@ mod tests {
                     t.pix2[j].to_bits(),
                     t.rel[j].to_bits(),
                     t.depth[j].to_bits(),
-                    t.rgb[j],
+                    [t.rgb[0][j], t.rgb[1][j], t.rgb[2][j]],
                 )
             };
             assert_eq!(bits(&a), bits(&b), "pixel {j}");
