@@ -354,6 +354,40 @@ pub fn check_view_into(
     cloud: &mut PointCloud,
     kept: Option<&mut Vec<bool>>,
 ) -> ViewStats {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: this CPU has AVX2.
+        return unsafe { check_view_avx2(r, reference, conf, sources, cfg, cloud, kept) };
+    }
+    check_view_generic(r, reference, conf, sources, cfg, cloud, kept)
+}
+
+/// `check_view_generic` compiled for AVX2 (the loops it inlines use 256-bit vectors). Rust never fuses a multiply
+/// and an add on its own, so the results are the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn check_view_avx2(
+    r: usize,
+    reference: &ViewMaps,
+    conf: Option<&FloatImage>,
+    sources: &[std::sync::Arc<ViewMaps>],
+    cfg: &FusionConfig,
+    cloud: &mut PointCloud,
+    kept: Option<&mut Vec<bool>>,
+) -> ViewStats {
+    check_view_generic(r, reference, conf, sources, cfg, cloud, kept)
+}
+
+#[inline(always)]
+fn check_view_generic(
+    r: usize,
+    reference: &ViewMaps,
+    conf: Option<&FloatImage>,
+    sources: &[std::sync::Arc<ViewMaps>],
+    cfg: &FusionConfig,
+    cloud: &mut PointCloud,
+    kept: Option<&mut Vec<bool>>,
+) -> ViewStats {
     let (w, h) = (reference.depth.width, reference.depth.height);
     let rc = &reference.camera;
     let mut stats = ViewStats {
