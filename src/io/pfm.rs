@@ -74,37 +74,92 @@ impl FloatImage {
 
 /// Reads a PFM file (either endianness, 1 or 3 channels).
 pub fn read_pfm(path: &Path) -> Result<FloatImage> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    parse_pfm(&bytes).map_err(|msg| Error::format(path, msg))
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let len = file.metadata().map_err(|e| Error::io(path, e))?.len();
+    read_pfm_from(std::io::BufReader::with_capacity(1 << 16, file), len).map_err(|e| match e {
+        PfmError::Io(e) => Error::io(path, e),
+        PfmError::Format(msg) => Error::format(path, msg),
+    })
 }
 
+enum PfmError {
+    Io(std::io::Error),
+    Format(String),
+}
+
+impl From<String> for PfmError {
+    fn from(msg: String) -> Self {
+        PfmError::Format(msg)
+    }
+}
+
+impl From<&str> for PfmError {
+    fn from(msg: &str) -> Self {
+        PfmError::Format(msg.into())
+    }
+}
+
+#[cfg(test)]
 fn parse_pfm(bytes: &[u8]) -> std::result::Result<FloatImage, String> {
+    read_pfm_from(bytes, bytes.len() as u64).map_err(|e| match e {
+        PfmError::Io(e) => e.to_string(),
+        PfmError::Format(msg) => msg,
+    })
+}
+
+/// Reads a PFM: the header byte by byte, then the samples straight into the image's buffer (no copy of the file
+/// in between: fusion reads two 7.7 MB maps per 1600x1200 view), flipped and byte-swapped in place.
+/// `len` is the whole file's: a header that asks for more samples than the file holds is refused before the
+/// buffer is allocated.
+fn read_pfm_from(
+    mut reader: impl std::io::Read,
+    len: u64,
+) -> std::result::Result<FloatImage, PfmError> {
+    let mut header_bytes = 0u64;
+    let mut next_byte = || -> std::result::Result<Option<u8>, PfmError> {
+        let mut b = [0u8; 1];
+        loop {
+            match reader.read(&mut b) {
+                Ok(0) => return Ok(None),
+                Ok(_) => {
+                    header_bytes += 1;
+                    return Ok(Some(b[0]));
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(PfmError::Io(e)),
+            }
+        }
+    };
     // The header is three whitespace-separated tokens after the magic, each ended by one whitespace byte.
-    let mut pos = 0usize;
-    let mut token = || -> std::result::Result<String, String> {
-        while pos < bytes.len() && bytes[pos].is_ascii_whitespace() {
-            pos += 1;
+    let mut token = || -> std::result::Result<String, PfmError> {
+        let mut t = Vec::new();
+        loop {
+            match next_byte()? {
+                None => break,
+                Some(b) if b.is_ascii_whitespace() => {
+                    if t.is_empty() {
+                        continue;
+                    }
+                    break;
+                }
+                Some(b) => {
+                    t.push(b);
+                    if t.len() > 64 {
+                        return Err("not a PFM header (a token longer than 64 bytes)".into());
+                    }
+                }
+            }
         }
-        let start = pos;
-        while pos < bytes.len() && !bytes[pos].is_ascii_whitespace() {
-            pos += 1;
-        }
-        if start == pos {
+        if t.is_empty() {
             return Err("truncated PFM header".into());
         }
-        let t = String::from_utf8_lossy(&bytes[start..pos]).into_owned();
-        pos += 1; // the single whitespace byte that ends the token
-        Ok(t)
+        Ok(String::from_utf8_lossy(&t).into_owned())
     };
     let magic = token()?;
     let channels = match magic.as_str() {
         "Pf" => 1,
         "PF" => 3,
-        other => {
-            return Err(format!(
-                "not a PFM file (magic {other:?}, expected Pf or PF)"
-            ))
-        }
+        other => return Err(format!("not a PFM file (magic {other:?}, expected Pf or PF)").into()),
     };
     let width: usize = token()?
         .parse()
@@ -116,39 +171,51 @@ fn parse_pfm(bytes: &[u8]) -> std::result::Result<FloatImage, String> {
         .parse()
         .map_err(|_| "bad scale in PFM header".to_string())?;
     if width == 0 || height == 0 || scale == 0.0 || !scale.is_finite() {
-        return Err(format!(
-            "invalid PFM header: {width}x{height}, scale {scale}"
-        ));
+        return Err(format!("invalid PFM header: {width}x{height}, scale {scale}").into());
     }
     let little = scale < 0.0;
     let n = width
         .checked_mul(height)
         .and_then(|x| x.checked_mul(channels))
         .ok_or("PFM size overflows")?;
-    let payload = &bytes[pos.min(bytes.len())..];
-    if payload.len() < n * 4 {
+    drop(token);
+    let available = len.saturating_sub(header_bytes);
+    if available < n as u64 * 4 {
         return Err(format!(
-            "truncated PFM: {}x{}x{} needs {} bytes of data, found {}",
-            width,
-            height,
-            channels,
-            n * 4,
-            payload.len()
-        ));
+            "truncated PFM: {width}x{height}x{channels} needs {} bytes of data, found {available}",
+            n * 4
+        )
+        .into());
     }
     let mut data = vec![0f32; n];
-    let row = width * channels;
-    for y in 0..height {
-        // File rows run bottom to top.
-        let src = &payload[(height - 1 - y) * row * 4..(height - y) * row * 4];
-        for (i, chunk) in src.chunks_exact(4).enumerate() {
-            let b = [chunk[0], chunk[1], chunk[2], chunk[3]];
-            data[y * row + i] = if little {
-                f32::from_le_bytes(b)
-            } else {
-                f32::from_be_bytes(b)
-            };
+    // SAFETY: any byte pattern is a valid f32, and the slice covers exactly the vector's n initialised samples.
+    let bytes = unsafe { std::slice::from_raw_parts_mut(data.as_mut_ptr() as *mut u8, n * 4) };
+    let mut filled = 0;
+    while filled < bytes.len() {
+        match reader.read(&mut bytes[filled..]) {
+            Ok(0) => break,
+            Ok(k) => filled += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(PfmError::Io(e)),
         }
+    }
+    if filled < n * 4 {
+        return Err(format!(
+            "truncated PFM: {width}x{height}x{channels} needs {} bytes of data, found {filled}",
+            n * 4
+        )
+        .into());
+    }
+    if little != cfg!(target_endian = "little") {
+        for v in &mut data {
+            *v = f32::from_bits(v.to_bits().swap_bytes());
+        }
+    }
+    // File rows run bottom to top.
+    let row = width * channels;
+    for y in 0..height / 2 {
+        let (top, bottom) = data.split_at_mut((height - 1 - y) * row);
+        top[y * row..(y + 1) * row].swap_with_slice(&mut bottom[..row]);
     }
     Ok(FloatImage {
         width,
@@ -212,6 +279,15 @@ mod tests {
         let bytes = encode_pfm(&img);
         let err = parse_pfm(&bytes[..bytes.len() - 3]).unwrap_err();
         assert!(err.contains("truncated"), "{err}");
+    }
+
+    #[test]
+    fn a_header_larger_than_the_file_is_refused_before_allocating() {
+        let err = parse_pfm(b"Pf\n100000 100000\n-1.0\n0123").unwrap_err();
+        assert!(
+            err.contains("truncated") && err.contains("found 4"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -137,7 +137,8 @@ pub fn load_rgb(path: &Path) -> Result<image::RgbImage> {
         .map_err(|e| Error::io(path, e))?
         .decode()
         .map_err(|e| Error::format(path, format!("cannot decode image: {e}")))?;
-    Ok(img.to_rgb8())
+    // into_, not to_: an RGB image is handed over as it is (to_rgb8 copies it, 5.8 MB at 1600x1200).
+    Ok(img.into_rgb8())
 }
 
 /// Checks that the image size agrees with the intrinsics: the principal point must lie inside the image
