@@ -18,8 +18,9 @@ pub struct ViewMaps {
 /// Bilinear sample of a depth map like cv2.remap(INTER_LINEAR, BORDER_CONSTANT = 0), taps outside counting as 0,
 /// and the colour of the pixel nearest to (u, v) (only meaningful where the depth is not 0). Written for the hot
 /// loop: no `floor` call (truncation of a positive number), no data-dependent branch (taps are clamped into the map
-/// and weighted 0 when outside) and no bounds checks, so the loads of successive samples overlap. Nearest, not bilinear: the colour is averaged over the consistent views
-/// anyway, and this is a third of the loads. Needs `data.len() >= w * h` and `rgb.len() >= 3 * w * h`.
+/// and weighted 0 when outside), no saturating float-to-integer conversions and no bounds checks, so the loads of
+/// successive samples overlap. Nearest, not bilinear: the colour is averaged over the consistent views anyway, and
+/// this is a third of the loads. Needs `data.len() >= w * h` and `rgb.len() >= 3 * w * h`.
 #[inline(always)]
 fn remap_with_colour(
     data: &[f32],
@@ -37,8 +38,13 @@ fn remap_with_colour(
         (0.5, 0.5)
     };
     // u1 > 0, so truncation is floor(u) + 1: the taps are columns xi - 1 and xi.
-    let xi = u1 as usize;
-    let yi = v1 as usize;
+    // SAFETY: u1 and v1 lie in (0, w + 1) and (0, h + 1) (0.5 outside), finite and within u32.
+    let (xi, yi) = unsafe {
+        (
+            u1.to_int_unchecked::<u32>() as usize,
+            v1.to_int_unchecked::<u32>() as usize,
+        )
+    };
     let (fx64, fy64) = (u1 - xi as f64, v1 - yi as f64);
     let (fx, fy) = (fx64 as f32, fy64 as f32);
     let ok = |c: bool| if c { 1.0f32 } else { 0.0 };

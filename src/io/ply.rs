@@ -458,21 +458,32 @@ impl PlyLayout {
 
     /// Appends the records of `cloud[range]` (which must have this layout) to `buf`.
     pub fn encode(&self, cloud: &PointCloud, range: std::ops::Range<usize>, buf: &mut Vec<u8>) {
-        buf.reserve(range.len() * self.record_bytes());
-        for i in range {
-            for v in cloud.positions[i] {
-                buf.extend_from_slice(&(v as f32).to_le_bytes());
+        let size = self.record_bytes();
+        let start = buf.len();
+        buf.resize(start + range.len() * size, 0);
+        let out = &mut buf[start..];
+        // Each field is copied into its place in the record (one bounds check per record, not per field).
+        let put = |rec: &mut [u8], at: &mut usize, bytes: &[u8]| {
+            rec[*at..*at + bytes.len()].copy_from_slice(bytes);
+            *at += bytes.len();
+        };
+        for (rec, i) in out.chunks_exact_mut(size).zip(range) {
+            let mut at = 0;
+            let p = cloud.positions[i];
+            let xyz = [p[0] as f32, p[1] as f32, p[2] as f32];
+            for v in xyz {
+                put(rec, &mut at, &v.to_le_bytes());
             }
             if let Some(n) = &cloud.normals {
                 for v in n[i] {
-                    buf.extend_from_slice(&v.to_le_bytes());
+                    put(rec, &mut at, &v.to_le_bytes());
                 }
             }
             if let Some(c) = &cloud.colors {
-                buf.extend_from_slice(&c[i]);
+                put(rec, &mut at, &c[i]);
             }
             for (_, e) in &cloud.extras {
-                buf.extend_from_slice(&e[i].to_le_bytes());
+                put(rec, &mut at, &e[i].to_le_bytes());
             }
         }
     }
