@@ -73,53 +73,6 @@ fn remap_with_colour(
     (if inside { s as f64 } else { 0.0 }, colour)
 }
 
-/// Prefetches the source-map and colour cache lines that reference tile (x0, y0, tw, th) will sample: every second
-/// row and eighth column of the tile, projected at its own depth.
-#[allow(clippy::too_many_arguments)]
-#[inline]
-fn prefetch_patch(
-    depth: &[f32],
-    w: usize,
-    h: usize,
-    x0: usize,
-    y0: usize,
-    tw: usize,
-    th: usize,
-    to_src: &ViewWarp,
-    src: &ViewMaps,
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
-        let (sw, sh) = (src.depth.width, src.depth.height);
-        let rgb = src.image.as_raw();
-        for y in (y0..(y0 + th).min(h)).step_by(2) {
-            for x in (x0..(x0 + tw).min(w)).step_by(8) {
-                let d = depth[y * w + x] as f64;
-                if !(d > 0.0) {
-                    continue;
-                }
-                let a = to_src.ray(x as f64, y as f64);
-                let Some((u, v)) = to_src.project(&a, d) else {
-                    continue;
-                };
-                if !(u >= 0.0 && v >= 0.0 && u < (sw - 1) as f64 && v < (sh - 1) as f64) {
-                    continue;
-                }
-                let i = v as usize * sw + u as usize;
-                // SAFETY: prefetching is a hint; the addresses are inside the maps' buffers.
-                unsafe {
-                    _mm_prefetch::<_MM_HINT_T1>(src.depth.data.as_ptr().add(i) as *const i8);
-                    _mm_prefetch::<_MM_HINT_T1>(src.depth.data.as_ptr().add(i + sw) as *const i8);
-                    _mm_prefetch::<_MM_HINT_T1>(rgb.as_ptr().add(3 * i) as *const i8);
-                }
-            }
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = (depth, w, h, x0, y0, tw, th, to_src, src);
-}
-
 /// The round trips of a tile through each source, one array per quantity (so the back projection vectorises).
 struct TileTrips {
     /// Squared pixel error of the round trip (infinite where the trip failed).
@@ -501,20 +454,11 @@ fn check_view_generic(
             if !any {
                 continue;
             }
-            // The next tile (this band's or the next band's first).
-            let (nx0, ny0) = if x0 + TILE_W < w {
-                (x0 + TILE_W, y0)
-            } else {
-                (0, y0 + TILE_H)
-            };
             for (k, s) in sources.iter().enumerate() {
                 let (to_src, to_ref) = (&warps[k].0, &warps[k].1);
                 let (sw, sh) = (s.depth.width, s.depth.height);
                 let sdata = &s.depth.data[..];
                 let srgb = s.image.as_raw();
-                // Prefetch the next tile's patch of this source (depth and colour) while this one is computed:
-                // the patches are short row segments, which the hardware prefetchers do not follow.
-                prefetch_patch(depth, w, h, nx0, ny0, TILE_W, TILE_H, to_src, s);
                 let range = k * tile..(k + 1) * tile;
                 let (pix2, rel) = (
                     &mut trips.pix2[range.clone()],
