@@ -492,20 +492,36 @@ impl PlyLayout {
 /// A binary PLY written record by record (fusion writes each view's points as soon as they are ready): the header
 /// goes first with a placeholder count and is rewritten by `finish`, which then renames the temporary file over
 /// the target. Dropped unfinished (an error on the way), it removes the temporary file and leaves the target alone.
+///
+/// Where the filesystem takes it (Linux, not tmpfs), the records go to the disk with direct I/O from an aligned
+/// staging buffer: a fused 49-view 1600x1200 scene is 2 GB, and copying it into the page cache cost 3-4 s of kernel
+/// time on the fusion's own cores (the disk's writes run beside the computation instead). The last partial block
+/// and the header go through the page cache.
 pub struct PlyStream {
     path: std::path::PathBuf,
     tmp: std::path::PathBuf,
     file: Option<std::fs::File>,
+    /// The same file opened for direct I/O, while that works.
+    direct: Option<std::fs::File>,
+    /// Staging buffer: `STAGE` bytes from `stage_at` (aligned to `ALIGN`), of which `staged` are filled.
+    stage: Vec<u8>,
+    stage_at: usize,
+    staged: usize,
+    /// File offset of the staging buffer's first byte.
+    offset: u64,
     pub layout: PlyLayout,
     points: usize,
-    written: u64,
-    /// Bytes already handed to the kernel's writeback (`sync_file_range`), so `finish`'s fsync has little left.
+    /// Bytes written through the page cache that were already handed to the kernel's writeback
+    /// (`sync_file_range`), so `finish`'s fsync has little left.
     flushed: u64,
 }
 
+/// Direct I/O wants buffer addresses, lengths and file offsets in multiples of the disk's block size.
+const ALIGN: usize = 4096;
+const STAGE: usize = 16 << 20;
+
 impl PlyStream {
     pub fn create(path: &Path, layout: PlyLayout) -> Result<Self> {
-        use std::io::Write;
         let header = layout.header(path, 0)?;
         if let Some(dir) = path.parent() {
             if !dir.as_os_str().is_empty() {
@@ -513,49 +529,118 @@ impl PlyStream {
             }
         }
         let tmp = crate::error::temp_sibling(path)?;
-        let mut file = std::fs::File::create(&tmp).map_err(|e| Error::io(path, e))?;
+        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(path, e))?;
+        #[cfg(target_os = "linux")]
+        let direct = {
+            use std::os::unix::fs::OpenOptionsExt;
+            std::fs::OpenOptions::new()
+                .write(true)
+                .custom_flags(libc::O_DIRECT)
+                .open(&tmp)
+                .ok()
+        };
+        #[cfg(not(target_os = "linux"))]
+        let direct = None;
+        let stage = vec![0u8; if direct.is_some() { STAGE + ALIGN } else { 0 }];
+        let stage_at = stage.as_ptr().align_offset(ALIGN).min(stage.len());
         let mut stream = PlyStream {
             path: path.to_path_buf(),
             tmp,
-            file: None,
+            file: Some(file),
+            direct,
+            stage,
+            stage_at,
+            staged: 0,
+            offset: 0,
             layout,
             points: 0,
-            written: header.len() as u64,
             flushed: 0,
         };
-        file.write_all(header.as_bytes())
-            .map_err(|e| Error::io(path, e))?;
-        stream.file = Some(file);
+        stream.append(header.as_bytes())?;
         Ok(stream)
     }
 
     /// Appends `n` records encoded by `self.layout.encode`.
     pub fn write_records(&mut self, bytes: &[u8], n: usize) -> Result<()> {
-        use std::io::Write;
         debug_assert_eq!(bytes.len(), n * self.layout.record_bytes());
+        self.append(bytes)?;
+        self.points += n;
+        Ok(())
+    }
+
+    fn append(&mut self, mut bytes: &[u8]) -> Result<()> {
+        if self.direct.is_none() {
+            return self.write_buffered(bytes);
+        }
+        while !bytes.is_empty() {
+            let k = (STAGE - self.staged).min(bytes.len());
+            let at = self.stage_at + self.staged;
+            self.stage[at..at + k].copy_from_slice(&bytes[..k]);
+            self.staged += k;
+            bytes = &bytes[k..];
+            if self.staged == STAGE {
+                self.flush_direct()?;
+            }
+            if self.direct.is_none() {
+                // Direct I/O was refused on the way: the rest goes through the page cache.
+                return self.write_buffered(bytes);
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the staged whole blocks with direct I/O and keeps the partial last block staged. If the filesystem
+    /// refuses, writes everything staged through the page cache and stays there.
+    fn flush_direct(&mut self) -> Result<()> {
+        use std::os::unix::fs::FileExt;
+        let whole = self.staged / ALIGN * ALIGN;
+        let direct = self.direct.as_ref().expect("direct I/O is on");
+        let staged = &self.stage[self.stage_at..self.stage_at + whole];
+        match direct.write_all_at(staged, self.offset) {
+            Ok(()) => {
+                self.offset += whole as u64;
+                let end = self.stage_at + self.staged;
+                self.stage
+                    .copy_within(self.stage_at + whole..end, self.stage_at);
+                self.staged -= whole;
+                Ok(())
+            }
+            Err(e) if e.raw_os_error() == Some(libc::EINVAL) => {
+                self.direct = None;
+                let staged = std::mem::take(&mut self.stage);
+                let result =
+                    self.write_buffered(&staged[self.stage_at..self.stage_at + self.staged]);
+                self.staged = 0;
+                result
+            }
+            Err(e) => Err(Error::io(&self.path, e)),
+        }
+    }
+
+    fn write_buffered(&mut self, bytes: &[u8]) -> Result<()> {
+        use std::os::unix::fs::FileExt;
         let file = self
             .file
-            .as_mut()
+            .as_ref()
             .expect("an unfinished stream has its file");
-        file.write_all(bytes)
+        file.write_all_at(bytes, self.offset)
             .map_err(|e| Error::io(&self.path, e))?;
-        self.points += n;
-        self.written += bytes.len() as u64;
+        self.offset += bytes.len() as u64;
         // Start the disk writes of every 64 MB written, so they run beside the computation instead of in the
-        // final fsync (a fused 49-view scene is 2 GB).
+        // final fsync.
         #[cfg(target_os = "linux")]
-        if self.written - self.flushed >= 64 << 20 {
+        if self.offset - self.flushed >= 64 << 20 {
             use std::os::fd::AsRawFd;
             // SAFETY: a plain system call on our own open file; a failure only means less overlap.
             unsafe {
                 libc::sync_file_range(
                     file.as_raw_fd(),
                     self.flushed as i64,
-                    (self.written - self.flushed) as i64,
+                    (self.offset - self.flushed) as i64,
                     libc::SYNC_FILE_RANGE_WRITE,
                 );
             }
-            self.flushed = self.written;
+            self.flushed = self.offset;
         }
         Ok(())
     }
@@ -564,14 +649,24 @@ impl PlyStream {
         self.points
     }
 
-    /// Writes the final header, syncs the file and renames it over the target. Returns the number of points.
+    /// Writes what is staged and the final header, syncs the file and renames it over the target. Returns the
+    /// number of points.
     pub fn finish(mut self) -> Result<usize> {
-        use std::io::{Seek, Write};
+        use std::os::unix::fs::FileExt;
         let header = self.layout.header(&self.path, self.points)?;
-        let mut file = self.file.take().expect("an unfinished stream has its file");
+        if self.direct.is_some() {
+            self.flush_direct()?;
+        }
+        // The partial last block (direct I/O only writes whole ones) and the header through the page cache.
+        let tail = std::mem::take(&mut self.stage);
+        let tail = tail
+            .get(self.stage_at..self.stage_at + self.staged)
+            .unwrap_or(&[]);
+        self.direct = None;
+        self.write_buffered(tail)?;
+        let file = self.file.take().expect("an unfinished stream has its file");
         let result = (|| {
-            file.seek(std::io::SeekFrom::Start(0))?;
-            file.write_all(header.as_bytes())?;
+            file.write_all_at(header.as_bytes(), 0)?;
             file.sync_all()?;
             drop(file);
             std::fs::rename(&self.tmp, &self.path)
@@ -587,6 +682,7 @@ impl PlyStream {
 impl Drop for PlyStream {
     fn drop(&mut self) {
         if self.file.take().is_some() {
+            self.direct = None;
             let _ = std::fs::remove_file(&self.tmp);
         }
     }
@@ -632,6 +728,53 @@ mod tests {
         let err = write_ply_parts(&dir.path().join("bad.ply"), &[sample(), other]).unwrap_err();
         assert!(err.to_string().contains("different properties"), "{err}");
         assert!(!dir.path().join("bad.ply").exists());
+    }
+
+    /// A cloud larger than the staging buffer (several direct writes and a partial last block): the file is the
+    /// header and the records, byte for byte, and reads back.
+    #[test]
+    fn large_streams_write_every_record() {
+        let n = 700_001;
+        let cloud = PointCloud {
+            positions: (0..n).map(|i| [i as f64, -(i as f64), 0.5]).collect(),
+            normals: Some((0..n).map(|i| [0.0, (i % 7) as f32, 1.0]).collect()),
+            colors: Some(
+                (0..n)
+                    .map(|i| [(i % 251) as u8, 7, (i % 13) as u8])
+                    .collect(),
+            ),
+            extras: vec![("views".into(), (0..n).map(|i| (i % 11) as f32).collect())],
+            faces: vec![],
+        };
+        let layout = PlyLayout::of(&cloud);
+        let mut records = Vec::new();
+        layout.encode(&cloud, 0..n, &mut records);
+        assert!(
+            records.len() > STAGE,
+            "the test must cross the staging buffer"
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("large.ply");
+        let mut stream = PlyStream::create(&p, layout.clone()).unwrap();
+        // In uneven pieces, as fusion hands over its views.
+        let mut at = 0;
+        for piece in [1usize, 99_999, 300_000, 1, 300_000] {
+            let (a, b) = (
+                at * layout.record_bytes(),
+                (at + piece) * layout.record_bytes(),
+            );
+            stream.write_records(&records[a..b], piece).unwrap();
+            at += piece;
+        }
+        assert_eq!(at, n);
+        assert_eq!(stream.finish().unwrap(), n);
+        let bytes = std::fs::read(&p).unwrap();
+        let header = layout.header(&p, n).unwrap();
+        assert_eq!(&bytes[..header.len()], header.as_bytes());
+        assert!(bytes[header.len()..] == records[..], "records differ");
+        assert_eq!(read_ply(&p).unwrap(), cloud);
+        let left = std::fs::read_dir(dir.path()).unwrap().count();
+        assert_eq!(left, 1, "only the PLY is left");
     }
 
     #[test]
