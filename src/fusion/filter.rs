@@ -259,11 +259,11 @@ impl SourceTrips<'_> {
 }
 
 /// The mean of `n` colour values summing to `sum`, rounded half up (as f64 `round` of sum / n): floor((2 sum + n) /
-/// 2n), with a multiplication instead of an integer division. The quotient is an integer or at least 1 / 2n away
+/// 2n), with a multiplication by `half_inverse` = 1 / 2n instead of an integer division. The quotient is an integer or at least 1 / 2n away
 /// from one, and the product is within 1e-12 of it, so the 1e-9 nudge gives the exact floor.
 #[inline(always)]
-fn mean_colour(sum: u32, n: u32, half_inverse: &[f64]) -> u8 {
-    ((((2 * sum + n) as f64) * half_inverse[n as usize] + 1e-9) as u32).min(255) as u8
+fn mean_colour(sum: u32, n: u32, half_inverse: f64) -> u8 {
+    ((((2 * sum + n) as f64) * half_inverse + 1e-9) as u32).min(255) as u8
 }
 
 /// A cloud with fusion's properties (normals, colours, the supporting view count) and no points.
@@ -542,8 +542,12 @@ fn check_view_generic(
                         let i = (y0 + ty) * w + x0 + tx;
                         let n = count[t] + 1;
                         fused.data[i] = (depth_sum[t] / n as f64) as f32;
-                        colour[i] =
-                            [0, 1, 2].map(|a| mean_colour(colour_sum[a][t], n, &half_inverse));
+                        let inverse = half_inverse[n as usize];
+                        colour[i] = [
+                            mean_colour(colour_sum[0][t], n, inverse),
+                            mean_colour(colour_sum[1][t], n, inverse),
+                            mean_colour(colour_sum[2][t], n, inverse),
+                        ];
                         support[i] = n;
                     }
                 }
@@ -586,7 +590,7 @@ fn check_view_generic(
                         }
                     }
                     fused.data[i] = (sum / n as f64) as f32;
-                    colour[i] = c.map(|c| mean_colour(c, n, &half_inverse));
+                    colour[i] = c.map(|c| mean_colour(c, n, half_inverse[n as usize]));
                     support[i] = n;
                 }
             }
@@ -710,7 +714,11 @@ mod tests {
         for n in 1..=12u32 {
             for sum in 0..=255 * n {
                 let want = (sum as f64 / n as f64).round().clamp(0.0, 255.0) as u8;
-                assert_eq!(mean_colour(sum, n, &half_inverse), want, "{sum} / {n}");
+                assert_eq!(
+                    mean_colour(sum, n, half_inverse[n as usize]),
+                    want,
+                    "{sum} / {n}"
+                );
             }
         }
     }
