@@ -178,7 +178,6 @@ fn read_pfm_from(
         .checked_mul(height)
         .and_then(|x| x.checked_mul(channels))
         .ok_or("PFM size overflows")?;
-    drop(token);
     let available = len.saturating_sub(header_bytes);
     if available < n as u64 * 4 {
         return Err(format!(
