@@ -522,6 +522,11 @@ const STAGE: usize = 16 << 20;
 
 impl PlyStream {
     pub fn create(path: &Path, layout: PlyLayout) -> Result<Self> {
+        Self::create_with(path, layout, true)
+    }
+
+    /// `try_direct = false` writes through the page cache only (what happens where direct I/O is refused).
+    fn create_with(path: &Path, layout: PlyLayout, try_direct: bool) -> Result<Self> {
         let header = layout.header(path, 0)?;
         if let Some(dir) = path.parent() {
             if !dir.as_os_str().is_empty() {
@@ -531,16 +536,21 @@ impl PlyStream {
         let tmp = crate::error::temp_sibling(path)?;
         let file = std::fs::File::create(&tmp).map_err(|e| Error::io(path, e))?;
         #[cfg(target_os = "linux")]
-        let direct = {
-            use std::os::unix::fs::OpenOptionsExt;
-            std::fs::OpenOptions::new()
-                .write(true)
-                .custom_flags(libc::O_DIRECT)
-                .open(&tmp)
-                .ok()
-        };
+        let direct = try_direct
+            .then(|| {
+                use std::os::unix::fs::OpenOptionsExt;
+                std::fs::OpenOptions::new()
+                    .write(true)
+                    .custom_flags(libc::O_DIRECT)
+                    .open(&tmp)
+                    .ok()
+            })
+            .flatten();
         #[cfg(not(target_os = "linux"))]
-        let direct = None;
+        let direct = {
+            let _ = try_direct;
+            None
+        };
         let stage = vec![0u8; if direct.is_some() { STAGE + ALIGN } else { 0 }];
         let stage_at = stage.as_ptr().align_offset(ALIGN).min(stage.len());
         let mut stream = PlyStream {
@@ -775,6 +785,15 @@ mod tests {
         assert_eq!(read_ply(&p).unwrap(), cloud);
         let left = std::fs::read_dir(dir.path()).unwrap().count();
         assert_eq!(left, 1, "only the PLY is left");
+        // Through the page cache (where direct I/O is refused): the same bytes.
+        let q = dir.path().join("buffered.ply");
+        let mut stream = PlyStream::create_with(&q, layout.clone(), false).unwrap();
+        stream.write_records(&records, n).unwrap();
+        assert_eq!(stream.finish().unwrap(), n);
+        assert!(
+            std::fs::read(&q).unwrap() == bytes,
+            "buffered output differs"
+        );
     }
 
     #[test]
