@@ -147,7 +147,7 @@ pub fn bench_fuse_view(
     view: usize,
     runs: usize,
 ) -> Result<serde_json::Value> {
-    use crate::fusion::{confidence_path, filter, MapCache};
+    use crate::fusion::{filter, fusion_sources, load_confidence, MapCache};
     if view >= scene.len() {
         return Err(Error::Other(format!(
             "view {view} is not in the scene ({} views)",
@@ -155,28 +155,12 @@ pub fn bench_fuse_view(
         )));
     }
     let cache = MapCache::new(scene, run, cfg.num_sources + 2);
-    let sources: Vec<usize> = pairs
-        .iter()
-        .find(|p| p.reference == view)
-        .map(|p| {
-            p.sources
-                .iter()
-                .map(|s| s.0)
-                .take(cfg.num_sources)
-                .collect()
-        })
-        .unwrap_or_default();
     let reference = cache.get(view)?;
-    let src = sources
+    let src = fusion_sources(scene, pairs, view, cfg)
         .iter()
         .map(|&s| cache.get(s))
         .collect::<Result<Vec<_>>>()?;
-    let conf_path = confidence_path(run, view);
-    let conf = if conf_path.is_file() {
-        Some(crate::io::read_pfm(&conf_path)?)
-    } else {
-        None
-    };
+    let conf = load_confidence(run, view, &reference, cfg)?;
     let mut cloud = filter::empty_fused_cloud();
     let mut stats = None;
     let seconds = time_it(runs, || {

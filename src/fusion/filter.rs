@@ -57,7 +57,8 @@ fn remap_with_colour(
     let yn = (yi + (fy64 >= 0.5) as usize).saturating_sub(1).min(h - 1);
     let c = 3 * (yn * w + xn);
     // SAFETY: x0, x1, xn < w and y0, y1, yn < h (clamped above), and the buffers hold w * h pixels (asserted by
-    // `RowTrips::run`): every index is in bounds. Unchecked, the hot loop loses seven compare-and-branch pairs.
+    // `check_view_generic` for every source): every index is in bounds. Unchecked, the hot loop loses seven
+    // compare-and-branch pairs.
     let (s, colour) = unsafe {
         let t = |i: usize| *data.get_unchecked(i);
         (
@@ -108,11 +109,9 @@ struct RowTrips<'a> {
 
 impl RowTrips<'_> {
     fn run(&self, avx2: bool, out: TripsOut) {
-        assert!(
-            self.sdata.len() >= self.sw * self.sh
-                && self.srgb.len() >= 3 * self.sw * self.sh
-                && 3 * self.sw * self.sh < i32::MAX as usize,
-            "source maps hold their pixels, and their indices fit in i32"
+        // The unchecked loads rely on this (asserted for every source once per view by `check_view_generic`).
+        debug_assert!(
+            self.sdata.len() >= self.sw * self.sh && self.srgb.len() >= 3 * self.sw * self.sh
         );
         #[cfg(target_arch = "x86_64")]
         if avx2 {
@@ -380,6 +379,13 @@ fn check_view_generic(
     colour.resize(w * h, [0; 3]);
     support.resize(w * h, 0);
     let mut fused = FloatImage::from_vec(w, h, fused_data);
+    for s in sources {
+        let (sw, sh) = (s.depth.width, s.depth.height);
+        assert!(
+            s.depth.data.len() >= sw * sh && s.image.as_raw().len() >= 3 * sw * sh,
+            "a source's depth map and image hold its pixels"
+        );
+    }
     let warps: Vec<(ViewWarp, ViewWarp)> = sources
         .iter()
         .map(|s| (ViewWarp::new(rc, &s.camera), ViewWarp::new(&s.camera, rc)))

@@ -295,6 +295,8 @@ pub fn fuse_to_ply(
     masks_dir: Option<&Path>,
     path: &Path,
 ) -> Result<FusedPly> {
+    // Before the output file is created.
+    cfg.validate().map_err(Error::Config)?;
     if cfg.voxel_size > 0.0 {
         let fused = fuse_with_masks(scene, pairs, run, cfg, views, on_view, masks_dir)?;
         fused.write_ply(path)?;
@@ -369,6 +371,55 @@ pub fn fuse_to_ply(
     Ok(FusedPly { points, stats })
 }
 
+/// The sources fusion checks view `r` against: the best `cfg.num_sources` of its pair list that are other views of
+/// the scene.
+pub fn fusion_sources(
+    scene: &Scene,
+    pairs: &[crate::scene::ViewPairs],
+    r: usize,
+    cfg: &FusionConfig,
+) -> Vec<usize> {
+    pairs
+        .iter()
+        .find(|p| p.reference == r)
+        .map(|p| {
+            p.sources
+                .iter()
+                .map(|s| s.0)
+                .filter(|&s| s != r && s < scene.len())
+                .take(cfg.num_sources)
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// View `r`'s confidence map, which must match its depth map; missing only where the photometric filter is off.
+pub fn load_confidence(
+    run: &Path,
+    r: usize,
+    reference: &ViewMaps,
+    cfg: &FusionConfig,
+) -> Result<Option<FloatImage>> {
+    let conf_path = confidence_path(run, r);
+    if !conf_path.is_file() {
+        if cfg.conf_threshold > 0.0 {
+            return Err(Error::format(
+                &conf_path,
+                "confidence map is missing (set fusion.conf_threshold = 0 to fuse without it)",
+            ));
+        }
+        return Ok(None);
+    }
+    let c = read_pfm(&conf_path)?;
+    if (c.width, c.height) != (reference.depth.width, reference.depth.height) {
+        return Err(Error::format(
+            &conf_path,
+            "confidence map size differs from the depth map's",
+        ));
+    }
+    Ok(Some(c))
+}
+
 /// Runs the filters over `views` (default all), handing each view's points to `deliver` with the view's index in
 /// `views` (None where the view failed; the first error in view order is returned after all have run).
 #[allow(clippy::too_many_arguments)]
@@ -388,38 +439,9 @@ fn fuse_views(
     let views = views.unwrap_or(&all);
     let cache = MapCache::new(scene, run, cfg.cache_views.max(cfg.num_sources + 2));
     let fuse_one = |r: usize, cloud: &mut PointCloud| -> Result<ViewStats> {
-        let sources: Vec<usize> = pairs
-            .iter()
-            .find(|p| p.reference == r)
-            .map(|p| {
-                p.sources
-                    .iter()
-                    .map(|s| s.0)
-                    .filter(|&s| s != r && s < scene.len())
-                    .take(cfg.num_sources)
-                    .collect()
-            })
-            .unwrap_or_default();
-        let conf_path = confidence_path(run, r);
-        let conf = if conf_path.is_file() {
-            Some(read_pfm(&conf_path)?)
-        } else {
-            None
-        };
+        let sources = fusion_sources(scene, pairs, r, cfg);
         let reference = cache.get(r)?;
-        if let Some(c) = &conf {
-            if (c.width, c.height) != (reference.depth.width, reference.depth.height) {
-                return Err(Error::format(
-                    &conf_path,
-                    "confidence map size differs from the depth map's",
-                ));
-            }
-        } else if cfg.conf_threshold > 0.0 {
-            return Err(Error::format(
-                &conf_path,
-                "confidence map is missing (set fusion.conf_threshold = 0 to fuse without it)",
-            ));
-        }
+        let conf = load_confidence(run, r, &reference, cfg)?;
         let src: Vec<Arc<ViewMaps>> = sources
             .iter()
             .map(|&s| cache.get(s))

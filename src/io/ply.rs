@@ -655,10 +655,6 @@ impl PlyStream {
         Ok(())
     }
 
-    pub fn points(&self) -> usize {
-        self.points
-    }
-
     /// Writes what is staged and the final header, syncs the file and renames it over the target. Returns the
     /// number of points.
     pub fn finish(mut self) -> Result<usize> {
