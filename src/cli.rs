@@ -90,6 +90,10 @@ enum Command {
         /// Downsize images whose longer side exceeds this many pixels.
         #[arg(long)]
         max_dim: Option<u32>,
+        /// Also write dense completed maps to OUT/depth_dense ([depth.complete]: check against the sources'
+        /// maps, fill the rest from the row's background, median); fusion keeps reading the raw ones.
+        #[arg(long)]
+        complete: bool,
         #[arg(long)]
         config: Option<PathBuf>,
     },
@@ -855,6 +859,7 @@ pub fn run() -> Result<()> {
             views,
             out,
             max_dim,
+            complete,
             config,
         } => {
             let mut cfg = PipelineConfig::load_or_default(config.as_deref())?;
@@ -907,6 +912,21 @@ pub fn run() -> Result<()> {
                 start.elapsed().as_secs_f64() / range.len().max(1) as f64,
                 out.join("depth").display()
             );
+            if complete {
+                let views: Vec<usize> = range.clone().collect();
+                let n = msder::mvs::complete::complete_run(
+                    &loaded,
+                    &out,
+                    &views,
+                    &pairs,
+                    cfg.depth.num_views - 1,
+                    &cfg.depth.complete,
+                )?;
+                println!(
+                    "completed {n} depth maps in {}",
+                    out.join("depth_dense").display()
+                );
+            }
             Ok(())
         }
         Command::Fuse {
@@ -1053,28 +1073,35 @@ pub fn run() -> Result<()> {
                     .collect();
                 scenes.sort();
                 println!(
-                    "{:<14} {:>9} {:>8} {:>10}",
-                    "scene", "GT px", "bad 2px", "within 1%"
+                    "{:<14} {:>9} {:>8} {:>10}   network alone: {:>8} {:>10}",
+                    "scene", "GT px", "bad 2px", "within 1%", "bad 2px", "within 1%"
                 );
                 for sc in scenes {
                     let r = eval_stereo(&sc, &net, &cfg.depth)?;
                     println!(
-                        "{:<14} {:>9} {:>7.1}% {:>9.1}%",
+                        "{:<14} {:>9} {:>7.1}% {:>9.1}%                  {:>7.1}% {:>9.1}%",
                         r.scene,
                         r.gt_pixels,
                         100.0 * r.bad2,
-                        100.0 * r.within_1pct
+                        100.0 * r.within_1pct,
+                        100.0 * r.bad2_network,
+                        100.0 * r.within_1pct_network
                     );
                     stereo_rows.push(r);
                 }
                 let n = stereo_rows.len().max(1) as f64;
                 let total_px: usize = stereo_rows.iter().map(|r| r.gt_pixels).sum();
+                let mean = |f: fn(&msder::mvs::eval::StereoRow) -> f64| {
+                    100.0 * stereo_rows.iter().map(f).sum::<f64>() / n
+                };
                 println!(
-                    "{:<14} {:>9} {:>7.1}% {:>9.1}%   (mean over scenes)",
+                    "{:<14} {:>9} {:>7.1}% {:>9.1}%                  {:>7.1}% {:>9.1}%   (mean over scenes)",
                     "all",
                     total_px,
-                    100.0 * stereo_rows.iter().map(|r| r.bad2).sum::<f64>() / n,
-                    100.0 * stereo_rows.iter().map(|r| r.within_1pct).sum::<f64>() / n
+                    mean(|r| r.bad2),
+                    mean(|r| r.within_1pct),
+                    mean(|r| r.bad2_network),
+                    mean(|r| r.within_1pct_network)
                 );
             }
             let tmp = tempdir_path("eval");

@@ -262,3 +262,48 @@ fn real_scenes_reconstruct() {
         );
     }
 }
+
+/// `infer --complete` on a generated rectified pair: the completed map is dense (every GT pixel has a depth,
+/// including the left border whose matches lie outside the right image) and has fewer bad pixels than the
+/// network's own map (2 px of disparity, as eval-depth counts them).
+#[test]
+fn stereo_pair_completes_to_a_dense_map() {
+    let (_dir, root, _) = common::generated_scene(Preset::Stereo, 2, 77);
+    let run = root.parent().unwrap().join("run");
+    common::run_ok(
+        msder()
+            .arg("infer")
+            .arg(&root)
+            .arg("-o")
+            .arg(&run)
+            .arg("--complete")
+            .arg("--model")
+            .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/msder-synth.safetensors")),
+    );
+    let scene = msder::scene::Scene::load(&root).unwrap();
+    let (c0, c1) = (&scene.views[0].camera, &scene.views[1].camera);
+    let fb = c0.k[(0, 0)] * (c0.center() - c1.center()).norm();
+    let gt = msder::io::read_pfm(&root.join("gt_depth/00000000.pfm")).unwrap();
+    let raw = msder::io::read_pfm(&run.join("depth/00000000.pfm")).unwrap();
+    let dense = msder::io::read_pfm(&run.join("depth_dense/00000000.pfm")).unwrap();
+    let bad = |d: &[f32]| {
+        let (mut n, mut b) = (0, 0);
+        for (p, g) in d.iter().zip(&gt.data) {
+            if *g > 0.0 {
+                n += 1;
+                if !(*p > 0.0) || (fb / *p as f64 - fb / *g as f64).abs() > 2.0 {
+                    b += 1;
+                }
+            }
+        }
+        b as f64 / n as f64
+    };
+    assert!(dense.data.iter().all(|d| *d > 0.0 && d.is_finite()));
+    let (b_raw, b_dense) = (bad(&raw.data), bad(&dense.data));
+    eprintln!(
+        "bad 2px: network {:.2}%, completed {:.2}%",
+        100.0 * b_raw,
+        100.0 * b_dense
+    );
+    assert!(b_dense < b_raw, "completed {b_dense} vs network {b_raw}");
+}

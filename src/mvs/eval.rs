@@ -2,6 +2,7 @@
 //! of pixels whose disparity error exceeds 2 px, missing pixels counting as bad, and the share within 1% relative
 //! depth) and on generated held-out scenes (median relative depth error, share within 1%).
 
+use super::complete::{consistent_pixels, fill_and_smooth, DepthView};
 use super::infer::infer_view;
 use super::model::{DepthConfig, MsderNet};
 use crate::error::{Error, Result};
@@ -15,46 +16,21 @@ use std::path::Path;
 pub struct StereoRow {
     pub scene: String,
     pub gt_pixels: usize,
-    /// Share of GT pixels with |disparity error| > 2 px or no prediction.
+    /// Share of GT pixels with |disparity error| > 2 px or no prediction, after dense completion
+    /// (`[depth.complete]`: left-right check against the right view's depth map, filling, median).
     pub bad2: f64,
-    /// Share of GT pixels within 1% relative depth error.
+    /// Share of GT pixels within 1% relative depth error, after completion.
     pub within_1pct: f64,
+    /// The same two for the network's own depth map.
+    pub bad2_network: f64,
+    pub within_1pct_network: f64,
     pub seconds: f64,
 }
 
-#[derive(Clone, Debug, Serialize)]
-pub struct SyntheticRow {
-    pub seed: u64,
-    pub pixels: usize,
-    pub median_rel_error: f64,
-    pub within_1pct: f64,
-}
-
-/// Evaluates a two-view scene folder (reference = view 0) against `gt_depth/00000000.pfm`.
-pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<StereoRow> {
-    let start = std::time::Instant::now();
-    let scene = Scene::load(root)?;
-    if scene.len() < 2 {
-        return Err(Error::format(root, "a stereo scene needs two views"));
-    }
-    let gt_path = root.join("gt_depth/00000000.pfm");
-    let gt = read_pfm(&gt_path)?;
-    let cfg2 = DepthConfig {
-        num_views: 2,
-        max_dim: 0,
-        ..cfg.clone()
-    };
-    let r = infer_view(&scene, net, &cfg2, 0, &[1], &candle_core::Device::Cpu)?;
-    if (r.width, r.height) != (gt.width, gt.height) {
-        return Err(Error::format(
-            &gt_path,
-            "ground truth size differs from the image size",
-        ));
-    }
-    let c0 = &scene.views[0].camera;
-    let fb = c0.k[(0, 0)] * (c0.center() - scene.views[1].camera.center()).norm();
+/// Bad-2px and within-1% shares of a depth map against GT depth (0 = unknown), `fb` = focal x baseline.
+fn stereo_errors(depth: &[f32], gt: &[f32], fb: f64) -> (usize, f64, f64) {
     let (mut n, mut bad, mut within) = (0usize, 0usize, 0usize);
-    for (p, g) in r.depth.iter().zip(&gt.data) {
+    for (p, g) in depth.iter().zip(gt) {
         let g = *g as f64;
         if !(g > 0.0) {
             continue;
@@ -68,16 +44,78 @@ pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<Ste
             within += 1;
         }
     }
+    let d = n.max(1) as f64;
+    (n, bad as f64 / d, within as f64 / d)
+}
+
+/// Evaluates a two-view scene folder (reference = view 0) against `gt_depth/00000000.pfm`: the network's depth
+/// map, and that map completed with the help of the right view's (inferred with the left as its source).
+pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<StereoRow> {
+    let start = std::time::Instant::now();
+    let scene = Scene::load(root)?;
+    if scene.len() < 2 {
+        return Err(Error::format(root, "a stereo scene needs two views"));
+    }
+    let gt_path = root.join("gt_depth/00000000.pfm");
+    let gt = read_pfm(&gt_path)?;
+    let cfg2 = DepthConfig {
+        num_views: 2,
+        max_dim: 0,
+        ..cfg.clone()
+    };
+    let dev = candle_core::Device::Cpu;
+    let left = infer_view(&scene, net, &cfg2, 0, &[1], &dev)?;
+    if (left.width, left.height) != (gt.width, gt.height) {
+        return Err(Error::format(
+            &gt_path,
+            "ground truth size differs from the image size",
+        ));
+    }
+    let right = infer_view(&scene, net, &cfg2, 1, &[0], &dev)?;
+    let (c0, c1) = (&scene.views[0].camera, &scene.views[1].camera);
+    let kept = consistent_pixels(
+        &DepthView {
+            camera: c0,
+            depth: &left.depth,
+        },
+        &left.confidence,
+        &[DepthView {
+            camera: c1,
+            depth: &right.depth,
+        }],
+        &cfg.complete,
+    );
+    let mut dense = left.depth.clone();
+    fill_and_smooth(
+        &mut dense,
+        &kept,
+        left.width,
+        left.height,
+        cfg.complete.median_radius,
+    );
+    let fb = c0.k[(0, 0)] * (c0.center() - c1.center()).norm();
+    let (n, bad2_network, within_1pct_network) = stereo_errors(&left.depth, &gt.data, fb);
+    let (_, bad2, within_1pct) = stereo_errors(&dense, &gt.data, fb);
     Ok(StereoRow {
         scene: root
             .file_name()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default(),
         gt_pixels: n,
-        bad2: bad as f64 / n.max(1) as f64,
-        within_1pct: within as f64 / n.max(1) as f64,
+        bad2,
+        within_1pct,
+        bad2_network,
+        within_1pct_network,
         seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SyntheticRow {
+    pub seed: u64,
+    pub pixels: usize,
+    pub median_rel_error: f64,
+    pub within_1pct: f64,
 }
 
 /// Evaluates a generated scene (never used in training) at `size` with `views` views: every view is a reference.

@@ -2,6 +2,8 @@
 //! warp + variance cost, 2D-only cost regularisation, soft-argmin depth with MVSNet-style confidence, and the
 //! parameter-free Gauss-Newton refinement.
 
+pub mod aggregate;
+pub mod complete;
 pub mod conv;
 pub mod data;
 pub mod eval;

@@ -1,6 +1,8 @@
 //! The whole network: features, the two-stage cascade, regression, refinement; its hyper-parameters
 //! (`[depth]` in pipeline.toml) and its weights files (safetensors with the architecture in the metadata).
 
+use super::aggregate::{semi_global_logits, SgmPenalties};
+use super::complete::CompleteConfig;
 use super::features::FeatureNet;
 use super::refine::{gauss_newton_step, gauss_newton_step_tensor, GnParams};
 use super::regress::{confidence, expected_depth, probabilities};
@@ -71,6 +73,12 @@ pub struct DepthConfig {
     pub inverse_depth: bool,
     /// Downsize images whose longer side exceeds this (0 = keep the size).
     pub max_dim: u32,
+    /// Semi-global aggregation of the stage-1 costs at inference (`aggregate`): the penalty for a one-plane
+    /// step between neighbours and for a larger one, in nats; both 0 turn it off.
+    pub sgm_p1: f64,
+    pub sgm_p2: f64,
+    /// Dense completion of depth maps (`[depth.complete]`; used by `eval-depth` and `infer --complete`).
+    pub complete: CompleteConfig,
 }
 
 impl Default for DepthConfig {
@@ -84,6 +92,9 @@ impl Default for DepthConfig {
             num_views: 5,
             inverse_depth: false,
             max_dim: 0,
+            sgm_p1: 4.0,
+            sgm_p2: 32.0,
+            complete: CompleteConfig::default(),
         }
     }
 }
@@ -116,7 +127,18 @@ impl DepthConfig {
                     .into(),
             );
         }
-        Ok(())
+        if !(self.sgm_p1 >= 0.0 && self.sgm_p2 >= self.sgm_p1) {
+            return Err("depth: need 0 <= sgm_p1 <= sgm_p2".into());
+        }
+        self.complete.validate()
+    }
+
+    /// The stage-1 aggregation's penalties, None when it is off.
+    pub fn sgm(&self) -> Option<SgmPenalties> {
+        (self.sgm_p2 > 0.0).then_some(SgmPenalties {
+            p1: self.sgm_p1 as f32,
+            p2: self.sgm_p2 as f32,
+        })
     }
 }
 
@@ -237,6 +259,7 @@ impl MsderNet {
         hyps: &Tensor,
         warps: &[ViewWarp],
         train: bool,
+        sgm: Option<SgmPenalties>,
     ) -> candle_core::Result<(Tensor, Tensor)> {
         let (d, h, w) = hyps.dims3()?;
         let c = f_ref.dim(0)?;
@@ -255,6 +278,14 @@ impl MsderNet {
                 start += n;
             }
             reg.combine(&Tensor::cat(&sp, 0)?, &Tensor::cat(&red, 0)?)?
+        };
+        let logits = match sgm {
+            Some(pen) if !train => {
+                let host = logits.flatten_all()?.to_vec1::<f32>()?;
+                let agg = semi_global_logits(&host, d, h, w, pen);
+                Tensor::from_vec(agg, (d, h, w), logits.device())?
+            }
+            _ => logits,
         };
         let prob = probabilities(&logits)?;
         let depth = expected_depth(&prob, hyps)?;
@@ -324,6 +355,7 @@ impl MsderNet {
             &hyps1,
             &warps1,
             train,
+            cfg.sgm(),
         )?;
         // Stage 2: planes around the upsampled, detached stage-1 depth.
         let d1_host = depth1.detach().flatten_all()?.to_vec1::<f32>()?;
@@ -344,7 +376,8 @@ impl MsderNet {
             .collect();
         let f2_ref = f2.get(0)?;
         let f2_src = f2.narrow(0, 1, v - 1)?;
-        let (prob2, depth2) = self.stage(&self.reg2, &f2_ref, &f2_src, &hyps2, &warps2, train)?;
+        let (prob2, depth2) =
+            self.stage(&self.reg2, &f2_ref, &f2_src, &hyps2, &warps2, train, None)?;
         // Gauss-Newton refinement on the full-resolution features.
         let params = GnParams {
             eps: cfg.gn_eps as f32,
