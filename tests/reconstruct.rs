@@ -291,7 +291,7 @@ fn stereo_pair_completes_to_a_dense_map() {
         for (p, g) in d.iter().zip(&gt.data) {
             if *g > 0.0 {
                 n += 1;
-                if !(*p > 0.0) || (fb / *p as f64 - fb / *g as f64).abs() > 2.0 {
+                if *p <= 0.0 || p.is_nan() || (fb / *p as f64 - fb / *g as f64).abs() > 2.0 {
                     b += 1;
                 }
             }

@@ -196,7 +196,7 @@ pub fn complete_run(
         let conf = read_pfm(&confidence_path(run, v))?;
         if (conf.width, conf.height) != (depth.width, depth.height) {
             return Err(Error::format(
-                &confidence_path(run, v),
+                confidence_path(run, v),
                 "confidence map size differs from the depth map's",
             ));
         }
