@@ -1,4 +1,4 @@
-//! Semi-global aggregation (Hirschmüller's SGM) of the stage-1 plane costs at inference.
+//! Semi-global aggregation (Hirschmüller's SGM) of the stage-1 plane costs, in inference and training.
 //!
 //! The 2D regulariser sees a window of about 30 pixels at 1/4 resolution, too little context for large weakly
 //! textured surfaces (a white wall, a lampshade): its per-pixel distributions there are flat or wrong. Aggregating
@@ -14,6 +14,8 @@ pub struct SgmPenalties {
     pub p2: f32,
 }
 
+use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
+
 /// The 8 path directions (dx, dy).
 const PATHS: [(isize, isize); 8] = [
     (1, 0),
@@ -28,8 +30,10 @@ const PATHS: [(isize, isize); 8] = [
 
 /// Aggregates logits (D, h, w), plane-major, and returns new logits of the same layout: minus the mean over
 /// the 8 paths of the SGM path costs L_r(p, d) = C(p, d) + min(L_r(p-r, d), L_r(p-r, d±1) + p1,
-/// min_k L_r(p-r, k) + p2) - min_k L_r(p-r, k), with C = -log softmax(logits) per pixel.
-pub fn semi_global_logits(
+/// min_k L_r(p-r, k) + p2) - min_k L_r(p-r, k), with C = -log softmax(logits) per pixel. A host-side reference
+/// for the tests of the op the network uses (`semi_global_logits_tensor`).
+#[cfg(test)]
+fn semi_global_logits(
     logits: &[f32],
     planes: usize,
     h: usize,
@@ -38,7 +42,6 @@ pub fn semi_global_logits(
 ) -> Vec<f32> {
     let n = h * w;
     assert_eq!(logits.len(), planes * n, "logits must be (D, h, w)");
-    // Pixel-major costs: C[p * D + d].
     let mut cost = vec![0f32; n * planes];
     for p in 0..n {
         let row = &mut cost[p * planes..(p + 1) * planes];
@@ -50,23 +53,93 @@ pub fn semi_global_logits(
         let lse = max + row.iter().map(|&c| (c - max).exp()).sum::<f32>().ln();
         row.iter_mut().for_each(|c| *c = lse - *c);
     }
-    let mut total = vec![0f32; n * planes];
-    let mut path = vec![0f32; n * planes];
-    for &(dx, dy) in &PATHS {
-        aggregate_path(&cost, &mut path, planes, h, w, dx, dy, pen);
-        total.iter_mut().zip(&path).for_each(|(t, l)| *t += l);
-    }
-    let scale = 1.0 / PATHS.len() as f32;
+    let total = aggregate_pixel_major(&cost, planes, h, w, pen);
     let mut out = vec![0f32; planes * n];
     for p in 0..n {
         for d in 0..planes {
-            out[d * n + p] = -total[p * planes + d] * scale;
+            out[d * n + p] = -total[p * planes + d];
         }
     }
     out
 }
 
-/// One path's costs, pixels visited so that p - r comes before p.
+/// Mean over the 8 paths of L_r, costs and result pixel-major (C[p * D + d]).
+fn aggregate_pixel_major(
+    cost: &[f32],
+    planes: usize,
+    h: usize,
+    w: usize,
+    pen: SgmPenalties,
+) -> Vec<f32> {
+    let scale = 1.0 / PATHS.len() as f32;
+    let mut total = vec![0f32; cost.len()];
+    let mut path = vec![0f32; cost.len()];
+    for &(dx, dy) in &PATHS {
+        aggregate_path(cost, &mut path, planes, h, w, dx, dy, pen);
+        total
+            .iter_mut()
+            .zip(&path)
+            .for_each(|(t, l)| *t += l * scale);
+    }
+    total
+}
+
+/// Pixels in an order where p - r comes before p.
+fn visiting_order(
+    h: usize,
+    w: usize,
+    dx: isize,
+    dy: isize,
+) -> impl Iterator<Item = (usize, usize)> {
+    let ys: Vec<usize> = if dy < 0 {
+        (0..h).rev().collect()
+    } else {
+        (0..h).collect()
+    };
+    let xs: Vec<usize> = if dx < 0 {
+        (0..w).rev().collect()
+    } else {
+        (0..w).collect()
+    };
+    ys.into_iter()
+        .flat_map(move |y| xs.clone().into_iter().map(move |x| (x, y)))
+}
+
+/// The pixel before (x, y) on the path, if inside the image.
+fn predecessor(x: usize, y: usize, h: usize, w: usize, dx: isize, dy: isize) -> Option<usize> {
+    let (px, py) = (x as isize - dx, y as isize - dy);
+    (px >= 0 && py >= 0 && px < w as isize && py < h as isize)
+        .then(|| py as usize * w + px as usize)
+}
+
+/// Which term of the recursion wins at plane `d` given the predecessor's costs: the plane it comes from
+/// (`d`, `d - 1`, `d + 1` or the predecessor's best plane `kmin` for the p2 jump) and its value.
+#[inline]
+fn best_predecessor(prev: &[f32], d: usize, kmin: usize, pen: SgmPenalties) -> (usize, f32) {
+    let mut best = (d, prev[d]);
+    if d > 0 && prev[d - 1] + pen.p1 < best.1 {
+        best = (d - 1, prev[d - 1] + pen.p1);
+    }
+    if d + 1 < prev.len() && prev[d + 1] + pen.p1 < best.1 {
+        best = (d + 1, prev[d + 1] + pen.p1);
+    }
+    if prev[kmin] + pen.p2 < best.1 {
+        best = (kmin, prev[kmin] + pen.p2);
+    }
+    best
+}
+
+fn argmin(v: &[f32]) -> usize {
+    let mut k = 0;
+    for (i, &x) in v.iter().enumerate() {
+        if x < v[k] {
+            k = i;
+        }
+    }
+    k
+}
+
+/// One path's costs L_r, pixel-major.
 #[allow(clippy::too_many_arguments)]
 fn aggregate_path(
     cost: &[f32],
@@ -78,42 +151,146 @@ fn aggregate_path(
     dy: isize,
     pen: SgmPenalties,
 ) {
-    let ys: Vec<usize> = if dy < 0 {
-        (0..h).rev().collect()
-    } else {
-        (0..h).collect()
-    };
-    let xs: Vec<usize> = if dx < 0 {
-        (0..w).rev().collect()
-    } else {
-        (0..w).collect()
-    };
     let mut prev = vec![0f32; planes];
-    for &y in &ys {
-        for &x in &xs {
-            let p = y * w + x;
-            let (px, py) = (x as isize - dx, y as isize - dy);
-            let c = &cost[p * planes..(p + 1) * planes];
-            if px < 0 || py < 0 || px >= w as isize || py >= h as isize {
-                out[p * planes..(p + 1) * planes].copy_from_slice(c);
-                continue;
-            }
-            let q = py as usize * w + px as usize;
-            prev.copy_from_slice(&out[q * planes..(q + 1) * planes]);
-            let min_prev = prev.iter().copied().fold(f32::INFINITY, f32::min);
-            let o = &mut out[p * planes..(p + 1) * planes];
-            for d in 0..planes {
-                let mut best = prev[d].min(min_prev + pen.p2);
-                if d > 0 {
-                    best = best.min(prev[d - 1] + pen.p1);
-                }
-                if d + 1 < planes {
-                    best = best.min(prev[d + 1] + pen.p1);
-                }
-                o[d] = c[d] + best - min_prev;
-            }
+    for (x, y) in visiting_order(h, w, dx, dy) {
+        let p = y * w + x;
+        let c = &cost[p * planes..(p + 1) * planes];
+        let Some(q) = predecessor(x, y, h, w, dx, dy) else {
+            out[p * planes..(p + 1) * planes].copy_from_slice(c);
+            continue;
+        };
+        prev.copy_from_slice(&out[q * planes..(q + 1) * planes]);
+        let kmin = argmin(&prev);
+        let min_prev = prev[kmin];
+        let o = &mut out[p * planes..(p + 1) * planes];
+        for d in 0..planes {
+            o[d] = c[d] + best_predecessor(&prev, d, kmin, pen).1 - min_prev;
         }
     }
+}
+
+/// Gradient of the path mean with respect to the costs, given its gradient `grad` (both pixel-major): each
+/// path is recomputed, then walked backwards, every L_r(p, d) passing its gradient to the term that won its
+/// minimum and, negated, to the predecessor's best plane (the subtracted minimum).
+fn aggregate_backward(
+    cost: &[f32],
+    grad: &[f32],
+    planes: usize,
+    h: usize,
+    w: usize,
+    pen: SgmPenalties,
+) -> Vec<f32> {
+    let scale = 1.0 / PATHS.len() as f32;
+    let mut gcost = vec![0f32; cost.len()];
+    let mut path = vec![0f32; cost.len()];
+    let mut gpath = vec![0f32; cost.len()];
+    for &(dx, dy) in &PATHS {
+        aggregate_path(cost, &mut path, planes, h, w, dx, dy, pen);
+        gpath
+            .iter_mut()
+            .zip(grad)
+            .for_each(|(g, &s)| *g = s * scale);
+        let order: Vec<(usize, usize)> = visiting_order(h, w, dx, dy).collect();
+        for &(x, y) in order.iter().rev() {
+            let p = y * w + x;
+            for d in 0..planes {
+                gcost[p * planes + d] += gpath[p * planes + d];
+            }
+            let Some(q) = predecessor(x, y, h, w, dx, dy) else {
+                continue;
+            };
+            let (lo, hi) = (q * planes, (q + 1) * planes);
+            let kmin = argmin(&path[lo..hi]);
+            let mut sum = 0f32;
+            for d in 0..planes {
+                let g = gpath[p * planes + d];
+                sum += g;
+                let (from, _) = best_predecessor(&path[lo..hi], d, kmin, pen);
+                gpath[lo + from] += g;
+            }
+            gpath[lo + kmin] -= sum;
+        }
+    }
+    gcost
+}
+
+/// The aggregation as a differentiable op on costs (D, h, w), plane-major: returns the path mean (D, h, w)
+/// (training: the regulariser learns costs that the aggregation turns into the right depth).
+pub struct SemiGlobal(pub SgmPenalties);
+
+fn to_pixel_major(src: &[f32], planes: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0f32; src.len()];
+    for d in 0..planes {
+        for p in 0..n {
+            out[p * planes + d] = src[d * n + p];
+        }
+    }
+    out
+}
+
+fn to_plane_major(src: &[f32], planes: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0f32; src.len()];
+    for p in 0..n {
+        for d in 0..planes {
+            out[d * n + p] = src[p * planes + d];
+        }
+    }
+    out
+}
+
+impl CustomOp1 for SemiGlobal {
+    fn name(&self) -> &'static str {
+        "msder-semi-global"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (planes, h, w) = l.shape().dims3()?;
+        let data = s.as_slice::<f32>()?;
+        let Some((a, b)) = l.contiguous_offsets() else {
+            candle_core::bail!("semi-global: costs must be contiguous");
+        };
+        let cost = to_pixel_major(&data[a..b], planes, h * w);
+        let total = aggregate_pixel_major(&cost, planes, h, w, self.0);
+        Ok((
+            CpuStorage::F32(to_plane_major(&total, planes, h * w)),
+            l.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let (planes, h, w) = arg.dims3()?;
+        let n = h * w;
+        let cost = to_pixel_major(&arg.flatten_all()?.to_vec1::<f32>()?, planes, n);
+        let g = to_pixel_major(
+            &grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?,
+            planes,
+            n,
+        );
+        let gc = aggregate_backward(&cost, &g, planes, h, w, self.0);
+        Ok(Some(Tensor::from_vec(
+            to_plane_major(&gc, planes, n),
+            (planes, h, w),
+            arg.device(),
+        )?))
+    }
+}
+
+/// The aggregation of logits (D, h, w) -> aggregated logits (D, h, w): minus the mean over the 8 paths of the
+/// SGM path costs L_r(p, d) = C(p, d) + min(L_r(p-r, d), L_r(p-r, d±1) + p1, min_k L_r(p-r, k) + p2)
+/// - min_k L_r(p-r, k), with C = -log softmax(logits) per pixel. Differentiable, so training sees it too.
+pub fn semi_global_logits_tensor(
+    logits: &Tensor,
+    pen: SgmPenalties,
+) -> candle_core::Result<Tensor> {
+    let cost = candle_nn::ops::log_softmax(logits, 0)?
+        .neg()?
+        .contiguous()?;
+    cost.apply_op1(SemiGlobal(pen))?.neg()
 }
 
 #[cfg(test)]
@@ -155,6 +332,68 @@ mod tests {
         for p in 0..n {
             assert_eq!(argmax_at(&out, planes, n, p), 5, "pixel {p}");
         }
+    }
+
+    #[test]
+    fn tensor_version_matches_the_host_version_and_its_gradient_finite_differences() {
+        use candle_core::{Device, Var};
+        let (planes, h, w) = (5, 4, 6);
+        let n = planes * h * w;
+        // Deterministic pseudo-random logits with no ties.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let logits: Vec<f32> = (0..n).map(|_| rng.random_range(0.0..3.0)).collect();
+        let pen = SgmPenalties { p1: 0.3, p2: 1.1 };
+        let host = semi_global_logits(&logits, planes, h, w, pen);
+        let dev = Device::Cpu;
+        let x = Var::from_vec(logits.clone(), (planes, h, w), &dev).unwrap();
+        let y = semi_global_logits_tensor(x.as_tensor(), pen).unwrap();
+        let yv = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (a, b) in host.iter().zip(&yv) {
+            assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+        }
+        // Loss = sum of weights * aggregated logits.
+        let weights: Vec<f32> = (0..n).map(|_| rng.random_range(-0.5..0.5)).collect();
+        let wt = Tensor::from_vec(weights.clone(), (planes, h, w), &dev).unwrap();
+        let loss = y.mul(&wt).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let g = grads
+            .get(x.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let f = |v: &[f32]| -> f64 {
+            semi_global_logits(v, planes, h, w, pen)
+                .iter()
+                .zip(&weights)
+                .map(|(a, b)| *a as f64 * *b as f64)
+                .sum()
+        };
+        // The aggregation is piecewise linear in the costs: where a perturbation crosses a kink (two terms of a
+        // minimum swapping), the analytic gradient is one of the one-sided slopes.
+        let eps = 1e-3f32;
+        let base = f(&logits);
+        let mut worst = 0f64;
+        for i in 0..n {
+            let mut up = logits.clone();
+            up[i] += eps;
+            let mut down = logits.clone();
+            down[i] -= eps;
+            let (fu, fdn) = (f(&up), f(&down));
+            let slopes = [
+                (fu - fdn) / (2.0 * eps as f64),
+                (fu - base) / eps as f64,
+                (base - fdn) / eps as f64,
+            ];
+            let err = slopes
+                .iter()
+                .map(|s| (s - g[i] as f64).abs())
+                .fold(f64::INFINITY, f64::min);
+            worst = worst.max(err);
+        }
+        assert!(worst < 2e-3, "largest gradient error {worst}");
     }
 
     #[test]

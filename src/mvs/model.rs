@@ -1,7 +1,7 @@
 //! The whole network: features, the two-stage cascade, regression, refinement; its hyper-parameters
 //! (`[depth]` in pipeline.toml) and its weights files (safetensors with the architecture in the metadata).
 
-use super::aggregate::{semi_global_logits, SgmPenalties};
+use super::aggregate::{semi_global_logits_tensor, SgmPenalties};
 use super::complete::CompleteConfig;
 use super::features::FeatureNet;
 use super::refine::{gauss_newton_step, gauss_newton_step_tensor, GnParams};
@@ -73,7 +73,7 @@ pub struct DepthConfig {
     pub inverse_depth: bool,
     /// Downsize images whose longer side exceeds this (0 = keep the size).
     pub max_dim: u32,
-    /// Semi-global aggregation of the stage-1 costs at inference (`aggregate`): the penalty for a one-plane
+    /// Semi-global aggregation of the stage-1 costs, in inference and training (`aggregate`): the penalty for a one-plane
     /// step between neighbours and for a larger one, in nats; both 0 turn it off.
     pub sgm_p1: f64,
     pub sgm_p2: f64,
@@ -280,12 +280,8 @@ impl MsderNet {
             reg.combine(&Tensor::cat(&sp, 0)?, &Tensor::cat(&red, 0)?)?
         };
         let logits = match sgm {
-            Some(pen) if !train => {
-                let host = logits.flatten_all()?.to_vec1::<f32>()?;
-                let agg = semi_global_logits(&host, d, h, w, pen);
-                Tensor::from_vec(agg, (d, h, w), logits.device())?
-            }
-            _ => logits,
+            Some(pen) => semi_global_logits_tensor(&logits, pen)?,
+            None => logits,
         };
         let prob = probabilities(&logits)?;
         let depth = expected_depth(&prob, hyps)?;
