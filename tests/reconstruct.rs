@@ -286,18 +286,7 @@ fn stereo_pair_completes_to_a_dense_map() {
     let gt = msder::io::read_pfm(&root.join("gt_depth/00000000.pfm")).unwrap();
     let raw = msder::io::read_pfm(&run.join("depth/00000000.pfm")).unwrap();
     let dense = msder::io::read_pfm(&run.join("depth_dense/00000000.pfm")).unwrap();
-    let bad = |d: &[f32]| {
-        let (mut n, mut b) = (0, 0);
-        for (p, g) in d.iter().zip(&gt.data) {
-            if *g > 0.0 {
-                n += 1;
-                if *p <= 0.0 || p.is_nan() || (fb / *p as f64 - fb / *g as f64).abs() > 2.0 {
-                    b += 1;
-                }
-            }
-        }
-        b as f64 / n as f64
-    };
+    let bad = |d: &[f32]| msder::mvs::eval::stereo_errors(d, &gt.data, fb).1;
     assert!(dense.data.iter().all(|d| *d > 0.0 && d.is_finite()));
     let (b_raw, b_dense) = (bad(&raw.data), bad(&dense.data));
     eprintln!(

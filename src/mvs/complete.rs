@@ -119,6 +119,23 @@ fn round_trip_within(
     }
 }
 
+/// The completed map of `reference`: `consistent_pixels`, then `fill_and_smooth`.
+pub fn complete_map(
+    reference: &DepthView,
+    confidence: &[f32],
+    sources: &[DepthView],
+    cfg: &CompleteConfig,
+) -> Vec<f32> {
+    let kept = consistent_pixels(reference, confidence, sources, cfg);
+    let (w, h) = (
+        reference.camera.width as usize,
+        reference.camera.height as usize,
+    );
+    let mut dense = reference.depth.to_vec();
+    fill_and_smooth(&mut dense, &kept, w, h, cfg.median_radius);
+    dense
+}
+
 /// Fills the pixels not `kept` with the farther of the nearest kept depths left and right on their row (one
 /// side when the other has none; rows without a kept pixel stay as they are), then median-filters the map.
 pub fn fill_and_smooth(depth: &mut [f32], kept: &[bool], w: usize, h: usize, median_radius: usize) {
@@ -230,7 +247,7 @@ pub fn complete_run(
                 depth: &m.data,
             })
             .collect();
-        let kept = consistent_pixels(
+        let dense = complete_map(
             &DepthView {
                 camera: &camera,
                 depth: &depth.data,
@@ -238,14 +255,6 @@ pub fn complete_run(
             &conf.data,
             &sources,
             cfg,
-        );
-        let mut dense = depth.data.clone();
-        fill_and_smooth(
-            &mut dense,
-            &kept,
-            depth.width,
-            depth.height,
-            cfg.median_radius,
         );
         write_pfm(
             &dense_path(run, v),

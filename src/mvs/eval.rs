@@ -2,7 +2,7 @@
 //! of pixels whose disparity error exceeds 2 px, missing pixels counting as bad, and the share within 1% relative
 //! depth) and on generated held-out scenes (median relative depth error, share within 1%).
 
-use super::complete::{consistent_pixels, fill_and_smooth, DepthView};
+use super::complete::{complete_map, DepthView};
 use super::infer::infer_view;
 use super::model::{DepthConfig, MsderNet};
 use crate::error::{Error, Result};
@@ -27,8 +27,17 @@ pub struct StereoRow {
     pub seconds: f64,
 }
 
-/// Bad-2px and within-1% shares of a depth map against GT depth (0 = unknown), `fb` = focal x baseline.
-fn stereo_errors(depth: &[f32], gt: &[f32], fb: f64) -> (usize, f64, f64) {
+#[derive(Clone, Debug, Serialize)]
+pub struct SyntheticRow {
+    pub seed: u64,
+    pub pixels: usize,
+    pub median_rel_error: f64,
+    pub within_1pct: f64,
+}
+
+/// GT pixels, and the bad-2px and within-1% shares of a depth map against GT depth (0 = unknown), `fb` =
+/// focal x baseline.
+pub fn stereo_errors(depth: &[f32], gt: &[f32], fb: f64) -> (usize, f64, f64) {
     let (mut n, mut bad, mut within) = (0usize, 0usize, 0usize);
     for (p, g) in depth.iter().zip(gt) {
         let g = *g as f64;
@@ -73,7 +82,7 @@ pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<Ste
     }
     let right = infer_view(&scene, net, &cfg2, 1, &[0], &dev)?;
     let (c0, c1) = (&scene.views[0].camera, &scene.views[1].camera);
-    let kept = consistent_pixels(
+    let dense = complete_map(
         &DepthView {
             camera: c0,
             depth: &left.depth,
@@ -84,14 +93,6 @@ pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<Ste
             depth: &right.depth,
         }],
         &cfg.complete,
-    );
-    let mut dense = left.depth.clone();
-    fill_and_smooth(
-        &mut dense,
-        &kept,
-        left.width,
-        left.height,
-        cfg.complete.median_radius,
     );
     let fb = c0.k[(0, 0)] * (c0.center() - c1.center()).norm();
     let (n, bad2_network, within_1pct_network) = stereo_errors(&left.depth, &gt.data, fb);
@@ -108,14 +109,6 @@ pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<Ste
         within_1pct_network,
         seconds: start.elapsed().as_secs_f64(),
     })
-}
-
-#[derive(Clone, Debug, Serialize)]
-pub struct SyntheticRow {
-    pub seed: u64,
-    pub pixels: usize,
-    pub median_rel_error: f64,
-    pub within_1pct: f64,
 }
 
 /// Evaluates a generated scene (never used in training) at `size` with `views` views: every view is a reference.
