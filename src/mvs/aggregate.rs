@@ -12,6 +12,51 @@
 pub struct SgmPenalties {
     pub p1: f32,
     pub p2: f32,
+    /// Image-guided p2 (0 = constant): between neighbours whose reference colours differ by `diff` (mean
+    /// absolute difference over the channels of the normalised image), p2 / (1 + diff / edge), at least p1, so
+    /// that depth may jump at colour edges and not inside uniform regions (Hirschmüller's adaptive p2).
+    pub edge: f32,
+}
+
+/// Penalties plus the guide image, (C, h, w) plane-major at the cost volume's resolution.
+pub struct Aggregation {
+    pub pen: SgmPenalties,
+    guide: Vec<f32>,
+    channels: usize,
+}
+
+impl Aggregation {
+    /// Constant penalties (no guide).
+    pub fn constant(pen: SgmPenalties) -> Self {
+        Aggregation {
+            pen,
+            guide: Vec::new(),
+            channels: 0,
+        }
+    }
+
+    /// Penalties with p2 guided by `guide` ((C, h, w), plane-major).
+    pub fn guided(pen: SgmPenalties, guide: Vec<f32>, channels: usize) -> Self {
+        Aggregation {
+            pen,
+            guide,
+            channels,
+        }
+    }
+
+    /// p2 between pixels p and q (pixel indices of an image of n pixels).
+    #[inline]
+    fn p2(&self, p: usize, q: usize, n: usize) -> f32 {
+        if self.pen.edge <= 0.0 || self.channels == 0 {
+            return self.pen.p2;
+        }
+        let g = &self.guide;
+        let diff = (0..self.channels)
+            .map(|c| (g[c * n + p] - g[c * n + q]).abs())
+            .sum::<f32>()
+            / self.channels as f32;
+        (self.pen.p2 / (1.0 + diff / self.pen.edge)).max(self.pen.p1)
+    }
 }
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
@@ -38,7 +83,7 @@ fn semi_global_logits(
     planes: usize,
     h: usize,
     w: usize,
-    pen: SgmPenalties,
+    agg: &Aggregation,
 ) -> Vec<f32> {
     let n = h * w;
     assert_eq!(logits.len(), planes * n, "logits must be (D, h, w)");
@@ -53,7 +98,7 @@ fn semi_global_logits(
         let lse = max + row.iter().map(|&c| (c - max).exp()).sum::<f32>().ln();
         row.iter_mut().for_each(|c| *c = lse - *c);
     }
-    let total = aggregate_pixel_major(&cost, planes, h, w, pen);
+    let total = aggregate_pixel_major(&cost, planes, h, w, agg);
     let mut out = vec![0f32; planes * n];
     for p in 0..n {
         for d in 0..planes {
@@ -69,13 +114,13 @@ fn aggregate_pixel_major(
     planes: usize,
     h: usize,
     w: usize,
-    pen: SgmPenalties,
+    agg: &Aggregation,
 ) -> Vec<f32> {
     let scale = 1.0 / PATHS.len() as f32;
     let mut total = vec![0f32; cost.len()];
     let mut path = vec![0f32; cost.len()];
     for &(dx, dy) in &PATHS {
-        aggregate_path(cost, &mut path, planes, h, w, dx, dy, pen);
+        aggregate_path(cost, &mut path, planes, h, w, dx, dy, agg);
         total
             .iter_mut()
             .zip(&path)
@@ -115,16 +160,16 @@ fn predecessor(x: usize, y: usize, h: usize, w: usize, dx: isize, dy: isize) -> 
 /// Which term of the recursion wins at plane `d` given the predecessor's costs: the plane it comes from
 /// (`d`, `d - 1`, `d + 1` or the predecessor's best plane `kmin` for the p2 jump) and its value.
 #[inline]
-fn best_predecessor(prev: &[f32], d: usize, kmin: usize, pen: SgmPenalties) -> (usize, f32) {
+fn best_predecessor(prev: &[f32], d: usize, kmin: usize, p1: f32, p2: f32) -> (usize, f32) {
     let mut best = (d, prev[d]);
-    if d > 0 && prev[d - 1] + pen.p1 < best.1 {
-        best = (d - 1, prev[d - 1] + pen.p1);
+    if d > 0 && prev[d - 1] + p1 < best.1 {
+        best = (d - 1, prev[d - 1] + p1);
     }
-    if d + 1 < prev.len() && prev[d + 1] + pen.p1 < best.1 {
-        best = (d + 1, prev[d + 1] + pen.p1);
+    if d + 1 < prev.len() && prev[d + 1] + p1 < best.1 {
+        best = (d + 1, prev[d + 1] + p1);
     }
-    if prev[kmin] + pen.p2 < best.1 {
-        best = (kmin, prev[kmin] + pen.p2);
+    if prev[kmin] + p2 < best.1 {
+        best = (kmin, prev[kmin] + p2);
     }
     best
 }
@@ -149,7 +194,7 @@ fn aggregate_path(
     w: usize,
     dx: isize,
     dy: isize,
-    pen: SgmPenalties,
+    agg: &Aggregation,
 ) {
     let mut prev = vec![0f32; planes];
     for (x, y) in visiting_order(h, w, dx, dy) {
@@ -162,9 +207,10 @@ fn aggregate_path(
         prev.copy_from_slice(&out[q * planes..(q + 1) * planes]);
         let kmin = argmin(&prev);
         let min_prev = prev[kmin];
+        let (p1, p2) = (agg.pen.p1, agg.p2(p, q, h * w));
         let o = &mut out[p * planes..(p + 1) * planes];
         for d in 0..planes {
-            o[d] = c[d] + best_predecessor(&prev, d, kmin, pen).1 - min_prev;
+            o[d] = c[d] + best_predecessor(&prev, d, kmin, p1, p2).1 - min_prev;
         }
     }
 }
@@ -178,14 +224,14 @@ fn aggregate_backward(
     planes: usize,
     h: usize,
     w: usize,
-    pen: SgmPenalties,
+    agg: &Aggregation,
 ) -> Vec<f32> {
     let scale = 1.0 / PATHS.len() as f32;
     let mut gcost = vec![0f32; cost.len()];
     let mut path = vec![0f32; cost.len()];
     let mut gpath = vec![0f32; cost.len()];
     for &(dx, dy) in &PATHS {
-        aggregate_path(cost, &mut path, planes, h, w, dx, dy, pen);
+        aggregate_path(cost, &mut path, planes, h, w, dx, dy, agg);
         gpath
             .iter_mut()
             .zip(grad)
@@ -201,11 +247,12 @@ fn aggregate_backward(
             };
             let (lo, hi) = (q * planes, (q + 1) * planes);
             let kmin = argmin(&path[lo..hi]);
+            let (p1, p2) = (agg.pen.p1, agg.p2(p, q, h * w));
             let mut sum = 0f32;
             for d in 0..planes {
                 let g = gpath[p * planes + d];
                 sum += g;
-                let (from, _) = best_predecessor(&path[lo..hi], d, kmin, pen);
+                let (from, _) = best_predecessor(&path[lo..hi], d, kmin, p1, p2);
                 gpath[lo + from] += g;
             }
             gpath[lo + kmin] -= sum;
@@ -216,7 +263,7 @@ fn aggregate_backward(
 
 /// The aggregation as a differentiable op on costs (D, h, w), plane-major: returns the path mean (D, h, w)
 /// (training: the regulariser learns costs that the aggregation turns into the right depth).
-pub struct SemiGlobal(pub SgmPenalties);
+pub struct SemiGlobal(pub Aggregation);
 
 fn to_pixel_major(src: &[f32], planes: usize, n: usize) -> Vec<f32> {
     let mut out = vec![0f32; src.len()];
@@ -250,7 +297,7 @@ impl CustomOp1 for SemiGlobal {
             candle_core::bail!("semi-global: costs must be contiguous");
         };
         let cost = to_pixel_major(&data[a..b], planes, h * w);
-        let total = aggregate_pixel_major(&cost, planes, h, w, self.0);
+        let total = aggregate_pixel_major(&cost, planes, h, w, &self.0);
         Ok((
             CpuStorage::F32(to_plane_major(&total, planes, h * w)),
             l.shape().clone(),
@@ -271,7 +318,7 @@ impl CustomOp1 for SemiGlobal {
             planes,
             n,
         );
-        let gc = aggregate_backward(&cost, &g, planes, h, w, self.0);
+        let gc = aggregate_backward(&cost, &g, planes, h, w, &self.0);
         Ok(Some(Tensor::from_vec(
             to_plane_major(&gc, planes, n),
             (planes, h, w),
@@ -283,14 +330,11 @@ impl CustomOp1 for SemiGlobal {
 /// The aggregation of logits (D, h, w) -> aggregated logits (D, h, w): minus the mean over the 8 paths of the
 /// SGM path costs L_r(p, d) = C(p, d) + min(L_r(p-r, d), L_r(p-r, d±1) + p1, min_k L_r(p-r, k) + p2)
 /// - min_k L_r(p-r, k), with C = -log softmax(logits) per pixel. Differentiable, so training sees it too.
-pub fn semi_global_logits_tensor(
-    logits: &Tensor,
-    pen: SgmPenalties,
-) -> candle_core::Result<Tensor> {
+pub fn semi_global_logits_tensor(logits: &Tensor, agg: Aggregation) -> candle_core::Result<Tensor> {
     let cost = candle_nn::ops::log_softmax(logits, 0)?
         .neg()?
         .contiguous()?;
-    cost.apply_op1(SemiGlobal(pen))?.neg()
+    cost.apply_op1(SemiGlobal(agg))?.neg()
 }
 
 #[cfg(test)]
@@ -328,7 +372,17 @@ mod tests {
                 }
             }
         }
-        let out = semi_global_logits(&logits, planes, h, w, SgmPenalties { p1: 0.2, p2: 1.0 });
+        let out = semi_global_logits(
+            &logits,
+            planes,
+            h,
+            w,
+            &Aggregation::constant(SgmPenalties {
+                p1: 0.2,
+                p2: 1.0,
+                edge: 0.0,
+            }),
+        );
         for p in 0..n {
             assert_eq!(argmax_at(&out, planes, n, p), 5, "pixel {p}");
         }
@@ -343,11 +397,18 @@ mod tests {
         use rand::{Rng, SeedableRng};
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
         let logits: Vec<f32> = (0..n).map(|_| rng.random_range(0.0..3.0)).collect();
-        let pen = SgmPenalties { p1: 0.3, p2: 1.1 };
-        let host = semi_global_logits(&logits, planes, h, w, pen);
+        // Guided p2 from a random 3-channel guide image, so both penalty paths are exercised.
+        let guide: Vec<f32> = (0..3 * h * w).map(|_| rng.random_range(0.0..1.0)).collect();
+        let pen = SgmPenalties {
+            p1: 0.3,
+            p2: 1.1,
+            edge: 0.2,
+        };
+        let agg = || Aggregation::guided(pen, guide.clone(), 3);
+        let host = semi_global_logits(&logits, planes, h, w, &agg());
         let dev = Device::Cpu;
         let x = Var::from_vec(logits.clone(), (planes, h, w), &dev).unwrap();
-        let y = semi_global_logits_tensor(x.as_tensor(), pen).unwrap();
+        let y = semi_global_logits_tensor(x.as_tensor(), agg()).unwrap();
         let yv = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         for (a, b) in host.iter().zip(&yv) {
             assert!((a - b).abs() < 1e-4, "{a} vs {b}");
@@ -365,7 +426,7 @@ mod tests {
             .to_vec1::<f32>()
             .unwrap();
         let f = |v: &[f32]| -> f64 {
-            semi_global_logits(v, planes, h, w, pen)
+            semi_global_logits(v, planes, h, w, &agg())
                 .iter()
                 .zip(&weights)
                 .map(|(a, b)| *a as f64 * *b as f64)
@@ -397,6 +458,24 @@ mod tests {
     }
 
     #[test]
+    fn guided_p2_is_lower_across_colour_edges() {
+        let pen = SgmPenalties {
+            p1: 0.5,
+            p2: 8.0,
+            edge: 0.1,
+        };
+        // 1 x 3 image, one channel: 0, 0, 1 (an edge between pixels 1 and 2).
+        let agg = Aggregation::guided(pen, vec![0.0, 0.0, 1.0], 1);
+        assert_eq!(agg.p2(1, 0, 3), 8.0);
+        assert!((agg.p2(2, 1, 3) - 8.0 / 11.0).abs() < 1e-6);
+        // Never under p1.
+        let strong =
+            Aggregation::guided(SgmPenalties { edge: 0.001, ..pen }, vec![0.0, 0.0, 1.0], 1);
+        assert_eq!(strong.p2(2, 1, 3), 0.5);
+        assert_eq!(Aggregation::constant(pen).p2(2, 1, 3), 8.0);
+    }
+
+    #[test]
     fn a_confident_pixel_keeps_its_own_plane() {
         // A single row: the left half sure of plane 2, the right half sure of plane 9 (a depth edge).
         let (planes, h, w) = (12, 1, 20);
@@ -408,7 +487,17 @@ mod tests {
                 logits[d * n + x] = px[d];
             }
         }
-        let out = semi_global_logits(&logits, planes, h, w, SgmPenalties { p1: 0.2, p2: 1.0 });
+        let out = semi_global_logits(
+            &logits,
+            planes,
+            h,
+            w,
+            &Aggregation::constant(SgmPenalties {
+                p1: 0.2,
+                p2: 1.0,
+                edge: 0.0,
+            }),
+        );
         for x in 0..w {
             assert_eq!(argmax_at(&out, planes, n, x), if x < 10 { 2 } else { 9 });
         }

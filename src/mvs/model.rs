@@ -1,7 +1,7 @@
 //! The whole network: features, the two-stage cascade, regression, refinement; its hyper-parameters
 //! (`[depth]` in pipeline.toml) and its weights files (safetensors with the architecture in the metadata).
 
-use super::aggregate::{semi_global_logits_tensor, SgmPenalties};
+use super::aggregate::{semi_global_logits_tensor, Aggregation, SgmPenalties};
 use super::complete::CompleteConfig;
 use super::features::FeatureNet;
 use super::refine::{gauss_newton_step, gauss_newton_step_tensor, GnParams};
@@ -77,6 +77,8 @@ pub struct DepthConfig {
     /// step between neighbours and for a larger one, in nats; both 0 turn it off.
     pub sgm_p1: f64,
     pub sgm_p2: f64,
+    /// Colour difference scale of the image-guided p2 (`SgmPenalties::edge`; 0 = constant p2).
+    pub sgm_edge: f64,
     /// Dense completion of depth maps (`[depth.complete]`; used by `eval-depth` and `infer --complete`).
     pub complete: CompleteConfig,
 }
@@ -94,6 +96,7 @@ impl Default for DepthConfig {
             max_dim: 0,
             sgm_p1: 4.0,
             sgm_p2: 32.0,
+            sgm_edge: 0.0,
             complete: CompleteConfig::default(),
         }
     }
@@ -127,8 +130,8 @@ impl DepthConfig {
                     .into(),
             );
         }
-        if !(self.sgm_p1 >= 0.0 && self.sgm_p2 >= self.sgm_p1) {
-            return Err("depth: need 0 <= sgm_p1 <= sgm_p2".into());
+        if !(self.sgm_p1 >= 0.0 && self.sgm_p2 >= self.sgm_p1 && self.sgm_edge >= 0.0) {
+            return Err("depth: need 0 <= sgm_p1 <= sgm_p2 and sgm_edge >= 0".into());
         }
         self.complete.validate()
     }
@@ -138,6 +141,7 @@ impl DepthConfig {
         (self.sgm_p2 > 0.0).then_some(SgmPenalties {
             p1: self.sgm_p1 as f32,
             p2: self.sgm_p2 as f32,
+            edge: self.sgm_edge as f32,
         })
     }
 }
@@ -259,7 +263,7 @@ impl MsderNet {
         hyps: &Tensor,
         warps: &[ViewWarp],
         train: bool,
-        sgm: Option<SgmPenalties>,
+        sgm: Option<Aggregation>,
     ) -> candle_core::Result<(Tensor, Tensor)> {
         let (d, h, w) = hyps.dims3()?;
         let c = f_ref.dim(0)?;
@@ -280,12 +284,38 @@ impl MsderNet {
             reg.combine(&Tensor::cat(&sp, 0)?, &Tensor::cat(&red, 0)?)?
         };
         let logits = match sgm {
-            Some(pen) => semi_global_logits_tensor(&logits, pen)?,
+            Some(agg) => semi_global_logits_tensor(&logits, agg)?,
             None => logits,
         };
         let prob = probabilities(&logits)?;
         let depth = expected_depth(&prob, hyps)?;
         Ok((prob, depth))
+    }
+
+    /// The stage-1 aggregation for this batch: None when off; guided by the reference image averaged over 4x4
+    /// blocks (the stage-1 resolution) when `sgm_edge` > 0.
+    fn aggregation(
+        &self,
+        cfg: &DepthConfig,
+        images: &Tensor,
+        (h, w): (usize, usize),
+    ) -> candle_core::Result<Option<Aggregation>> {
+        let Some(pen) = cfg.sgm() else {
+            return Ok(None);
+        };
+        if pen.edge <= 0.0 {
+            return Ok(Some(Aggregation::constant(pen)));
+        }
+        let guide = images.narrow(0, 0, 1)?.detach().avg_pool2d(4)?;
+        let c = guide.dim(1)?;
+        if guide.dims4()? != (1, c, h, w) {
+            candle_core::bail!(
+                "guide image {:?} does not match the stage-1 size {h}x{w}",
+                guide.dims()
+            );
+        }
+        let data = guide.flatten_all()?.to_vec1::<f32>()?;
+        Ok(Some(Aggregation::guided(pen, data, c)))
     }
 
     /// Runs the cascade and the refinement. `train` keeps the graph for backpropagation (whole batch at once,
@@ -351,7 +381,7 @@ impl MsderNet {
             &hyps1,
             &warps1,
             train,
-            cfg.sgm(),
+            self.aggregation(cfg, &batch.images, (h, w))?,
         )?;
         // Stage 2: planes around the upsampled, detached stage-1 depth.
         let d1_host = depth1.detach().flatten_all()?.to_vec1::<f32>()?;
