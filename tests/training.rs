@@ -250,6 +250,9 @@ fn folder_data_in_both_layouts_trains() {
             Some("3")
         );
         assert!(w.metadata["msder.train.data"].contains(&data.display().to_string()));
+        let depth: msder::mvs::DepthConfig =
+            serde_json::from_str(&w.metadata["msder.train.depth_config"]).unwrap();
+        assert_eq!(depth, cfg);
     }
 }
 

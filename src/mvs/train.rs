@@ -442,6 +442,11 @@ pub fn train(
         "msder.train.options".into(),
         serde_json::to_string(opts).unwrap_or_default(),
     );
+    // The [depth] settings the run trained with (the stage-1 aggregation is part of the trained forward pass).
+    meta.insert(
+        "msder.train.depth_config".into(),
+        serde_json::to_string(cfg).unwrap_or_default(),
+    );
     let val: Vec<Sample> = (0..opts.validation_samples)
         .filter_map(|i| {
             synthetic_sample(
