@@ -331,10 +331,13 @@ impl CustomOp1 for SemiGlobal {
 /// SGM path costs L_r(p, d) = C(p, d) + min(L_r(p-r, d), L_r(p-r, d±1) + p1, min_k L_r(p-r, k) + p2)
 /// - min_k L_r(p-r, k), with C = -log softmax(logits) per pixel. Differentiable, so training sees it too.
 pub fn semi_global_logits_tensor(logits: &Tensor, agg: Aggregation) -> candle_core::Result<Tensor> {
+    // The op runs on the host (as the variance cost does): on a GPU the costs go there and back.
+    let dev = logits.device().clone();
     let cost = candle_nn::ops::log_softmax(logits, 0)?
         .neg()?
+        .to_device(&candle_core::Device::Cpu)?
         .contiguous()?;
-    cost.apply_op1(SemiGlobal(agg))?.neg()
+    cost.apply_op1(SemiGlobal(agg))?.to_device(&dev)?.neg()
 }
 
 #[cfg(test)]
