@@ -114,11 +114,12 @@ pub fn bench_infer(
     views: usize,
     runs: usize,
     max_dim: u32,
+    depth: &crate::mvs::DepthConfig,
 ) -> Result<serde_json::Value> {
     let cfg = crate::mvs::DepthConfig {
         num_views: views,
         max_dim,
-        ..Default::default()
+        ..depth.clone()
     };
     let net = crate::mvs::model::Weights::random(&cfg.architecture, 0)?.network(&Device::Cpu)?;
     let pairs = crate::select::select_views(scene, &crate::select::SelectConfig::default())?.pairs;

@@ -248,6 +248,9 @@ enum BenchKind {
         runs: usize,
         #[arg(long, default_value_t = 0)]
         max_dim: u32,
+        /// pipeline.toml whose [depth] settings to use (e.g. to time the stage-1 aggregation off).
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// candle's conv2d against ours on the network's conv shapes (and the 48x32x128x160 shape).
     Conv {
@@ -983,7 +986,9 @@ pub fn run() -> Result<()> {
                 view,
                 runs,
                 max_dim,
+                config,
             } => {
+                let cfg = PipelineConfig::load_or_default(config.as_deref())?;
                 let tmp = tempdir_path("bench");
                 let root = match scene {
                     Some(s) => s,
@@ -1003,7 +1008,8 @@ pub fn run() -> Result<()> {
                     }
                 };
                 let loaded = Scene::load(&root)?;
-                let row = msder::bench::bench_infer(&loaded, view, views, runs, max_dim)?;
+                let row =
+                    msder::bench::bench_infer(&loaded, view, views, runs, max_dim, &cfg.depth)?;
                 let _ = std::fs::remove_dir_all(&tmp);
                 println!("{row}");
                 Ok(())

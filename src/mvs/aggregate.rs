@@ -117,16 +117,39 @@ fn aggregate_pixel_major(
     agg: &Aggregation,
 ) -> Vec<f32> {
     let scale = 1.0 / PATHS.len() as f32;
-    let mut total = vec![0f32; cost.len()];
-    let mut path = vec![0f32; cost.len()];
-    for &(dx, dy) in &PATHS {
-        aggregate_path(cost, &mut path, planes, h, w, dx, dy, agg);
-        total
-            .iter_mut()
-            .zip(&path)
-            .for_each(|(t, l)| *t += l * scale);
-    }
-    total
+    over_path_halves(cost.len(), |paths, total| {
+        let mut path = vec![0f32; cost.len()];
+        for &(dx, dy) in paths {
+            aggregate_path(cost, &mut path, planes, h, w, dx, dy, agg);
+            total
+                .iter_mut()
+                .zip(&path)
+                .for_each(|(t, l)| *t += l * scale);
+        }
+    })
+}
+
+/// Runs `work` on the first and the second half of the paths in parallel, each adding into its own buffer of
+/// `len` zeros, and returns their sum: two threads, and the same sums in the same order on every run.
+fn over_path_halves(
+    len: usize,
+    work: impl Fn(&[(isize, isize)], &mut Vec<f32>) + Sync,
+) -> Vec<f32> {
+    let (a, b) = PATHS.split_at(PATHS.len() / 2);
+    let (mut first, second) = rayon::join(
+        || {
+            let mut t = vec![0f32; len];
+            work(a, &mut t);
+            t
+        },
+        || {
+            let mut t = vec![0f32; len];
+            work(b, &mut t);
+            t
+        },
+    );
+    first.iter_mut().zip(&second).for_each(|(x, y)| *x += y);
+    first
 }
 
 /// Pixels in an order where p - r comes before p.
@@ -227,38 +250,38 @@ fn aggregate_backward(
     agg: &Aggregation,
 ) -> Vec<f32> {
     let scale = 1.0 / PATHS.len() as f32;
-    let mut gcost = vec![0f32; cost.len()];
-    let mut path = vec![0f32; cost.len()];
-    let mut gpath = vec![0f32; cost.len()];
-    for &(dx, dy) in &PATHS {
-        aggregate_path(cost, &mut path, planes, h, w, dx, dy, agg);
-        gpath
-            .iter_mut()
-            .zip(grad)
-            .for_each(|(g, &s)| *g = s * scale);
-        let order: Vec<(usize, usize)> = visiting_order(h, w, dx, dy).collect();
-        for &(x, y) in order.iter().rev() {
-            let p = y * w + x;
-            for d in 0..planes {
-                gcost[p * planes + d] += gpath[p * planes + d];
+    over_path_halves(cost.len(), |paths, gcost| {
+        let mut path = vec![0f32; cost.len()];
+        let mut gpath = vec![0f32; cost.len()];
+        for &(dx, dy) in paths {
+            aggregate_path(cost, &mut path, planes, h, w, dx, dy, agg);
+            gpath
+                .iter_mut()
+                .zip(grad)
+                .for_each(|(g, &s)| *g = s * scale);
+            let order: Vec<(usize, usize)> = visiting_order(h, w, dx, dy).collect();
+            for &(x, y) in order.iter().rev() {
+                let p = y * w + x;
+                for d in 0..planes {
+                    gcost[p * planes + d] += gpath[p * planes + d];
+                }
+                let Some(q) = predecessor(x, y, h, w, dx, dy) else {
+                    continue;
+                };
+                let (lo, hi) = (q * planes, (q + 1) * planes);
+                let kmin = argmin(&path[lo..hi]);
+                let (p1, p2) = (agg.pen.p1, agg.p2(p, q, h * w));
+                let mut sum = 0f32;
+                for d in 0..planes {
+                    let g = gpath[p * planes + d];
+                    sum += g;
+                    let (from, _) = best_predecessor(&path[lo..hi], d, kmin, p1, p2);
+                    gpath[lo + from] += g;
+                }
+                gpath[lo + kmin] -= sum;
             }
-            let Some(q) = predecessor(x, y, h, w, dx, dy) else {
-                continue;
-            };
-            let (lo, hi) = (q * planes, (q + 1) * planes);
-            let kmin = argmin(&path[lo..hi]);
-            let (p1, p2) = (agg.pen.p1, agg.p2(p, q, h * w));
-            let mut sum = 0f32;
-            for d in 0..planes {
-                let g = gpath[p * planes + d];
-                sum += g;
-                let (from, _) = best_predecessor(&path[lo..hi], d, kmin, p1, p2);
-                gpath[lo + from] += g;
-            }
-            gpath[lo + kmin] -= sum;
         }
-    }
-    gcost
+    })
 }
 
 /// The aggregation as a differentiable op on costs (D, h, w), plane-major: returns the path mean (D, h, w)
