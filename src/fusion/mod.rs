@@ -132,36 +132,7 @@ impl<'a> MapCache<'a> {
     fn load(&self, v: usize) -> Result<ViewMaps> {
         self.loads
             .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let path = depth_path(&self.run, v);
-        if !path.is_file() {
-            return Err(Error::format(
-                &path,
-                format!("depth map of view {v} is missing (run `msder infer` for it first)"),
-            ));
-        }
-        let depth = read_pfm(&path)?;
-        if depth.channels != 1 {
-            return Err(Error::format(&path, "depth map must have one channel"));
-        }
-        let view = &self.scene.views[v];
-        let cam = &view.camera;
-        // A map at another resolution than the image must keep its aspect ratio (max-dim downsizing does).
-        let sx = depth.width as f64 / cam.width as f64;
-        let sy = depth.height as f64 / cam.height as f64;
-        if (sx - sy).abs() > 0.02 * sx.max(sy) {
-            return Err(Error::format(
-                &path,
-                format!(
-                    "depth map is {}x{} but image {} is {}x{}: aspect ratios differ",
-                    depth.width,
-                    depth.height,
-                    view.image_path.display(),
-                    cam.width,
-                    cam.height
-                ),
-            ));
-        }
-        let camera = cam.scaled(depth.width as u32, depth.height as u32);
+        let (depth, camera) = read_depth_map(self.scene, &self.run, v)?;
         let img = self.scene.load_image(v)?;
         let img = if (img.width(), img.height()) != (depth.width as u32, depth.height as u32) {
             image::imageops::resize(
@@ -179,6 +150,42 @@ impl<'a> MapCache<'a> {
             camera,
         })
     }
+}
+
+/// View `v`'s depth map in a run folder (one channel, the aspect ratio of its image) and the camera at the map's
+/// resolution; a missing map is an error that says to infer it.
+pub fn read_depth_map(scene: &Scene, run: &Path, v: usize) -> Result<(FloatImage, Camera)> {
+    let path = depth_path(run, v);
+    if !path.is_file() {
+        return Err(Error::format(
+            &path,
+            format!("depth map of view {v} is missing (run `msder infer` for it first)"),
+        ));
+    }
+    let depth = read_pfm(&path)?;
+    if depth.channels != 1 {
+        return Err(Error::format(&path, "depth map must have one channel"));
+    }
+    let view = &scene.views[v];
+    let cam = &view.camera;
+    // A map at another resolution than the image must keep its aspect ratio (max-dim downsizing does).
+    let sx = depth.width as f64 / cam.width as f64;
+    let sy = depth.height as f64 / cam.height as f64;
+    if (sx - sy).abs() > 0.02 * sx.max(sy) {
+        return Err(Error::format(
+            &path,
+            format!(
+                "depth map is {}x{} but image {} is {}x{}: aspect ratios differ",
+                depth.width,
+                depth.height,
+                view.image_path.display(),
+                cam.width,
+                cam.height
+            ),
+        ));
+    }
+    let camera = cam.scaled(depth.width as u32, depth.height as u32);
+    Ok((depth, camera))
 }
 
 /// Per-view fusion statistics.

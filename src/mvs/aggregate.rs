@@ -6,6 +6,8 @@
 //! depth of the textured edges into such regions; where the network is already sure, the aggregation leaves its
 //! minimum where it is.
 
+use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
+
 /// SGM penalties in nats of the per-pixel cost: `p1` for a step of one plane between neighbours, `p2` for larger
 /// steps. Both zero turn the aggregation off.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -59,8 +61,6 @@ impl Aggregation {
     }
 }
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
-
 /// The 8 path directions (dx, dy).
 const PATHS: [(isize, isize); 8] = [
     (1, 0),
@@ -72,41 +72,6 @@ const PATHS: [(isize, isize); 8] = [
     (1, -1),
     (-1, 1),
 ];
-
-/// Aggregates logits (D, h, w), plane-major, and returns new logits of the same layout: minus the mean over
-/// the 8 paths of the SGM path costs L_r(p, d) = C(p, d) + min(L_r(p-r, d), L_r(p-r, d±1) + p1,
-/// min_k L_r(p-r, k) + p2) - min_k L_r(p-r, k), with C = -log softmax(logits) per pixel. A host-side reference
-/// for the tests of the op the network uses (`semi_global_logits_tensor`).
-#[cfg(test)]
-fn semi_global_logits(
-    logits: &[f32],
-    planes: usize,
-    h: usize,
-    w: usize,
-    agg: &Aggregation,
-) -> Vec<f32> {
-    let n = h * w;
-    assert_eq!(logits.len(), planes * n, "logits must be (D, h, w)");
-    let mut cost = vec![0f32; n * planes];
-    for p in 0..n {
-        let row = &mut cost[p * planes..(p + 1) * planes];
-        let mut max = f32::NEG_INFINITY;
-        for (d, c) in row.iter_mut().enumerate() {
-            *c = logits[d * n + p];
-            max = max.max(*c);
-        }
-        let lse = max + row.iter().map(|&c| (c - max).exp()).sum::<f32>().ln();
-        row.iter_mut().for_each(|c| *c = lse - *c);
-    }
-    let total = aggregate_pixel_major(&cost, planes, h, w, agg);
-    let mut out = vec![0f32; planes * n];
-    for p in 0..n {
-        for d in 0..planes {
-            out[d * n + p] = -total[p * planes + d];
-        }
-    }
-    out
-}
 
 /// Mean over the 8 paths of L_r, costs and result pixel-major (C[p * D + d]).
 fn aggregate_pixel_major(
@@ -377,6 +342,40 @@ mod tests {
             .collect()
     }
 
+    /// Host-side reference of `semi_global_logits_tensor`: logits (D, h, w) -> minus the path mean of the costs
+    /// -log softmax(logits), computed without candle.
+    fn semi_global_logits(
+        logits: &[f32],
+        planes: usize,
+        h: usize,
+        w: usize,
+        agg: &Aggregation,
+    ) -> Vec<f32> {
+        let n = h * w;
+        assert_eq!(logits.len(), planes * n, "logits must be (D, h, w)");
+        let mut cost = to_pixel_major(logits, planes, n);
+        for row in cost.chunks_mut(planes) {
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let lse = max + row.iter().map(|&c| (c - max).exp()).sum::<f32>().ln();
+            row.iter_mut().for_each(|c| *c = lse - *c);
+        }
+        let total = aggregate_pixel_major(&cost, planes, h, w, agg);
+        to_plane_major(&total, planes, n)
+            .iter()
+            .map(|t| -t)
+            .collect()
+    }
+
+    /// The host reference with constant penalties p1 = 0.2, p2 = 1.
+    fn constant_aggregation(logits: &[f32], planes: usize, h: usize, w: usize) -> Vec<f32> {
+        let pen = SgmPenalties {
+            p1: 0.2,
+            p2: 1.0,
+            edge: 0.0,
+        };
+        semi_global_logits(logits, planes, h, w, &Aggregation::constant(pen))
+    }
+
     fn argmax_at(logits: &[f32], planes: usize, n: usize, p: usize) -> usize {
         (0..planes)
             .max_by(|&a, &b| logits[a * n + p].total_cmp(&logits[b * n + p]))
@@ -398,17 +397,7 @@ mod tests {
                 }
             }
         }
-        let out = semi_global_logits(
-            &logits,
-            planes,
-            h,
-            w,
-            &Aggregation::constant(SgmPenalties {
-                p1: 0.2,
-                p2: 1.0,
-                edge: 0.0,
-            }),
-        );
+        let out = constant_aggregation(&logits, planes, h, w);
         for p in 0..n {
             assert_eq!(argmax_at(&out, planes, n, p), 5, "pixel {p}");
         }
@@ -513,17 +502,7 @@ mod tests {
                 logits[d * n + x] = px[d];
             }
         }
-        let out = semi_global_logits(
-            &logits,
-            planes,
-            h,
-            w,
-            &Aggregation::constant(SgmPenalties {
-                p1: 0.2,
-                p2: 1.0,
-                edge: 0.0,
-            }),
-        );
+        let out = constant_aggregation(&logits, planes, h, w);
         for x in 0..w {
             assert_eq!(argmax_at(&out, planes, n, x), if x < 10 { 2 } else { 9 });
         }

@@ -10,7 +10,7 @@
 
 use crate::camera::Camera;
 use crate::error::{Error, Result};
-use crate::fusion::{confidence_path, depth_path, map_camera};
+use crate::fusion::{confidence_path, depth_path, read_depth_map};
 use crate::io::{read_pfm, write_pfm, FloatImage};
 use crate::scene::{Scene, ViewPairs};
 use serde::{Deserialize, Serialize};
@@ -208,13 +208,13 @@ pub fn complete_run(
 ) -> Result<usize> {
     let mut written = 0;
     for &v in views {
-        let dp = depth_path(run, v);
-        let depth = read_pfm(&dp)?;
-        let conf = read_pfm(&confidence_path(run, v))?;
-        if (conf.width, conf.height) != (depth.width, depth.height) {
+        let (depth, camera) = read_depth_map(scene, run, v)?;
+        let cp = confidence_path(run, v);
+        let conf = read_pfm(&cp)?;
+        if (conf.width, conf.height, conf.channels) != (depth.width, depth.height, 1) {
             return Err(Error::format(
-                confidence_path(run, v),
-                "confidence map size differs from the depth map's",
+                cp,
+                "confidence map must be one channel of the depth map's size",
             ));
         }
         let mut maps = Vec::new();
@@ -227,19 +227,17 @@ pub fn complete_run(
             if maps.len() == max_sources {
                 break;
             }
-            let sp = depth_path(run, s);
-            if sp.exists() {
-                let m = read_pfm(&sp)?;
-                maps.push((map_camera(scene, s, &m), m));
+            if depth_path(run, s).exists() {
+                let (m, c) = read_depth_map(scene, run, s)?;
+                maps.push((c, m));
             }
         }
         if maps.is_empty() {
             return Err(Error::format(
-                &dp,
+                depth_path(run, v),
                 "no source view of this view has a depth map in the run to complete it with (infer them first)",
             ));
         }
-        let camera = map_camera(scene, v, &depth);
         let sources: Vec<DepthView> = maps
             .iter()
             .map(|(c, m)| DepthView {

@@ -295,7 +295,6 @@ impl MsderNet {
     /// The stage-1 aggregation for this batch: None when off; guided by the reference image averaged over 4x4
     /// blocks (the stage-1 resolution) when `sgm_edge` > 0.
     fn aggregation(
-        &self,
         cfg: &DepthConfig,
         images: &Tensor,
         (h, w): (usize, usize),
@@ -381,7 +380,7 @@ impl MsderNet {
             &hyps1,
             &warps1,
             train,
-            self.aggregation(cfg, &batch.images, (h, w))?,
+            Self::aggregation(cfg, &batch.images, (h, w))?,
         )?;
         // Stage 2: planes around the upsampled, detached stage-1 depth.
         let d1_host = depth1.detach().flatten_all()?.to_vec1::<f32>()?;
