@@ -356,3 +356,58 @@ fn dtu_scan65_full_resolution_with_random_weights() {
     assert_eq!((r.width, r.height, r.sources.len()), (1600, 1200, 4));
     assert!(r.depth.iter().all(|d| d.is_finite()));
 }
+
+/// With random weights the learned costs carry no information, so a large census weight alone must bring the
+/// stage-1 depth of a textured stereo pair close to the ground truth (a wrong sign or a misplaced warp would
+/// drive it away).
+#[test]
+fn census_cost_steers_random_weights_to_the_true_depth() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("s");
+    let opts = msder::synth::SynthOptions {
+        preset: Preset::Stereo,
+        views: 2,
+        width: 320,
+        height: 256,
+        seed: 23,
+        gt_spacing: 4.0,
+        lighting_jitter: 1.0,
+        ..Default::default()
+    };
+    msder::synth::write_scene(&opts, &root).unwrap();
+    let scene = Scene::load(&root).unwrap();
+    let gt = read_pfm(&root.join("gt_depth/00000000.pfm")).unwrap();
+    let range = scene.views[0].depth_range.clone().unwrap();
+    let net = Weights::random(&Architecture::default(), 1)
+        .unwrap()
+        .network(&Device::Cpu)
+        .unwrap();
+    let median_rel = |census_weight: f64| {
+        let cfg = DepthConfig {
+            num_views: 2,
+            census_weight,
+            ..Default::default()
+        };
+        let r = infer_view(&scene, &net, &cfg, 0, &[1], &Device::Cpu).unwrap();
+        // Stage 1 (at a quarter of the size, against the GT at each block's centre): stage 2 and the refinement
+        // with random weights move the depth by up to an interval on their own.
+        let s1 = &r.stage1;
+        let mut rel = Vec::new();
+        for y in 0..s1.height {
+            for x in 0..s1.width {
+                let g = gt.data[(4 * y + 2) * gt.width + 4 * x + 2] as f64;
+                if g >= range.min && g <= range.max {
+                    rel.push((s1.data[y * s1.width + x] as f64 - g).abs() / g);
+                }
+            }
+        }
+        rel.sort_by(f64::total_cmp);
+        rel[rel.len() / 2]
+    };
+    let (without, with) = (median_rel(0.0), median_rel(128.0));
+    println!(
+        "random weights: median relative depth error {without:.4} without census, {with:.4} with"
+    );
+    assert!(with < 0.015, "{with}");
+    assert!(with < 0.1 * without, "{with} vs {without}");
+}

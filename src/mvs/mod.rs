@@ -3,6 +3,7 @@
 //! parameter-free Gauss-Newton refinement.
 
 pub mod aggregate;
+pub mod census;
 pub mod complete;
 pub mod conv;
 pub mod data;

@@ -2,6 +2,7 @@
 //! (`[depth]` in pipeline.toml) and its weights files (safetensors with the architecture in the metadata).
 
 use super::aggregate::{semi_global_logits_tensor, Aggregation, SgmPenalties};
+use super::census;
 use super::complete::CompleteConfig;
 use super::features::FeatureNet;
 use super::refine::{gauss_newton_step, gauss_newton_step_tensor, GnParams};
@@ -79,6 +80,9 @@ pub struct DepthConfig {
     pub sgm_p2: f64,
     /// Colour difference scale of the image-guided p2 (`SgmPenalties::edge`; 0 = constant p2).
     pub sgm_edge: f64,
+    /// Weight in nats of the stage-1 census cost (`census`: share of differing census bits, 0..1) added to the
+    /// learned costs before the aggregation; 0 = off.
+    pub census_weight: f64,
     /// Dense completion of depth maps (`[depth.complete]`; used by `eval-depth` and `infer --complete`).
     pub complete: CompleteConfig,
 }
@@ -97,6 +101,7 @@ impl Default for DepthConfig {
             sgm_p1: 4.0,
             sgm_p2: 32.0,
             sgm_edge: 0.0,
+            census_weight: 128.0,
             complete: CompleteConfig::default(),
         }
     }
@@ -132,6 +137,9 @@ impl DepthConfig {
         }
         if !(self.sgm_p1 >= 0.0 && self.sgm_p2 >= self.sgm_p1 && self.sgm_edge >= 0.0) {
             return Err("depth: need 0 <= sgm_p1 <= sgm_p2 and sgm_edge >= 0".into());
+        }
+        if !(self.census_weight >= 0.0 && self.census_weight.is_finite()) {
+            return Err("depth.census_weight must be >= 0".into());
         }
         self.complete.validate()
     }
@@ -264,6 +272,7 @@ impl MsderNet {
         warps: &[ViewWarp],
         train: bool,
         sgm: Option<Aggregation>,
+        extra_cost: Option<Tensor>,
     ) -> candle_core::Result<(Tensor, Tensor)> {
         let (d, h, w) = hyps.dims3()?;
         let c = f_ref.dim(0)?;
@@ -282,6 +291,10 @@ impl MsderNet {
                 start += n;
             }
             reg.combine(&Tensor::cat(&sp, 0)?, &Tensor::cat(&red, 0)?)?
+        };
+        let logits = match extra_cost {
+            Some(c) => (logits - c)?,
+            None => logits,
         };
         let logits = match sgm {
             Some(agg) => semi_global_logits_tensor(&logits, agg)?,
@@ -361,6 +374,21 @@ impl MsderNet {
             })
             .collect();
         let interval1 = (hi - lo) / (d1 - 1) as f64;
+        let census = if cfg.census_weight > 0.0 {
+            let host = batch.images.detach().flatten_all()?.to_vec1::<f32>()?;
+            let c = batch.images.dim(1)?;
+            let views: Vec<Vec<&[f32]>> = (0..v)
+                .map(|i| census::view_channels(&host, i, c, hh * ww))
+                .collect();
+            let warps_full: Vec<ViewWarp> = batch.cameras[1..]
+                .iter()
+                .map(|c| ViewWarp::new(&batch.cameras[0], c))
+                .collect();
+            let cost = census::census_cost(&views, (hh, ww), &warps_full, &planes);
+            Some((Tensor::from_vec(cost, (d1, h, w), &dev)? * cfg.census_weight)?)
+        } else {
+            None
+        };
         let hyps1 = Tensor::from_vec(planes, (d1, 1, 1), &dev)?
             .broadcast_as((d1, h, w))?
             .contiguous()?;
@@ -381,6 +409,7 @@ impl MsderNet {
             &warps1,
             train,
             Self::aggregation(cfg, &batch.images, (h, w))?,
+            census,
         )?;
         // Stage 2: planes around the upsampled, detached stage-1 depth.
         let d1_host = depth1.detach().flatten_all()?.to_vec1::<f32>()?;
@@ -401,8 +430,9 @@ impl MsderNet {
             .collect();
         let f2_ref = f2.get(0)?;
         let f2_src = f2.narrow(0, 1, v - 1)?;
-        let (prob2, depth2) =
-            self.stage(&self.reg2, &f2_ref, &f2_src, &hyps2, &warps2, train, None)?;
+        let (prob2, depth2) = self.stage(
+            &self.reg2, &f2_ref, &f2_src, &hyps2, &warps2, train, None, None,
+        )?;
         // Gauss-Newton refinement on the full-resolution features.
         let params = GnParams {
             eps: cfg.gn_eps as f32,
