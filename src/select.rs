@@ -28,8 +28,11 @@ pub struct SelectConfig {
     /// Geometric score: pixel grid (columns; rows follow the aspect ratio) and depths per pixel.
     pub grid_columns: usize,
     pub grid_depths: usize,
-    /// Baselines shorter than this fraction of the reference's mean scene depth count as no baseline.
-    pub min_baseline_ratio: f64,
+    /// A pair whose largest disparity (at the near end of the reference's depth range) is under this many pixels
+    /// has no baseline (duplicate poses, nearly coincident cameras). In pixels rather than a share of the depth,
+    /// so that narrow-baseline stereo pairs with a deep range (Middlebury 2003: 0.8% of the mean depth, up to
+    /// 45 px of disparity) still pair.
+    pub min_disparity_px: f64,
     /// Estimate every view's depth range from sparse points even when the cam files give one.
     pub estimate_range: bool,
     /// Margin added on both sides of an estimated range (fraction of its span).
@@ -47,7 +50,7 @@ impl Default for SelectConfig {
             sigma_above: 10.0,
             grid_columns: 32,
             grid_depths: 6,
-            min_baseline_ratio: 0.01,
+            min_disparity_px: 2.0,
             estimate_range: false,
             range_margin: 0.1,
             plane_step_px: 1.0,
@@ -65,6 +68,9 @@ impl SelectConfig {
         }
         if self.grid_columns < 2 || self.grid_depths < 1 {
             return Err("select.grid_columns must be >= 2 and select.grid_depths >= 1".into());
+        }
+        if !(self.min_disparity_px >= 0.0) {
+            return Err("select.min_disparity_px must be >= 0".into());
         }
         Ok(())
     }
@@ -120,8 +126,9 @@ fn check_cameras(scene: &Scene) -> Result<()> {
     Ok(())
 }
 
-fn has_baseline(a: &Camera, b: &Camera, scene_depth: f64, cfg: &SelectConfig) -> bool {
-    (a.center() - b.center()).norm() > cfg.min_baseline_ratio * scene_depth
+fn has_baseline(a: &Camera, b: &Camera, near_depth: f64, cfg: &SelectConfig) -> bool {
+    let focal = 0.5 * (a.k[(0, 0)] + a.k[(1, 1)]);
+    focal * (a.center() - b.center()).norm() >= cfg.min_disparity_px * near_depth
 }
 
 /// Keeps the best `n` positive scores, highest first (ties by view index).
@@ -155,7 +162,7 @@ pub fn select_from_sparse(
     }
     (0..n)
         .map(|i| {
-            let depth = mean_depth(&scene.views[i].camera, scene.views[i].depth_range.as_ref());
+            let depth = near_depth(&scene.views[i].camera, scene.views[i].depth_range.as_ref());
             let cand = (0..n)
                 .filter(|&j| {
                     j != i
@@ -171,9 +178,9 @@ pub fn select_from_sparse(
         .collect()
 }
 
-fn mean_depth(cam: &Camera, range: Option<&DepthRange>) -> f64 {
+fn near_depth(cam: &Camera, range: Option<&DepthRange>) -> f64 {
     match range {
-        Some(r) => 0.5 * (r.min + r.max),
+        Some(r) => r.min,
         // Without a range, the camera's distance to the world origin is the best scale we have.
         None => cam.center().norm().max(1e-9),
     }
@@ -198,7 +205,7 @@ pub fn select_geometric(
             })?;
             let samples = frustum_samples(&rv.camera, range, cfg);
             let ci = rv.camera.center();
-            let depth = 0.5 * (range.min + range.max);
+            let depth = range.min;
             let cand = (0..n)
                 .filter(|&j| j != i)
                 .map(|j| {
@@ -402,5 +409,26 @@ mod tests {
     fn top_sources_drops_zero_scores_and_sorts() {
         let t = top_sources(vec![(0, 1.0), (1, 0.0), (2, 3.0), (3, 3.0)], 2);
         assert_eq!(t, vec![(2, 3.0), (3, 3.0)]);
+    }
+
+    #[test]
+    fn baseline_is_judged_in_pixels_of_disparity() {
+        use nalgebra::{Matrix3, Vector3};
+        // Middlebury Venus: f = 651 px, baseline 100 mm, depth range 1,456 .. 23,540 mm (baseline 0.8% of the mean
+        // depth, yet 45 px of disparity at the near end): a pair.
+        let cam = |tx: f64| {
+            Camera::new(
+                Matrix3::new(651.0, 0.0, 217.0, 0.0, 651.0, 191.5, 0.0, 0.0, 1.0),
+                Matrix3::identity(),
+                Vector3::new(tx, 0.0, 0.0),
+                434,
+                383,
+            )
+        };
+        let cfg = SelectConfig::default();
+        assert!(has_baseline(&cam(0.0), &cam(-100.0), 1455.8, &cfg));
+        // The same pose twice (templeSparseRing's views 0 and 10), or 1 mm apart: not a pair.
+        assert!(!has_baseline(&cam(0.0), &cam(0.0), 1455.8, &cfg));
+        assert!(!has_baseline(&cam(0.0), &cam(-1.0), 1455.8, &cfg));
     }
 }

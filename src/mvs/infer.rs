@@ -123,7 +123,8 @@ pub fn infer_view(
     if views.len() < 2 {
         return Err(Error::format(
             &scene.views[v].image_path,
-            "no source view to infer depth with",
+            "no source view to infer depth with (pair.txt lists none, or view selection found no camera \
+             with at least select.min_disparity_px of disparity that sees the same scene)",
         ));
     }
     let (batch, (w, h)) = prepare_batch(scene, &views, cfg.max_dim, device)?;
