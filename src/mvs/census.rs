@@ -4,6 +4,7 @@
 //! aggregation a second, texture-driven opinion where the small network is confidently wrong; it has no
 //! parameters, so training only learns around it.
 
+use super::model::upsample4;
 use super::warp::ViewWarp;
 use rayon::prelude::*;
 
@@ -47,98 +48,190 @@ pub fn view_channels(images: &[f32], i: usize, c: usize, n: usize) -> Vec<&[f32]
         .collect()
 }
 
-/// Census cost (d, H/4, W/4) in [0, 1], row-major, from `views[i][channel]` planes (reference first): the Hamming
-/// distance between the reference's census codes (one per colour channel, so that colour texture of even
-/// brightness counts too) and the source's at the nearest pixel of each full-resolution pixel's projection at
-/// each plane depth, as a share of the bits, averaged over the block's 16 pixels and the sources that see it. A plane no source sees at a
-/// pixel takes that pixel's mean over the planes that are seen (neutral), or 0.5 when none is.
-pub fn census_cost(
-    views: &[Vec<&[f32]>],
-    (hh, ww): (usize, usize),
-    warps: &[ViewWarp],
-    planes: &[f32],
-) -> Vec<f32> {
-    assert_eq!(views.len(), warps.len() + 1, "census: one warp per source");
-    let channels = views[0].len();
-    // codes[view][pixel * channels + channel]
-    let codes: Vec<Vec<u64>> = views
-        .iter()
-        .map(|planes| {
-            assert_eq!(planes.len(), channels, "census: channels per view");
-            let per: Vec<Vec<u64>> = planes.iter().map(|p| census_transform(p, hh, ww)).collect();
-            (0..hh * ww)
-                .flat_map(|p| per.iter().map(move |c| c[p]))
-                .collect()
-        })
-        .collect();
-    let bits = BITS * channels as f32;
-    let (h, w, d) = (hh / 4, ww / 4, planes.len());
-    let mut per_pixel = vec![0f32; h * w * d];
-    per_pixel
-        .par_chunks_mut(w * d)
-        .enumerate()
-        .for_each(|(y, row)| {
-            let mut sum = vec![0f32; d];
-            let mut count = vec![0u32; d];
-            for x in 0..w {
-                sum.iter_mut().for_each(|s| *s = 0.0);
-                count.iter_mut().for_each(|c| *c = 0);
-                for by in 0..4 {
-                    let v = 4 * y + by;
-                    for bx in 0..4 {
-                        let u = 4 * x + bx;
-                        let px = (v * ww + u) * channels;
-                        let code = &codes[0][px..px + channels];
-                        for (s, warp) in warps.iter().enumerate() {
-                            let a = warp.ray(u as f64, v as f64);
-                            for (k, &z) in planes.iter().enumerate() {
-                                let Some((su, sv)) = warp.project(&a, z as f64) else {
-                                    continue;
-                                };
-                                let (su, sv) = (su.round(), sv.round());
-                                if su < 0.0 || sv < 0.0 || su >= ww as f64 || sv >= hh as f64 {
-                                    continue;
+/// Census codes of every view of a batch, one per colour channel (so that colour texture of even brightness
+/// counts too): `codes[view][pixel * channels + channel]`.
+pub struct CensusCodes {
+    codes: Vec<Vec<u64>>,
+    channels: usize,
+    size: (usize, usize),
+}
+
+impl CensusCodes {
+    /// From `views[i][channel]` planes of hh x ww pixels (reference first).
+    pub fn new(views: &[Vec<&[f32]>], (hh, ww): (usize, usize)) -> Self {
+        let channels = views[0].len();
+        let codes = views
+            .iter()
+            .map(|planes| {
+                assert_eq!(planes.len(), channels, "census: channels per view");
+                let per: Vec<Vec<u64>> =
+                    planes.iter().map(|p| census_transform(p, hh, ww)).collect();
+                (0..hh * ww)
+                    .flat_map(|p| per.iter().map(move |c| c[p]))
+                    .collect()
+            })
+            .collect();
+        CensusCodes {
+            codes,
+            channels,
+            size: (hh, ww),
+        }
+    }
+
+    /// Differing bits between reference pixel (u, v) and source `s` (0 = the first source) at the nearest pixel
+    /// of its projection at depth z through `warp`; None where the source does not see it.
+    #[inline]
+    fn hamming(
+        &self,
+        s: usize,
+        warp: &ViewWarp,
+        a: &[f64; 3],
+        (u, v): (usize, usize),
+        z: f64,
+    ) -> Option<u32> {
+        let (hh, ww) = self.size;
+        let (su, sv) = warp.project(a, z)?;
+        let (su, sv) = (su.round(), sv.round());
+        if su < 0.0 || sv < 0.0 || su >= ww as f64 || sv >= hh as f64 {
+            return None;
+        }
+        let c = self.channels;
+        let p = (v * ww + u) * c;
+        let q = (sv as usize * ww + su as usize) * c;
+        Some(
+            self.codes[0][p..p + c]
+                .iter()
+                .zip(&self.codes[s + 1][q..q + c])
+                .map(|(a, b)| (a ^ b).count_ones())
+                .sum(),
+        )
+    }
+
+    /// Full-resolution depth from the stage-1 map (h x w, a quarter of the size) that keeps depth edges sharp:
+    /// bilinear where the four stage-1 neighbours of a pixel agree within `tolerance`, and otherwise the
+    /// neighbour depth whose census cost over the pixel's 3x3 window (all sources) is lowest, so that a pixel
+    /// takes the surface it shows instead of a blend of foreground and background.
+    pub fn edge_aware_upsample(
+        &self,
+        stage1: &[f32],
+        (h, w): (usize, usize),
+        warps: &[ViewWarp],
+        tolerance: f32,
+    ) -> Vec<f32> {
+        let (hh, ww) = self.size;
+        assert_eq!((hh, ww), (4 * h, 4 * w), "census: stage-1 size");
+        let mut up = upsample4(stage1, h, w);
+        up.par_chunks_mut(ww).enumerate().for_each(|(y, row)| {
+            let sy = ((y as f64 + 0.5) / 4.0 - 0.5).clamp(0.0, (h - 1) as f64);
+            let y0 = (sy.floor() as usize).min(h.saturating_sub(2));
+            let y1 = (y0 + 1).min(h - 1);
+            for (x, out) in row.iter_mut().enumerate() {
+                let sx = ((x as f64 + 0.5) / 4.0 - 0.5).clamp(0.0, (w - 1) as f64);
+                let x0 = (sx.floor() as usize).min(w.saturating_sub(2));
+                let x1 = (x0 + 1).min(w - 1);
+                let cand = [
+                    stage1[y0 * w + x0],
+                    stage1[y0 * w + x1],
+                    stage1[y1 * w + x0],
+                    stage1[y1 * w + x1],
+                ];
+                let lo = cand.iter().copied().fold(f32::INFINITY, f32::min);
+                let hi = cand.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                if !(hi - lo > tolerance) {
+                    continue;
+                }
+                let mut best = (f64::INFINITY, *out);
+                for &z in &cand {
+                    let (mut sum, mut n) = (0u64, 0u64);
+                    for wy in y.saturating_sub(1)..(y + 2).min(hh) {
+                        for wx in x.saturating_sub(1)..(x + 2).min(ww) {
+                            for (s, warp) in warps.iter().enumerate() {
+                                let a = warp.ray(wx as f64, wy as f64);
+                                if let Some(d) = self.hamming(s, warp, &a, (wx, wy), z as f64) {
+                                    sum += d as u64;
+                                    n += 1;
                                 }
-                                let q = (sv as usize * ww + su as usize) * channels;
-                                let other = &codes[s + 1][q..q + channels];
-                                let diff: u32 = code
-                                    .iter()
-                                    .zip(other)
-                                    .map(|(a, b)| (a ^ b).count_ones())
-                                    .sum();
-                                sum[k] += diff as f32;
-                                count[k] += 1;
                             }
                         }
                     }
+                    if n > 0 && (sum as f64 / n as f64) < best.0 {
+                        best = (sum as f64 / n as f64, z);
+                    }
                 }
-                let seen: Vec<f32> = (0..d)
-                    .filter(|&k| count[k] > 0)
-                    .map(|k| sum[k] / (count[k] as f32 * bits))
-                    .collect();
-                let neutral = if seen.is_empty() {
-                    0.5
-                } else {
-                    seen.iter().sum::<f32>() / seen.len() as f32
-                };
-                let out = &mut row[x * d..(x + 1) * d];
-                for k in 0..d {
-                    out[k] = if count[k] > 0 {
-                        sum[k] / (count[k] as f32 * bits)
-                    } else {
-                        neutral
-                    };
-                }
+                *out = best.1;
             }
         });
-    // (h, w, d) -> (d, h, w).
-    let mut cost = vec![0f32; d * h * w];
-    for p in 0..h * w {
-        for k in 0..d {
-            cost[k * h * w + p] = per_pixel[p * d + k];
-        }
+        up
     }
-    cost
+
+    /// Census cost (d, H/4, W/4) in [0, 1], row-major: the Hamming distance between the reference's codes and
+    /// the source's at the nearest pixel of each full-resolution pixel's projection at each plane depth, as a
+    /// share of the bits, averaged over the block's 16 pixels and the sources that see it. A plane no source
+    /// sees at a pixel takes that pixel's mean over the planes that are seen (neutral), or 0.5 when none is.
+    pub fn stage1_cost(&self, warps: &[ViewWarp], planes: &[f32]) -> Vec<f32> {
+        assert_eq!(
+            self.codes.len(),
+            warps.len() + 1,
+            "census: one warp per source"
+        );
+        let (hh, ww) = self.size;
+        let channels = self.channels;
+        let bits = BITS * channels as f32;
+        let (h, w, d) = (hh / 4, ww / 4, planes.len());
+        let mut per_pixel = vec![0f32; h * w * d];
+        per_pixel
+            .par_chunks_mut(w * d)
+            .enumerate()
+            .for_each(|(y, row)| {
+                let mut sum = vec![0f32; d];
+                let mut count = vec![0u32; d];
+                for x in 0..w {
+                    sum.iter_mut().for_each(|s| *s = 0.0);
+                    count.iter_mut().for_each(|c| *c = 0);
+                    for by in 0..4 {
+                        let v = 4 * y + by;
+                        for bx in 0..4 {
+                            let u = 4 * x + bx;
+                            for (s, warp) in warps.iter().enumerate() {
+                                let a = warp.ray(u as f64, v as f64);
+                                for (k, &z) in planes.iter().enumerate() {
+                                    if let Some(diff) = self.hamming(s, warp, &a, (u, v), z as f64)
+                                    {
+                                        sum[k] += diff as f32;
+                                        count[k] += 1;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    let seen: Vec<f32> = (0..d)
+                        .filter(|&k| count[k] > 0)
+                        .map(|k| sum[k] / (count[k] as f32 * bits))
+                        .collect();
+                    let neutral = if seen.is_empty() {
+                        0.5
+                    } else {
+                        seen.iter().sum::<f32>() / seen.len() as f32
+                    };
+                    let out = &mut row[x * d..(x + 1) * d];
+                    for k in 0..d {
+                        out[k] = if count[k] > 0 {
+                            sum[k] / (count[k] as f32 * bits)
+                        } else {
+                            neutral
+                        };
+                    }
+                }
+            });
+        // (h, w, d) -> (d, h, w).
+        let mut cost = vec![0f32; d * h * w];
+        for p in 0..h * w {
+            for k in 0..d {
+                cost[k * h * w + p] = per_pixel[p * d + k];
+            }
+        }
+        cost
+    }
 }
 
 #[cfg(test)]
@@ -225,12 +318,8 @@ mod tests {
         // At depth 2 the reference pixel x is the source pixel x + 8.
         let warps = [ViewWarp::new(&c0, &c1)];
         let planes: Vec<f32> = (0..9).map(|k| 1.2 + 0.2 * k as f32).collect();
-        let cost = census_cost(
-            &[vec![&reference[..]], vec![&source[..]]],
-            (hh, ww),
-            &warps,
-            &planes,
-        );
+        let codes = CensusCodes::new(&[vec![&reference[..]], vec![&source[..]]], (hh, ww));
+        let cost = codes.stage1_cost(&warps, &planes);
         let (h, w) = (hh / 4, ww / 4);
         assert_eq!(cost.len(), planes.len() * h * w);
         let true_k = 4; // depth 2.0
@@ -251,5 +340,54 @@ mod tests {
             }
         }
         assert!(checked > 50);
+    }
+
+    #[test]
+    fn edge_aware_upsampling_keeps_a_depth_edge_that_bilinear_blends() {
+        // A foreground strip (depth 2, columns 26..42) before a background (depth 4), rendered into the source by
+        // forward warping (source x = reference x + 16 / z, the nearer surface wins).
+        let (hh, ww) = (32usize, 64usize);
+        let reference = texture(hh, ww, 11);
+        let depth = |x: usize| if (26..42).contains(&x) { 2.0f32 } else { 4.0 };
+        let mut source = texture(hh, ww, 12);
+        let mut zbuf = vec![f32::INFINITY; hh * ww];
+        for y in 0..hh {
+            for x in 0..ww {
+                let z = depth(x);
+                let sx = x + (16.0 / z) as usize;
+                if sx < ww && z < zbuf[y * ww + sx] {
+                    zbuf[y * ww + sx] = z;
+                    source[y * ww + sx] = reference[y * ww + x];
+                }
+            }
+        }
+        let c0 = camera(0.0, ww as u32, hh as u32);
+        let c1 = camera(0.4, ww as u32, hh as u32);
+        let warps = [ViewWarp::new(&c0, &c1)];
+        let codes = CensusCodes::new(&[vec![&reference[..]], vec![&source[..]]], (hh, ww));
+        let (h, w) = (hh / 4, ww / 4);
+        // The ideal stage-1 map: each block's depth at its centre.
+        let stage1: Vec<f32> = (0..h * w).map(|p| depth(4 * (p % w) + 2)).collect();
+        let sharp = codes.edge_aware_upsample(&stage1, (h, w), &warps, 0.5);
+        let blend = upsample4(&stage1, h, w);
+        let (mut n, mut sharp_ok, mut blend_ok) = (0, 0, 0);
+        for y in 4..hh - 4 {
+            for x in 20..48 {
+                let gt = depth(x);
+                n += 1;
+                sharp_ok += ((sharp[y * ww + x] - gt).abs() < 1e-6) as usize;
+                blend_ok += ((blend[y * ww + x] - gt).abs() < 1e-6) as usize;
+            }
+        }
+        println!(
+            "exact depth near the edges: edge-aware {sharp_ok} / {n}, bilinear {blend_ok} / {n}"
+        );
+        assert!(sharp_ok as f64 > 0.95 * n as f64, "{sharp_ok} / {n}");
+        assert!(
+            10 * (n - sharp_ok) <= n - blend_ok,
+            "{sharp_ok} vs {blend_ok} of {n}"
+        );
+        // Away from edges (all four neighbours equal) both are the same.
+        assert_eq!(sharp[16 * ww + 33], blend[16 * ww + 33]);
     }
 }

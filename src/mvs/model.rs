@@ -83,6 +83,10 @@ pub struct DepthConfig {
     /// Weight in nats of the stage-1 census cost (`census`: share of differing census bits, 0..1) added to the
     /// learned costs before the aggregation; 0 = off.
     pub census_weight: f64,
+    /// Edge-aware upsampling of the stage-1 depth (`CensusCodes::edge_aware_upsample`): where a pixel's four
+    /// stage-1 neighbours differ by more than this many stage-1 intervals, it takes the one its census prefers
+    /// instead of their blend; 0 = plain bilinear.
+    pub edge_tolerance: f64,
     /// Dense completion of depth maps (`[depth.complete]`; used by `eval-depth` and `infer --complete`).
     pub complete: CompleteConfig,
 }
@@ -102,6 +106,7 @@ impl Default for DepthConfig {
             sgm_p2: 32.0,
             sgm_edge: 0.0,
             census_weight: 128.0,
+            edge_tolerance: 2.0,
             complete: CompleteConfig::default(),
         }
     }
@@ -140,6 +145,9 @@ impl DepthConfig {
         }
         if !(self.census_weight >= 0.0 && self.census_weight.is_finite()) {
             return Err("depth.census_weight must be >= 0".into());
+        }
+        if !(self.edge_tolerance >= 0.0 && self.edge_tolerance.is_finite()) {
+            return Err("depth.edge_tolerance must be >= 0".into());
         }
         self.complete.validate()
     }
@@ -374,20 +382,26 @@ impl MsderNet {
             })
             .collect();
         let interval1 = (hi - lo) / (d1 - 1) as f64;
-        let census = if cfg.census_weight > 0.0 {
+        let warps_full: Vec<ViewWarp> = batch.cameras[1..]
+            .iter()
+            .map(|c| ViewWarp::new(&batch.cameras[0], c))
+            .collect();
+        let codes = if cfg.census_weight > 0.0 || cfg.edge_tolerance > 0.0 {
             let host = batch.images.detach().flatten_all()?.to_vec1::<f32>()?;
             let c = batch.images.dim(1)?;
             let views: Vec<Vec<&[f32]>> = (0..v)
                 .map(|i| census::view_channels(&host, i, c, hh * ww))
                 .collect();
-            let warps_full: Vec<ViewWarp> = batch.cameras[1..]
-                .iter()
-                .map(|c| ViewWarp::new(&batch.cameras[0], c))
-                .collect();
-            let cost = census::census_cost(&views, (hh, ww), &warps_full, &planes);
-            Some((Tensor::from_vec(cost, (d1, h, w), &dev)? * cfg.census_weight)?)
+            Some(census::CensusCodes::new(&views, (hh, ww)))
         } else {
             None
+        };
+        let census = match &codes {
+            Some(codes) if cfg.census_weight > 0.0 => {
+                let cost = codes.stage1_cost(&warps_full, &planes);
+                Some((Tensor::from_vec(cost, (d1, h, w), &dev)? * cfg.census_weight)?)
+            }
+            _ => None,
         };
         let hyps1 = Tensor::from_vec(planes, (d1, 1, 1), &dev)?
             .broadcast_as((d1, h, w))?
@@ -413,7 +427,15 @@ impl MsderNet {
         )?;
         // Stage 2: planes around the upsampled, detached stage-1 depth.
         let d1_host = depth1.detach().flatten_all()?.to_vec1::<f32>()?;
-        let up = upsample4(&d1_host, h, w);
+        let up = match &codes {
+            Some(codes) if cfg.edge_tolerance > 0.0 => codes.edge_aware_upsample(
+                &d1_host,
+                (h, w),
+                &warps_full,
+                (cfg.edge_tolerance * interval1) as f32,
+            ),
+            _ => upsample4(&d1_host, h, w),
+        };
         let d2 = a.stage2_planes;
         let interval2 = interval1 * cfg.stage2_interval_ratio;
         let mut hyp2 = vec![0f32; d2 * hh * ww];
@@ -424,10 +446,7 @@ impl MsderNet {
             }
         }
         let hyps2 = Tensor::from_vec(hyp2, (d2, hh, ww), &dev)?;
-        let warps2: Vec<ViewWarp> = batch.cameras[1..]
-            .iter()
-            .map(|c| ViewWarp::new(&batch.cameras[0], c))
-            .collect();
+        let warps2 = warps_full;
         let f2_ref = f2.get(0)?;
         let f2_src = f2.narrow(0, 1, v - 1)?;
         let (prob2, depth2) = self.stage(
