@@ -164,6 +164,48 @@ impl CensusCodes {
         up
     }
 
+    /// Census cost (d, H, W) in [0, 1] of per-pixel hypotheses `hyps` (d, H, W): the mean share of differing
+    /// bits over the pixel's 3x3 window (each window pixel at the centre's hypothesis) and the sources; 0.5
+    /// where no source sees the pixel.
+    pub fn pixel_cost(&self, warps: &[ViewWarp], hyps: &[f32], d: usize) -> Vec<f32> {
+        let (hh, ww) = self.size;
+        let n = hh * ww;
+        assert_eq!(hyps.len(), d * n, "census: hypotheses");
+        let bits = BITS * self.channels as f32;
+        let mut per = vec![0f32; n * d];
+        per.par_chunks_mut(ww * d).enumerate().for_each(|(y, row)| {
+            for x in 0..ww {
+                for k in 0..d {
+                    let z = hyps[k * n + y * ww + x] as f64;
+                    let (mut sum, mut cnt) = (0u32, 0u32);
+                    for wy in y.saturating_sub(1)..(y + 2).min(hh) {
+                        for wx in x.saturating_sub(1)..(x + 2).min(ww) {
+                            for (s, warp) in warps.iter().enumerate() {
+                                let a = warp.ray(wx as f64, wy as f64);
+                                if let Some(h) = self.hamming(s, warp, &a, (wx, wy), z) {
+                                    sum += h;
+                                    cnt += 1;
+                                }
+                            }
+                        }
+                    }
+                    row[x * d + k] = if cnt > 0 {
+                        sum as f32 / (cnt as f32 * bits)
+                    } else {
+                        0.5
+                    };
+                }
+            }
+        });
+        let mut out = vec![0f32; d * n];
+        for p in 0..n {
+            for k in 0..d {
+                out[k * n + p] = per[p * d + k];
+            }
+        }
+        out
+    }
+
     /// Census cost (d, H/4, W/4) in [0, 1], row-major: the Hamming distance between the reference's codes and
     /// the source's at the nearest pixel of each full-resolution pixel's projection at each plane depth, as a
     /// share of the bits, averaged over the block's 16 pixels and the sources that see it. A plane no source

@@ -83,6 +83,9 @@ pub struct DepthConfig {
     /// Weight in nats of the stage-1 census cost (`census`: share of differing census bits, 0..1) added to the
     /// learned costs before the aggregation; 0 = off.
     pub census_weight: f64,
+    /// Weight in nats of the stage-2 census cost (`CensusCodes::pixel_cost`: over each pixel's 3x3 window at its
+    /// own planes) added to the learned stage-2 costs; 0 = off.
+    pub census_weight_stage2: f64,
     /// Edge-aware upsampling of the stage-1 depth (`CensusCodes::edge_aware_upsample`): where a pixel's four
     /// stage-1 neighbours differ by more than this many stage-1 intervals, it takes the one its census prefers
     /// instead of their blend; 0 = plain bilinear.
@@ -106,6 +109,7 @@ impl Default for DepthConfig {
             sgm_p2: 32.0,
             sgm_edge: 0.0,
             census_weight: 128.0,
+            census_weight_stage2: 2048.0,
             edge_tolerance: 2.0,
             complete: CompleteConfig::default(),
         }
@@ -143,8 +147,12 @@ impl DepthConfig {
         if !(self.sgm_p1 >= 0.0 && self.sgm_p2 >= self.sgm_p1 && self.sgm_edge >= 0.0) {
             return Err("depth: need 0 <= sgm_p1 <= sgm_p2 and sgm_edge >= 0".into());
         }
-        if !(self.census_weight >= 0.0 && self.census_weight.is_finite()) {
-            return Err("depth.census_weight must be >= 0".into());
+        if !(self.census_weight >= 0.0
+            && self.census_weight.is_finite()
+            && self.census_weight_stage2 >= 0.0
+            && self.census_weight_stage2.is_finite())
+        {
+            return Err("depth.census_weight and census_weight_stage2 must be >= 0".into());
         }
         if !(self.edge_tolerance >= 0.0 && self.edge_tolerance.is_finite()) {
             return Err("depth.edge_tolerance must be >= 0".into());
@@ -386,7 +394,10 @@ impl MsderNet {
             .iter()
             .map(|c| ViewWarp::new(&batch.cameras[0], c))
             .collect();
-        let codes = if cfg.census_weight > 0.0 || cfg.edge_tolerance > 0.0 {
+        let codes = if cfg.census_weight > 0.0
+            || cfg.census_weight_stage2 > 0.0
+            || cfg.edge_tolerance > 0.0
+        {
             let host = batch.images.detach().flatten_all()?.to_vec1::<f32>()?;
             let c = batch.images.dim(1)?;
             let views: Vec<Vec<&[f32]>> = (0..v)
@@ -445,12 +456,19 @@ impl MsderNet {
                 *o = (u as f64 + off).max(lo * 0.5) as f32;
             }
         }
+        let census2 = match &codes {
+            Some(codes) if cfg.census_weight_stage2 > 0.0 => {
+                let c = codes.pixel_cost(&warps_full, &hyp2, d2);
+                Some((Tensor::from_vec(c, (d2, hh, ww), &dev)? * cfg.census_weight_stage2)?)
+            }
+            _ => None,
+        };
         let hyps2 = Tensor::from_vec(hyp2, (d2, hh, ww), &dev)?;
         let warps2 = warps_full;
         let f2_ref = f2.get(0)?;
         let f2_src = f2.narrow(0, 1, v - 1)?;
         let (prob2, depth2) = self.stage(
-            &self.reg2, &f2_ref, &f2_src, &hyps2, &warps2, train, None, None,
+            &self.reg2, &f2_ref, &f2_src, &hyps2, &warps2, train, None, census2,
         )?;
         // Gauss-Newton refinement on the full-resolution features.
         let params = GnParams {
