@@ -23,7 +23,14 @@ fn tiny() -> DepthConfig {
 #[test]
 fn a_few_dozen_steps_overfit_one_sample() {
     let dev = Device::Cpu;
-    let cfg = tiny();
+    // The learned parts alone: the census costs (fixed, and at their default weights decisive in stage 2) would
+    // cap how far learning can move this loss (6.2 -> 4.0 with them on).
+    let cfg = DepthConfig {
+        census_weight: 0.0,
+        census_weight_stage2: 0.0,
+        edge_tolerance: 0.0,
+        ..tiny()
+    };
     let sample = synthetic_sample(7, 64, 48, 3, &dev).unwrap();
     let (vm, net) = Weights::random(&cfg.architecture, 3)
         .unwrap()
