@@ -78,6 +78,25 @@ impl CensusCodes {
         }
     }
 
+    /// Differing bits between reference pixel (u, v) and source `s`'s pixel (x, y), None outside the source.
+    #[inline]
+    fn hamming_px(&self, s: usize, (u, v): (usize, usize), (x, y): (i64, i64)) -> Option<u32> {
+        let (hh, ww) = self.size;
+        if x < 0 || y < 0 || x >= ww as i64 || y >= hh as i64 {
+            return None;
+        }
+        let c = self.channels;
+        let p = (v * ww + u) * c;
+        let q = (y as usize * ww + x as usize) * c;
+        Some(
+            self.codes[0][p..p + c]
+                .iter()
+                .zip(&self.codes[s + 1][q..q + c])
+                .map(|(a, b)| (a ^ b).count_ones())
+                .sum(),
+        )
+    }
+
     /// Differing bits between reference pixel (u, v) and source `s` (0 = the first source) at the nearest pixel
     /// of its projection at depth z through `warp`; None where the source does not see it.
     #[inline]
@@ -165,8 +184,9 @@ impl CensusCodes {
     }
 
     /// Census cost (d, H, W) in [0, 1] of per-pixel hypotheses `hyps` (d, H, W): the mean share of differing
-    /// bits over the pixel's 3x3 window (each window pixel at the centre's hypothesis) and the sources; 0.5
-    /// where no source sees the pixel.
+    /// bits over the pixel's 3x3 window and the sources; 0.5 where no source sees the pixel. The window is
+    /// taken around the centre's projection (a translation: exact for rectified pairs, within a fraction of a
+    /// pixel for the small rotations of neighbouring views), one projection per pixel, plane and source.
     pub fn pixel_cost(&self, warps: &[ViewWarp], hyps: &[f32], d: usize) -> Vec<f32> {
         let (hh, ww) = self.size;
         let n = hh * ww;
@@ -178,11 +198,24 @@ impl CensusCodes {
                 for k in 0..d {
                     let z = hyps[k * n + y * ww + x] as f64;
                     let (mut sum, mut cnt) = (0u32, 0u32);
-                    for wy in y.saturating_sub(1)..(y + 2).min(hh) {
-                        for wx in x.saturating_sub(1)..(x + 2).min(ww) {
-                            for (s, warp) in warps.iter().enumerate() {
-                                let a = warp.ray(wx as f64, wy as f64);
-                                if let Some(h) = self.hamming(s, warp, &a, (wx, wy), z) {
+                    for (s, warp) in warps.iter().enumerate() {
+                        let a = warp.ray(x as f64, y as f64);
+                        let Some((su, sv)) = warp.project(&a, z) else {
+                            continue;
+                        };
+                        let (su, sv) = (su.round() as i64, sv.round() as i64);
+                        for dy in -1i64..=1 {
+                            let wy = y as i64 + dy;
+                            if wy < 0 || wy >= hh as i64 {
+                                continue;
+                            }
+                            for dx in -1i64..=1 {
+                                let wx = x as i64 + dx;
+                                if wx < 0 || wx >= ww as i64 {
+                                    continue;
+                                }
+                                let px = (wx as usize, wy as usize);
+                                if let Some(h) = self.hamming_px(s, px, (su + dx, sv + dy)) {
                                     sum += h;
                                     cnt += 1;
                                 }
