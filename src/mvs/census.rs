@@ -184,9 +184,8 @@ impl CensusCodes {
     }
 
     /// Census cost (d, H, W) in [0, 1] of per-pixel hypotheses `hyps` (d, H, W): the mean share of differing
-    /// bits over the pixel's 3x3 window and the sources; 0.5 where no source sees the pixel. The window is
-    /// taken around the centre's projection (a translation: exact for rectified pairs, within a fraction of a
-    /// pixel for the small rotations of neighbouring views), one projection per pixel, plane and source.
+    /// bits over the pixel's 3x3 window and the sources; 0.5 where no source sees the pixel. Three projections
+    /// per pixel, plane and source instead of nine (the window through the warp's local affine map).
     pub fn pixel_cost(&self, warps: &[ViewWarp], hyps: &[f32], d: usize) -> Vec<f32> {
         let (hh, ww) = self.size;
         let n = hh * ww;
@@ -199,11 +198,16 @@ impl CensusCodes {
                     let z = hyps[k * n + y * ww + x] as f64;
                     let (mut sum, mut cnt) = (0u32, 0u32);
                     for (s, warp) in warps.iter().enumerate() {
-                        let a = warp.ray(x as f64, y as f64);
-                        let Some((su, sv)) = warp.project(&a, z) else {
+                        // The window through the local affine map of the warp (the centre and its two
+                        // neighbours' projections): exact for rectified pairs and to first order elsewhere.
+                        let proj = |u: f64, v: f64| warp.project(&warp.ray(u, v), z);
+                        let (xf, yf) = (x as f64, y as f64);
+                        let (Some(c), Some(ex), Some(ey)) =
+                            (proj(xf, yf), proj(xf + 1.0, yf), proj(xf, yf + 1.0))
+                        else {
                             continue;
                         };
-                        let (su, sv) = (su.round() as i64, sv.round() as i64);
+                        let (gx, gy) = ((ex.0 - c.0, ex.1 - c.1), (ey.0 - c.0, ey.1 - c.1));
                         for dy in -1i64..=1 {
                             let wy = y as i64 + dy;
                             if wy < 0 || wy >= hh as i64 {
@@ -214,8 +218,11 @@ impl CensusCodes {
                                 if wx < 0 || wx >= ww as i64 {
                                     continue;
                                 }
+                                let (fx, fy) = (dx as f64, dy as f64);
+                                let su = (c.0 + fx * gx.0 + fy * gy.0).round() as i64;
+                                let sv = (c.1 + fx * gx.1 + fy * gy.1).round() as i64;
                                 let px = (wx as usize, wy as usize);
-                                if let Some(h) = self.hamming_px(s, px, (su + dx, sv + dy)) {
+                                if let Some(h) = self.hamming_px(s, px, (su, sv)) {
                                     sum += h;
                                     cnt += 1;
                                 }
