@@ -1,8 +1,11 @@
-//! A hand-crafted matching cost for stage 1: census transforms (Zabih & Woodfill) of the full-resolution grey
-//! images, compared by Hamming distance at every stage-1 plane and averaged over each 4x4 block of a stage-1
-//! pixel. Added to the learned costs before the semi-global aggregation (`census_weight`), it gives the
-//! aggregation a second, texture-driven opinion where the small network is confidently wrong; it has no
-//! parameters, so training only learns around it.
+//! Hand-crafted, parameter-free matching costs beside the learned ones: census transforms (Zabih & Woodfill) of
+//! the full-resolution images, one per colour channel, compared by Hamming distance. Three uses in the forward
+//! pass (`[depth]`):
+//! - stage 1 (`census_weight`): at every plane, averaged over each stage-1 pixel's 4x4 block, added to the learned
+//!   costs before the semi-global aggregation: a second, texture-driven opinion where the small network is
+//!   confidently wrong;
+//! - edge-aware upsampling (`edge_tolerance`) of the stage-1 depth into stage 2's plane centres;
+//! - stage 2 (`census_weight_stage2`): over each pixel's 3x3 window at its own planes.
 
 use super::model::upsample4;
 use super::warp::ViewWarp;
@@ -108,22 +111,11 @@ impl CensusCodes {
         (u, v): (usize, usize),
         z: f64,
     ) -> Option<u32> {
-        let (hh, ww) = self.size;
         let (su, sv) = warp.project(a, z)?;
-        let (su, sv) = (su.round(), sv.round());
-        if su < 0.0 || sv < 0.0 || su >= ww as f64 || sv >= hh as f64 {
+        if !(su.is_finite() && sv.is_finite()) {
             return None;
         }
-        let c = self.channels;
-        let p = (v * ww + u) * c;
-        let q = (sv as usize * ww + su as usize) * c;
-        Some(
-            self.codes[0][p..p + c]
-                .iter()
-                .zip(&self.codes[s + 1][q..q + c])
-                .map(|(a, b)| (a ^ b).count_ones())
-                .sum(),
-        )
+        self.hamming_px(s, (u, v), (su.round() as i64, sv.round() as i64))
     }
 
     /// Full-resolution depth from the stage-1 map (h x w, a quarter of the size) that keeps depth edges sharp:
@@ -200,7 +192,10 @@ impl CensusCodes {
                     for (s, warp) in warps.iter().enumerate() {
                         // The window through the local affine map of the warp (the centre and its two
                         // neighbours' projections): exact for rectified pairs and to first order elsewhere.
-                        let proj = |u: f64, v: f64| warp.project(&warp.ray(u, v), z);
+                        let proj = |u: f64, v: f64| {
+                            warp.project(&warp.ray(u, v), z)
+                                .filter(|p| p.0.is_finite() && p.1.is_finite())
+                        };
                         let (xf, yf) = (x as f64, y as f64);
                         let (Some(c), Some(ex), Some(ey)) =
                             (proj(xf, yf), proj(xf + 1.0, yf), proj(xf, yf + 1.0))
