@@ -362,19 +362,7 @@ fn dtu_scan65_full_resolution_with_random_weights() {
 /// drive it away).
 #[test]
 fn census_cost_steers_random_weights_to_the_true_depth() {
-    let d = tempfile::tempdir().unwrap();
-    let root = d.path().join("s");
-    let opts = msder::synth::SynthOptions {
-        preset: Preset::Stereo,
-        views: 2,
-        width: 320,
-        height: 256,
-        seed: 23,
-        gt_spacing: 4.0,
-        lighting_jitter: 1.0,
-        ..Default::default()
-    };
-    msder::synth::write_scene(&opts, &root).unwrap();
+    let (_dir, root, _) = common::generated_scene(Preset::Stereo, 2, 23);
     let scene = Scene::load(&root).unwrap();
     let gt = read_pfm(&root.join("gt_depth/00000000.pfm")).unwrap();
     let range = scene.views[0].depth_range.clone().unwrap();

@@ -7,7 +7,7 @@
 //! - edge-aware upsampling (`edge_tolerance`) of the stage-1 depth into stage 2's plane centres;
 //! - stage 2 (`census_weight_stage2`): over each pixel's 3x3 window at its own planes.
 
-use super::model::upsample4;
+use super::model::{upsample4, upsample4_taps};
 use super::warp::ViewWarp;
 use rayon::prelude::*;
 
@@ -133,13 +133,9 @@ impl CensusCodes {
         assert_eq!((hh, ww), (4 * h, 4 * w), "census: stage-1 size");
         let mut up = upsample4(stage1, h, w);
         up.par_chunks_mut(ww).enumerate().for_each(|(y, row)| {
-            let sy = ((y as f64 + 0.5) / 4.0 - 0.5).clamp(0.0, (h - 1) as f64);
-            let y0 = (sy.floor() as usize).min(h.saturating_sub(2));
-            let y1 = (y0 + 1).min(h - 1);
+            let (y0, y1, _) = upsample4_taps(y, h);
             for (x, out) in row.iter_mut().enumerate() {
-                let sx = ((x as f64 + 0.5) / 4.0 - 0.5).clamp(0.0, (w - 1) as f64);
-                let x0 = (sx.floor() as usize).min(w.saturating_sub(2));
-                let x1 = (x0 + 1).min(w - 1);
+                let (x0, x1, _) = upsample4_taps(x, w);
                 let cand = [
                     stage1[y0 * w + x0],
                     stage1[y0 * w + x1],
@@ -185,20 +181,27 @@ impl CensusCodes {
         let bits = BITS * self.channels as f32;
         let mut per = vec![0f32; n * d];
         per.par_chunks_mut(ww * d).enumerate().for_each(|(y, row)| {
+            let (mut sum, mut cnt) = (vec![0u32; d], vec![0u32; d]);
             for x in 0..ww {
-                for k in 0..d {
-                    let z = hyps[k * n + y * ww + x] as f64;
-                    let (mut sum, mut cnt) = (0u32, 0u32);
-                    for (s, warp) in warps.iter().enumerate() {
-                        // The window through the local affine map of the warp (the centre and its two
-                        // neighbours' projections): exact for rectified pairs and to first order elsewhere.
-                        let proj = |u: f64, v: f64| {
-                            warp.project(&warp.ray(u, v), z)
+                sum.iter_mut().for_each(|v| *v = 0);
+                cnt.iter_mut().for_each(|v| *v = 0);
+                let (xf, yf) = (x as f64, y as f64);
+                for (s, warp) in warps.iter().enumerate() {
+                    // The window through the local affine map of the warp (the centre and its two neighbours'
+                    // projections): exact for rectified pairs and to first order elsewhere.
+                    let rays = [
+                        warp.ray(xf, yf),
+                        warp.ray(xf + 1.0, yf),
+                        warp.ray(xf, yf + 1.0),
+                    ];
+                    for k in 0..d {
+                        let z = hyps[k * n + y * ww + x] as f64;
+                        let proj = |a: &[f64; 3]| {
+                            warp.project(a, z)
                                 .filter(|p| p.0.is_finite() && p.1.is_finite())
                         };
-                        let (xf, yf) = (x as f64, y as f64);
                         let (Some(c), Some(ex), Some(ey)) =
-                            (proj(xf, yf), proj(xf + 1.0, yf), proj(xf, yf + 1.0))
+                            (proj(&rays[0]), proj(&rays[1]), proj(&rays[2]))
                         else {
                             continue;
                         };
@@ -218,27 +221,23 @@ impl CensusCodes {
                                 let sv = (c.1 + fx * gx.1 + fy * gy.1).round() as i64;
                                 let px = (wx as usize, wy as usize);
                                 if let Some(h) = self.hamming_px(s, px, (su, sv)) {
-                                    sum += h;
-                                    cnt += 1;
+                                    sum[k] += h;
+                                    cnt[k] += 1;
                                 }
                             }
                         }
                     }
-                    row[x * d + k] = if cnt > 0 {
-                        sum as f32 / (cnt as f32 * bits)
+                }
+                for k in 0..d {
+                    row[x * d + k] = if cnt[k] > 0 {
+                        sum[k] as f32 / (cnt[k] as f32 * bits)
                     } else {
                         0.5
                     };
                 }
             }
         });
-        let mut out = vec![0f32; d * n];
-        for p in 0..n {
-            for k in 0..d {
-                out[k * n + p] = per[p * d + k];
-            }
-        }
-        out
+        plane_major(&per, n, d)
     }
 
     /// Census cost (d, H/4, W/4) in [0, 1], row-major: the Hamming distance between the reference's codes and
@@ -281,34 +280,41 @@ impl CensusCodes {
                             }
                         }
                     }
-                    let seen: Vec<f32> = (0..d)
-                        .filter(|&k| count[k] > 0)
-                        .map(|k| sum[k] / (count[k] as f32 * bits))
-                        .collect();
-                    let neutral = if seen.is_empty() {
+                    // Seen planes first, in plane order; the unseen ones take their mean.
+                    let out = &mut row[x * d..(x + 1) * d];
+                    let (mut seen_sum, mut seen) = (0f32, 0usize);
+                    for k in 0..d {
+                        if count[k] > 0 {
+                            out[k] = sum[k] / (count[k] as f32 * bits);
+                            seen_sum += out[k];
+                            seen += 1;
+                        }
+                    }
+                    let neutral = if seen == 0 {
                         0.5
                     } else {
-                        seen.iter().sum::<f32>() / seen.len() as f32
+                        seen_sum / seen as f32
                     };
-                    let out = &mut row[x * d..(x + 1) * d];
                     for k in 0..d {
-                        out[k] = if count[k] > 0 {
-                            sum[k] / (count[k] as f32 * bits)
-                        } else {
-                            neutral
-                        };
+                        if count[k] == 0 {
+                            out[k] = neutral;
+                        }
                     }
                 }
             });
-        // (h, w, d) -> (d, h, w).
-        let mut cost = vec![0f32; d * h * w];
-        for p in 0..h * w {
-            for k in 0..d {
-                cost[k * h * w + p] = per_pixel[p * d + k];
-            }
-        }
-        cost
+        plane_major(&per_pixel, h * w, d)
     }
+}
+
+/// (pixels, planes) -> (planes, pixels): the costs are accumulated pixel by pixel, the network wants planes.
+fn plane_major(per_pixel: &[f32], n: usize, d: usize) -> Vec<f32> {
+    let mut out = vec![0f32; d * n];
+    for p in 0..n {
+        for k in 0..d {
+            out[k * n + p] = per_pixel[p * d + k];
+        }
+    }
+    out
 }
 
 #[cfg(test)]

@@ -229,21 +229,25 @@ pub fn image_tensor(img: &image::RgbImage, device: &Device) -> candle_core::Resu
     Tensor::from_vec(data, (3, h, w), device)
 }
 
+/// The two source rows (or columns) of a map of `n` rows that output row `i` of a 4x bilinear upsampling blends,
+/// and the weight of the second (pixel-centre aligned, clamped at the borders).
+#[inline]
+pub fn upsample4_taps(i: usize, n: usize) -> (usize, usize, f32) {
+    let s = ((i as f64 + 0.5) / 4.0 - 0.5).clamp(0.0, (n - 1) as f64);
+    let i0 = (s.floor() as usize).min(n.saturating_sub(2));
+    let i1 = (i0 + 1).min(n - 1);
+    (i0, i1, (s - i0 as f64) as f32)
+}
+
 /// Bilinear upsampling of a (h, w) map by 4 to (4h, 4w), pixel-centre aligned (host side: the stage-1 depth is
 /// detached, and candle's upsample_bilinear2d has no backward anyway).
 pub fn upsample4(src: &[f32], h: usize, w: usize) -> Vec<f32> {
     let (oh, ow) = (4 * h, 4 * w);
     let mut out = vec![0f32; oh * ow];
     for y in 0..oh {
-        let sy = ((y as f64 + 0.5) / 4.0 - 0.5).clamp(0.0, (h - 1) as f64);
-        let y0 = (sy.floor() as usize).min(h.saturating_sub(2));
-        let y1 = (y0 + 1).min(h - 1);
-        let fy = (sy - y0 as f64) as f32;
+        let (y0, y1, fy) = upsample4_taps(y, h);
         for x in 0..ow {
-            let sx = ((x as f64 + 0.5) / 4.0 - 0.5).clamp(0.0, (w - 1) as f64);
-            let x0 = (sx.floor() as usize).min(w.saturating_sub(2));
-            let x1 = (x0 + 1).min(w - 1);
-            let fx = (sx - x0 as f64) as f32;
+            let (x0, x1, fx) = upsample4_taps(x, w);
             let a = src[y0 * w + x0] * (1.0 - fx) + src[y0 * w + x1] * fx;
             let b = src[y1 * w + x0] * (1.0 - fx) + src[y1 * w + x1] * fx;
             out[y * ow + x] = a * (1.0 - fy) + b * fy;
