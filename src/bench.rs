@@ -2,7 +2,7 @@
 //! process's peak resident memory. Speed is measured here, never asserted in tests.
 
 use crate::error::{Error, Result};
-use crate::mvs::conv::{set_stock_conv, Conv2d};
+use crate::mvs::net::conv::{set_stock_conv, Conv2d};
 use candle_core::{Device, Module, Tensor, Var};
 use std::time::Instant;
 
@@ -121,7 +121,7 @@ pub fn bench_infer(
         max_dim,
         ..depth.clone()
     };
-    let net = crate::mvs::model::Weights::random(&cfg.architecture, 0)?.network(&Device::Cpu)?;
+    let net = crate::mvs::Weights::random(&cfg.architecture, 0)?.network(&Device::Cpu)?;
     let pairs = crate::select::select_views(scene, &crate::select::SelectConfig::default())?.pairs;
     let sources: Vec<usize> = pairs[view].sources.iter().map(|s| s.0).collect();
     let s = time_it(runs, || {

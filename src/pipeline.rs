@@ -4,10 +4,11 @@
 //! and `--views` lets several processes share one scene.
 
 use crate::config::PipelineConfig;
+use crate::depthmap::{confidence_path, depth_path};
 use crate::error::{write_atomic, Error, Result};
-use crate::fusion::{confidence_path, depth_path, fuse_to_ply};
+use crate::fusion::fuse_to_ply;
 use crate::mvs::infer::{infer_view, write_view};
-use crate::mvs::model::Weights;
+use crate::mvs::Weights;
 use crate::scene::{mvsnet, Scene, ViewPairs};
 use crate::select::{fingerprint, select_views};
 use serde::Serialize;

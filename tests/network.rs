@@ -4,11 +4,11 @@
 mod common;
 
 use candle_core::{Device, Tensor};
+use msder::camera::ViewWarp;
 use msder::io::read_pfm;
 use msder::mvs::infer::{infer_view, prepare_batch};
-use msder::mvs::model::{Architecture, DepthConfig, Weights};
-use msder::mvs::refine::{gauss_newton_step, gauss_newton_step_tensor, GnParams};
-use msder::mvs::warp::ViewWarp;
+use msder::mvs::net::refine::{gauss_newton_step, gauss_newton_step_tensor, GnParams};
+use msder::mvs::{Architecture, DepthConfig, Weights};
 use msder::scene::Scene;
 use msder::select::{select_views, SelectConfig};
 use msder::synth::Preset;
@@ -194,9 +194,9 @@ fn accepted_updates_never_increase_the_residual() {
                 continue;
             }
             let (u, v) = wp.project(&wp.ray(x as f64, y as f64), d[p] as f64)?;
-            let taps = msder::mvs::warp::bilinear_taps(u, v, h, w);
+            let taps = msder::sampling::bilinear_taps(u, v, h, w);
             let r =
-                msder::mvs::warp::sample(&s.f_src[k * h * w..(k + 1) * h * w], &taps) - s.f_ref[p];
+                msder::sampling::sample(&s.f_src[k * h * w..(k + 1) * h * w], &taps) - s.f_ref[p];
             e += (r as f64).powi(2);
         }
         Some(e)

@@ -187,7 +187,7 @@ fn bad_input_is_a_one_line_error() {
         stage1_planes: 16,
         ..Default::default()
     };
-    msder::mvs::model::Weights::random(&arch, 1)
+    msder::mvs::Weights::random(&arch, 1)
         .unwrap()
         .save(&other)
         .unwrap();

@@ -2,9 +2,9 @@
 //! network's gradients (features, both regularisers, the variance-cost op, our conv) agree with finite differences.
 
 use candle_core::Device;
-use msder::mvs::loss::LossWeights;
-use msder::mvs::model::{Architecture, DepthConfig, Weights};
+use msder::mvs::train::LossWeights;
 use msder::mvs::train::{learning_rate, sample_loss, synthetic_sample, Adam};
+use msder::mvs::{Architecture, DepthConfig, Weights};
 
 fn tiny() -> DepthConfig {
     DepthConfig {

@@ -3,9 +3,8 @@
 
 use super::normals::normal_from;
 use super::{FusionConfig, ViewStats};
-use crate::camera::Camera;
+use crate::camera::{Camera, ViewWarp};
 use crate::io::{FloatImage, PointCloud};
-use crate::mvs::warp::ViewWarp;
 use nalgebra::Vector3;
 
 /// A view's depth map, its image resized to the map, and the camera at the map's resolution.
@@ -57,7 +56,7 @@ fn remap_with_colour(
     let yn = (yi + (fy64 >= 0.5) as usize).saturating_sub(1).min(h - 1);
     let c = 3 * (yn * w + xn);
     // SAFETY: x0, x1, xn < w and y0, y1, yn < h (clamped above), and the buffers hold w * h pixels (asserted by
-    // `check_view_generic` for every source): every index is in bounds. Unchecked, the hot loop loses seven
+    // `ViewCheck::new` for every source): every index is in bounds. Unchecked, the hot loop loses seven
     // compare-and-branch pairs.
     let (s, colour) = unsafe {
         let t = |i: usize| *data.get_unchecked(i);
@@ -109,7 +108,7 @@ struct RowTrips<'a> {
 
 impl RowTrips<'_> {
     fn run(&self, avx2: bool, out: TripsOut) {
-        // The unchecked loads rely on this (asserted for every source once per view by `check_view_generic`).
+        // The unchecked loads rely on this (asserted for every source once per view by `ViewCheck::new`).
         debug_assert!(
             self.sdata.len() >= self.sw * self.sh && self.srgb.len() >= 3 * self.sw * self.sh
         );
@@ -336,6 +335,79 @@ unsafe fn check_view_avx2(
     check_view_generic(r, reference, conf, sources, cfg, cloud, kept)
 }
 
+/// Tiles of the reference: a tile's round trips land in a compact patch of each source map (a whole row would
+/// sweep a long slanted band of it, missing cache and TLB on every sample).
+const TILE_W: usize = 64;
+const TILE_H: usize = 16;
+const TILE: usize = TILE_W * TILE_H;
+
+/// One tile of the reference map: its corner and its size (smaller at the right and bottom borders).
+#[derive(Clone, Copy)]
+struct Tile {
+    x0: usize,
+    y0: usize,
+    tw: usize,
+    th: usize,
+}
+
+impl Tile {
+    /// Index into the tile buffers and into the reference map of tile pixel (tx, ty).
+    #[inline(always)]
+    fn index(&self, tx: usize, ty: usize, w: usize) -> (usize, usize) {
+        (ty * TILE_W + tx, (self.y0 + ty) * w + self.x0 + tx)
+    }
+}
+
+/// The buffers one tile is worked in, reused from tile to tile.
+struct TileScratch {
+    trips: TileTrips,
+    /// Per tile pixel: whether it passed the photometric filter, its consistent sources, and the sums of the fused
+    /// depth and colour.
+    active: Vec<bool>,
+    count: Vec<u32>,
+    depth_sum: Vec<f64>,
+    colour_sum: [Vec<u32>; 3],
+}
+
+impl TileScratch {
+    fn new(sources: usize) -> Self {
+        TileScratch {
+            trips: TileTrips {
+                pix2: vec![f32::INFINITY; sources * TILE],
+                rel: vec![0.0; sources * TILE],
+                depth: vec![0.0; sources * TILE],
+                rgb: std::array::from_fn(|_| vec![0; sources * TILE]),
+            },
+            active: vec![false; TILE],
+            count: vec![0u32; TILE],
+            depth_sum: vec![0f64; TILE],
+            colour_sum: std::array::from_fn(|_| vec![0u32; TILE]),
+        }
+    }
+}
+
+/// The reference view's fused maps: depth (0 where nothing was fused), mean colour and supporting views.
+struct FusedMaps {
+    depth: FloatImage,
+    colour: Vec<[u8; 3]>,
+    support: Vec<u32>,
+}
+
+/// What the reference and its sources are: the maps, the warps both ways, the thresholds, the colour-mean table.
+struct ViewCheck<'a> {
+    reference: &'a ViewMaps,
+    conf: Option<&'a FloatImage>,
+    sources: &'a [std::sync::Arc<ViewMaps>],
+    cfg: &'a FusionConfig,
+    /// Reference to source and back, per source.
+    warps: Vec<(ViewWarp, ViewWarp)>,
+    /// (squared pixel threshold, relative threshold, views needed): one level, or the dynamic levels.
+    levels: Vec<(f32, f32, usize)>,
+    /// 1 / (2 n) for the colour means of n views.
+    half_inverse: Vec<f64>,
+    avx2: bool,
+}
+
 #[inline(always)]
 fn check_view_generic(
     r: usize,
@@ -347,11 +419,46 @@ fn check_view_generic(
     kept: Option<&mut Vec<bool>>,
 ) -> ViewStats {
     let (w, h) = (reference.depth.width, reference.depth.height);
-    let rc = &reference.camera;
     let mut stats = ViewStats {
         view: r,
         ..Default::default()
     };
+    clear_fused_cloud(cloud);
+    let check = ViewCheck::new(reference, conf, sources, cfg);
+    // The fused depth map, then points from it (normals need the neighbours' fused depths).
+    let mut fused = take_fused_maps(w, h);
+    let mut scratch = TileScratch::new(sources.len());
+    for y0 in (0..h).step_by(TILE_H) {
+        for x0 in (0..w).step_by(TILE_W) {
+            let tile = Tile {
+                x0,
+                y0,
+                tw: TILE_W.min(w - x0),
+                th: TILE_H.min(h - y0),
+            };
+            if !check.photometric_filter(tile, &mut scratch.active, &mut stats) {
+                continue;
+            }
+            check.round_trips(tile, &scratch.active, &mut scratch.trips);
+            if let [level] = check.levels[..] {
+                check.fuse_tile_fixed(tile, level, &mut scratch, &mut fused, &mut stats);
+            } else {
+                check.fuse_tile_dynamic(tile, &scratch, &mut fused, &mut stats);
+            }
+        }
+    }
+    emit_points(&fused, &reference.camera, cloud, &mut stats);
+    if let Some(kept) = kept {
+        kept.clear();
+        kept.extend(fused.depth.data.iter().map(|&d| d > 0.0));
+    }
+    VIEW_SCRATCH.with(|c| *c.borrow_mut() = (fused.depth.data, fused.colour, fused.support));
+    stats
+}
+
+/// Empties fusion's cloud, keeping its buffers and checking it has fusion's properties.
+#[inline(always)]
+fn clear_fused_cloud(cloud: &mut PointCloud) {
     cloud.positions.clear();
     cloud
         .normals
@@ -368,252 +475,301 @@ fn check_view_generic(
         "fusion's cloud has one extra (views)"
     );
     cloud.extras[0].1.clear();
-    // The fused depth map, then points from it (normals need the neighbours' fused depths).
-    // This thread's per-view maps from its previous view: fresh ones would fault in (and have the kernel zero)
-    // 21 MB per 1600x1200 view, since fusion returns freed memory at once. Only `fused` needs clearing: colour
-    // and support are read where it is set, and set there.
+}
+
+/// This thread's fused maps from its previous view, sized for this one: fresh ones would fault in (and have the
+/// kernel zero) 21 MB per 1600x1200 view, since fusion returns freed memory at once. Only the depth needs
+/// clearing: colour and support are read where the depth is set, and set there.
+#[inline(always)]
+fn take_fused_maps(w: usize, h: usize) -> FusedMaps {
     let (mut fused_data, mut colour, mut support) =
         VIEW_SCRATCH.with(|c| std::mem::take(&mut *c.borrow_mut()));
     fused_data.clear();
     fused_data.resize(w * h, 0.0);
     colour.resize(w * h, [0; 3]);
     support.resize(w * h, 0);
-    let mut fused = FloatImage::from_vec(w, h, fused_data);
-    for s in sources {
-        let (sw, sh) = (s.depth.width, s.depth.height);
-        assert!(
-            s.depth.data.len() >= sw * sh && s.image.as_raw().len() >= 3 * sw * sh,
-            "a source's depth map and image hold its pixels"
-        );
+    FusedMaps {
+        depth: FloatImage::from_vec(w, h, fused_data),
+        colour,
+        support,
     }
-    let warps: Vec<(ViewWarp, ViewWarp)> = sources
-        .iter()
-        .map(|s| (ViewWarp::new(rc, &s.camera), ViewWarp::new(&s.camera, rc)))
-        .collect();
-    let ns = sources.len();
-    // Tiles of the reference: a tile's round trips land in a compact patch of each source map (a whole row would
-    // sweep a long slanted band of it, missing cache and TLB on every sample).
-    const TILE_W: usize = 64;
-    const TILE_H: usize = 16;
-    let tile = TILE_W * TILE_H;
-    let mut trips = TileTrips {
-        pix2: vec![f32::INFINITY; ns * tile],
-        rel: vec![0.0; ns * tile],
-        depth: vec![0.0; ns * tile],
-        rgb: std::array::from_fn(|_| vec![0; ns * tile]),
-    };
-    // Per tile pixel: consistent sources, and the sums of the fused depth and colour.
-    let mut count = vec![0u32; tile];
-    let mut depth_sum = vec![0f64; tile];
-    let mut colour_sum: [Vec<u32>; 3] = std::array::from_fn(|_| vec![0u32; tile]);
-    // 1 / (2 n) for the colour means of n views.
-    let half_inverse: Vec<f64> = (0..=ns + 1).map(|n| 0.5 / n.max(1) as f64).collect();
-    let mut active = vec![false; tile];
-    // Dynamic levels i = 2..10: (squared pixel threshold, relative threshold, views needed).
-    // Compared in f32: the round trip is computed in f64 and stored as f32 (half the buffer, which shares the cache
-    // with the source patches).
-    let levels: Vec<(f32, f32, usize)> = if cfg.dynamic {
-        (2..=10)
-            .map(|i| {
-                (
-                    (i as f64 / 4.0).powi(2) as f32,
-                    (i as f64 / 1300.0) as f32,
-                    i,
-                )
-            })
-            .collect()
-    } else {
-        vec![(
-            cfg.pix_threshold.powi(2) as f32,
-            cfg.depth_threshold as f32,
-            cfg.min_views,
-        )]
-    };
-    let ref_rgb = reference.image.as_raw();
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = std::arch::is_x86_feature_detected!("avx2");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx2 = false;
-    let depth = &reference.depth.data;
-    for y0 in (0..h).step_by(TILE_H) {
-        for x0 in (0..w).step_by(TILE_W) {
-            let (th, tw) = (TILE_H.min(h - y0), TILE_W.min(w - x0));
-            let mut any = false;
+}
+
+impl<'a> ViewCheck<'a> {
+    #[inline(always)]
+    fn new(
+        reference: &'a ViewMaps,
+        conf: Option<&'a FloatImage>,
+        sources: &'a [std::sync::Arc<ViewMaps>],
+        cfg: &'a FusionConfig,
+    ) -> Self {
+        for s in sources {
+            let (sw, sh) = (s.depth.width, s.depth.height);
+            assert!(
+                s.depth.data.len() >= sw * sh && s.image.as_raw().len() >= 3 * sw * sh,
+                "a source's depth map and image hold its pixels"
+            );
+        }
+        let rc = &reference.camera;
+        let warps = sources
+            .iter()
+            .map(|s| (ViewWarp::new(rc, &s.camera), ViewWarp::new(&s.camera, rc)))
+            .collect();
+        let ns = sources.len();
+        // Dynamic levels i = 2..10: (squared pixel threshold, relative threshold, views needed).
+        // Compared in f32: the round trip is computed in f64 and stored as f32 (half the buffer, which shares the
+        // cache with the source patches).
+        let levels = if cfg.dynamic {
+            (2..=10)
+                .map(|i| {
+                    (
+                        (i as f64 / 4.0).powi(2) as f32,
+                        (i as f64 / 1300.0) as f32,
+                        i,
+                    )
+                })
+                .collect()
+        } else {
+            vec![(
+                cfg.pix_threshold.powi(2) as f32,
+                cfg.depth_threshold as f32,
+                cfg.min_views,
+            )]
+        };
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = std::arch::is_x86_feature_detected!("avx2");
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx2 = false;
+        ViewCheck {
+            reference,
+            conf,
+            sources,
+            cfg,
+            warps,
+            levels,
+            half_inverse: (0..=ns + 1).map(|n| 0.5 / n.max(1) as f64).collect(),
+            avx2,
+        }
+    }
+
+    /// Marks the tile's pixels with a valid depth and enough confidence; false when there is none.
+    #[inline(always)]
+    fn photometric_filter(&self, tile: Tile, active: &mut [bool], stats: &mut ViewStats) -> bool {
+        let w = self.reference.depth.width;
+        let depth = &self.reference.depth.data;
+        let mut any = false;
+        for ty in 0..tile.th {
+            for tx in 0..tile.tw {
+                let (t, i) = tile.index(tx, ty, w);
+                let d = depth[i];
+                let mut ok = d > 0.0 && d.is_finite();
+                if ok {
+                    stats.valid += 1;
+                    if let Some(c) = self.conf {
+                        ok = c.data[i] > self.cfg.conf_threshold;
+                    }
+                }
+                if ok {
+                    stats.photometric += 1;
+                }
+                active[t] = ok;
+                any |= ok;
+            }
+        }
+        any
+    }
+
+    /// The round trips of the tile's active pixels through every source, source by source (a tile samples a
+    /// compact patch of each source map, which stays in cache).
+    #[inline(always)]
+    fn round_trips(&self, tile: Tile, active: &[bool], trips: &mut TileTrips) {
+        let Tile { x0, y0, tw, th } = tile;
+        let w = self.reference.depth.width;
+        let depth = &self.reference.depth.data;
+        for (k, s) in self.sources.iter().enumerate() {
+            let (to_src, to_ref) = (&self.warps[k].0, &self.warps[k].1);
+            let (sw, sh) = (s.depth.width, s.depth.height);
+            let sdata = &s.depth.data[..];
+            let srgb = s.image.as_raw();
+            let range = k * TILE..(k + 1) * TILE;
+            let (pix2, rel) = (
+                &mut trips.pix2[range.clone()],
+                &mut trips.rel[range.clone()],
+            );
+            let tdepth = &mut trips.depth[range.clone()];
+            let [tr, tg, tb] = &mut trips.rgb;
+            let (tr, tg, tb) = (
+                &mut tr[range.clone()],
+                &mut tg[range.clone()],
+                &mut tb[range],
+            );
             for ty in 0..th {
-                for tx in 0..tw {
-                    let i = (y0 + ty) * w + x0 + tx;
-                    let d = depth[i];
-                    let mut ok = d > 0.0 && d.is_finite();
-                    if ok {
-                        stats.valid += 1;
-                        if let Some(c) = conf {
-                            ok = c.data[i] > cfg.conf_threshold;
-                        }
-                    }
-                    if ok {
-                        stats.photometric += 1;
-                    }
-                    active[ty * TILE_W + tx] = ok;
-                    any |= ok;
-                }
-            }
-            if !any {
-                continue;
-            }
-            for (k, s) in sources.iter().enumerate() {
-                let (to_src, to_ref) = (&warps[k].0, &warps[k].1);
-                let (sw, sh) = (s.depth.width, s.depth.height);
-                let sdata = &s.depth.data[..];
-                let srgb = s.image.as_raw();
-                let range = k * tile..(k + 1) * tile;
-                let (pix2, rel) = (
-                    &mut trips.pix2[range.clone()],
-                    &mut trips.rel[range.clone()],
+                let row = RowTrips {
+                    depth: &depth[(y0 + ty) * w + x0..(y0 + ty) * w + x0 + tw],
+                    x0,
+                    y: (y0 + ty) as f64,
+                    active: &active[ty * TILE_W..ty * TILE_W + tw],
+                    to_src,
+                    to_ref,
+                    sdata,
+                    srgb,
+                    sw,
+                    sh,
+                };
+                let seg = ty * TILE_W..ty * TILE_W + tw;
+                row.run(
+                    self.avx2,
+                    TripsOut {
+                        pix2: &mut pix2[seg.clone()],
+                        rel: &mut rel[seg.clone()],
+                        depth: &mut tdepth[seg.clone()],
+                        rgb: [&mut tr[seg.clone()], &mut tg[seg.clone()], &mut tb[seg]],
+                    },
                 );
-                let tdepth = &mut trips.depth[range.clone()];
-                let [tr, tg, tb] = &mut trips.rgb;
-                let (tr, tg, tb) = (
-                    &mut tr[range.clone()],
-                    &mut tg[range.clone()],
-                    &mut tb[range],
-                );
-                for ty in 0..th {
-                    let row = RowTrips {
-                        depth: &depth[(y0 + ty) * w + x0..(y0 + ty) * w + x0 + tw],
-                        x0,
-                        y: (y0 + ty) as f64,
-                        active: &active[ty * TILE_W..ty * TILE_W + tw],
-                        to_src,
-                        to_ref,
-                        sdata,
-                        srgb,
-                        sw,
-                        sh,
-                    };
-                    let seg = ty * TILE_W..ty * TILE_W + tw;
-                    row.run(
-                        avx2,
-                        TripsOut {
-                            pix2: &mut pix2[seg.clone()],
-                            rel: &mut rel[seg.clone()],
-                            depth: &mut tdepth[seg.clone()],
-                            rgb: [&mut tr[seg.clone()], &mut tg[seg.clone()], &mut tb[seg]],
-                        },
-                    );
-                }
-            }
-            if let [(pix_thr, rel_thr, min_views)] = levels[..] {
-                // Fixed thresholds: count and sum source by source over the whole tile, branch-free (a branch on
-                // consistency mispredicts on every outlier); entries of inactive pixels and of columns beyond the
-                // tile's width are computed and never read.
-                for ty in 0..th {
-                    for tx in 0..tw {
-                        let (t, i) = (ty * TILE_W + tx, (y0 + ty) * w + x0 + tx);
-                        depth_sum[t] = depth[i] as f64;
-                        let px = &ref_rgb[3 * i..3 * i + 3];
-                        for a in 0..3 {
-                            colour_sum[a][t] = px[a] as u32;
-                        }
-                    }
-                }
-                count.fill(0);
-                for k in 0..ns {
-                    let row = k * tile..(k + 1) * tile;
-                    let source = SourceTrips {
-                        pix2: &trips.pix2[row.clone()],
-                        rel: &trips.rel[row.clone()],
-                        depth: &trips.depth[row.clone()],
-                        rgb: [
-                            &trips.rgb[0][row.clone()],
-                            &trips.rgb[1][row.clone()],
-                            &trips.rgb[2][row],
-                        ],
-                    };
-                    source.accumulate(
-                        avx2,
-                        pix_thr,
-                        rel_thr,
-                        &mut count,
-                        &mut depth_sum,
-                        &mut colour_sum,
-                    );
-                }
-                for ty in 0..th {
-                    for tx in 0..tw {
-                        let t = ty * TILE_W + tx;
-                        if !active[t] || (count[t] as usize) < min_views {
-                            continue;
-                        }
-                        stats.geometric += 1;
-                        let i = (y0 + ty) * w + x0 + tx;
-                        let n = count[t] + 1;
-                        fused.data[i] = (depth_sum[t] / n as f64) as f32;
-                        let inverse = half_inverse[n as usize];
-                        colour[i] = [
-                            mean_colour(colour_sum[0][t], n, inverse),
-                            mean_colour(colour_sum[1][t], n, inverse),
-                            mean_colour(colour_sum[2][t], n, inverse),
-                        ];
-                        support[i] = n;
-                    }
-                }
-                continue;
-            }
-            for ty in 0..th {
-                for tx in 0..tw {
-                    let t = ty * TILE_W + tx;
-                    if !active[t] {
-                        continue;
-                    }
-                    let count = |pix2: f32, rel: f32| {
-                        (0..ns)
-                            .filter(|&k| {
-                                trips.pix2[k * tile + t] < pix2 && trips.rel[k * tile + t] < rel
-                            })
-                            .count()
-                    };
-                    // The tightest dynamic level that has its count.
-                    let Some(&(pix_thr, rel_thr, _)) =
-                        levels.iter().find(|&&(p, r, n)| count(p, r) >= n)
-                    else {
-                        continue;
-                    };
-                    stats.geometric += 1;
-                    let i = (y0 + ty) * w + x0 + tx;
-                    let d = depth[i] as f64;
-                    let px = &ref_rgb[3 * i..3 * i + 3];
-                    let mut c = [px[0] as u32, px[1] as u32, px[2] as u32];
-                    let mut sum = d;
-                    let mut n = 1u32;
-                    for k in 0..ns {
-                        let j = k * tile + t;
-                        if trips.pix2[j] < pix_thr && trips.rel[j] < rel_thr {
-                            sum += trips.depth[j] as f64;
-                            n += 1;
-                            for a in 0..3 {
-                                c[a] += trips.rgb[a][j] as u32;
-                            }
-                        }
-                    }
-                    fused.data[i] = (sum / n as f64) as f32;
-                    colour[i] = c.map(|c| mean_colour(c, n, half_inverse[n as usize]));
-                    support[i] = n;
-                }
             }
         }
     }
+
+    /// Fixed thresholds: counts and sums source by source over the whole tile, branch-free (a branch on
+    /// consistency mispredicts on every outlier); entries of inactive pixels and of columns beyond the tile's
+    /// width are computed and never read. Then the pixels with enough consistent sources are fused.
+    #[inline(always)]
+    fn fuse_tile_fixed(
+        &self,
+        tile: Tile,
+        (pix_thr, rel_thr, min_views): (f32, f32, usize),
+        scratch: &mut TileScratch,
+        fused: &mut FusedMaps,
+        stats: &mut ViewStats,
+    ) {
+        let w = self.reference.depth.width;
+        let depth = &self.reference.depth.data;
+        let ref_rgb = self.reference.image.as_raw();
+        let TileScratch {
+            trips,
+            active,
+            count,
+            depth_sum,
+            colour_sum,
+        } = scratch;
+        for ty in 0..tile.th {
+            for tx in 0..tile.tw {
+                let (t, i) = tile.index(tx, ty, w);
+                depth_sum[t] = depth[i] as f64;
+                let px = &ref_rgb[3 * i..3 * i + 3];
+                for a in 0..3 {
+                    colour_sum[a][t] = px[a] as u32;
+                }
+            }
+        }
+        count.fill(0);
+        for k in 0..self.sources.len() {
+            let row = k * TILE..(k + 1) * TILE;
+            let source = SourceTrips {
+                pix2: &trips.pix2[row.clone()],
+                rel: &trips.rel[row.clone()],
+                depth: &trips.depth[row.clone()],
+                rgb: [
+                    &trips.rgb[0][row.clone()],
+                    &trips.rgb[1][row.clone()],
+                    &trips.rgb[2][row],
+                ],
+            };
+            source.accumulate(self.avx2, pix_thr, rel_thr, count, depth_sum, colour_sum);
+        }
+        for ty in 0..tile.th {
+            for tx in 0..tile.tw {
+                let (t, i) = tile.index(tx, ty, w);
+                if !active[t] || (count[t] as usize) < min_views {
+                    continue;
+                }
+                stats.geometric += 1;
+                let n = count[t] + 1;
+                fused.depth.data[i] = (depth_sum[t] / n as f64) as f32;
+                let inverse = self.half_inverse[n as usize];
+                fused.colour[i] = [
+                    mean_colour(colour_sum[0][t], n, inverse),
+                    mean_colour(colour_sum[1][t], n, inverse),
+                    mean_colour(colour_sum[2][t], n, inverse),
+                ];
+                fused.support[i] = n;
+            }
+        }
+    }
+
+    /// Dynamic levels: each pixel takes the tightest level that has its count, and fuses the sources consistent
+    /// at that level.
+    #[inline(always)]
+    fn fuse_tile_dynamic(
+        &self,
+        tile: Tile,
+        scratch: &TileScratch,
+        fused: &mut FusedMaps,
+        stats: &mut ViewStats,
+    ) {
+        let w = self.reference.depth.width;
+        let depth = &self.reference.depth.data;
+        let ref_rgb = self.reference.image.as_raw();
+        let ns = self.sources.len();
+        let trips = &scratch.trips;
+        for ty in 0..tile.th {
+            for tx in 0..tile.tw {
+                let (t, i) = tile.index(tx, ty, w);
+                if !scratch.active[t] {
+                    continue;
+                }
+                let count = |pix2: f32, rel: f32| {
+                    (0..ns)
+                        .filter(|&k| {
+                            trips.pix2[k * TILE + t] < pix2 && trips.rel[k * TILE + t] < rel
+                        })
+                        .count()
+                };
+                let Some(&(pix_thr, rel_thr, _)) =
+                    self.levels.iter().find(|&&(p, r, n)| count(p, r) >= n)
+                else {
+                    continue;
+                };
+                stats.geometric += 1;
+                let d = depth[i] as f64;
+                let px = &ref_rgb[3 * i..3 * i + 3];
+                let mut c = [px[0] as u32, px[1] as u32, px[2] as u32];
+                let mut sum = d;
+                let mut n = 1u32;
+                for k in 0..ns {
+                    let j = k * TILE + t;
+                    if trips.pix2[j] < pix_thr && trips.rel[j] < rel_thr {
+                        sum += trips.depth[j] as f64;
+                        n += 1;
+                        for a in 0..3 {
+                            c[a] += trips.rgb[a][j] as u32;
+                        }
+                    }
+                }
+                fused.depth.data[i] = (sum / n as f64) as f32;
+                fused.colour[i] = c.map(|c| mean_colour(c, n, self.half_inverse[n as usize]));
+                fused.support[i] = n;
+            }
+        }
+    }
+}
+
+/// The fused pixels as points, with normals from the fused depth map's local surface (each pixel back-projected
+/// once, a row ahead: normals need the rows above and below).
+#[inline(always)]
+fn emit_points(fused: &FusedMaps, rc: &Camera, cloud: &mut PointCloud, stats: &mut ViewStats) {
+    let (w, h) = (fused.depth.width, fused.depth.height);
     // Exact capacities: growing by doubling would fault in (and copy) about twice the memory.
     let n = stats.geometric;
     cloud.positions.reserve_exact(n);
     cloud.normals.as_mut().expect("normals").reserve_exact(n);
     cloud.colors.as_mut().expect("colours").reserve_exact(n);
     cloud.extras[0].1.reserve_exact(n);
-    // Each fused pixel is back-projected once, a row ahead (normals need the rows above and below).
     let center = rc.center();
     let back_project_row = |y: usize, out: &mut Vec<Option<Vector3<f64>>>| {
         out.clear();
         out.extend((0..w).map(|x| {
-            let d = fused.get(x, y) as f64;
+            let d = fused.depth.get(x, y) as f64;
             (d > 0.0).then(|| rc.back_project(x as f64, y as f64, d))
         }));
     };
@@ -648,20 +804,14 @@ fn check_view_generic(
                 .colors
                 .as_mut()
                 .expect("colours")
-                .push(colour[y * w + x]);
-            cloud.extras[0].1.push(support[y * w + x] as f32);
+                .push(fused.colour[y * w + x]);
+            cloud.extras[0].1.push(fused.support[y * w + x] as f32);
             stats.kept += 1;
         }
         // Rotate: this row becomes the one above, the one below this row.
         std::mem::swap(&mut above, &mut row);
         std::mem::swap(&mut row, &mut below);
     }
-    if let Some(kept) = kept {
-        kept.clear();
-        kept.extend(fused.data.iter().map(|&d| d > 0.0));
-    }
-    VIEW_SCRATCH.with(|c| *c.borrow_mut() = (fused.data, colour, support));
-    stats
 }
 
 thread_local! {
@@ -677,7 +827,7 @@ mod tests {
 
     /// The straightforward version, through the warp module's taps: the reference for `remap_with_colour`.
     fn remap_linear(map: &FloatImage, u: f64, v: f64) -> f64 {
-        let taps = crate::mvs::warp::bilinear_taps(u, v, map.height, map.width);
+        let taps = crate::sampling::bilinear_taps(u, v, map.height, map.width);
         taps.iter()
             .map(|&(i, w)| map.data[i] as f64 * w as f64)
             .sum()

@@ -2,9 +2,10 @@
 //! of pixels whose disparity error exceeds 2 px, missing pixels counting as bad, and the share within 1% relative
 //! depth) and on generated held-out scenes (median relative depth error, share within 1%).
 
-use super::complete::{complete_map, DepthView};
 use super::infer::infer_view;
-use super::model::{DepthConfig, MsderNet};
+use super::net::MsderNet;
+use super::DepthConfig;
+use crate::depthmap::complete::{complete_map, DepthView};
 use crate::error::{Error, Result};
 use crate::io::read_pfm;
 use crate::scene::Scene;

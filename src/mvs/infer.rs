@@ -2,7 +2,8 @@
 //! previews. Images are optionally downsized (`max_dim`), padded to the multiple of 8 the network needs, and
 //! the outputs cropped back; cameras follow every resize.
 
-use super::model::{image_tensor, DepthConfig, MsderNet, ViewBatch};
+use super::net::{image_tensor, MsderNet, ViewBatch};
+use super::DepthConfig;
 use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::io::preview::{write_preview, ColorMap};

@@ -1,21 +1,15 @@
-//! The MSDER network (../shared/DESIGN.md): dual-branch FPN features, a two-stage cascade with a fused
-//! warp + variance cost, 2D-only cost regularisation, soft-argmin depth with MVSNet-style confidence, and the
-//! parameter-free Gauss-Newton refinement.
+//! Depth inference with the MSDER network (DESIGN.md, the seed paper): `net` is the forward pass, one file per
+//! part; `train` teaches it (samples, loss, optimiser, loop); `infer` runs it on a scene's views and writes the
+//! maps; `eval` measures its depth against dense ground truth. `config` is `[depth]` in pipeline.toml.
+//!
+//! Dependencies run one way: `train`, `infer` and `eval` use `net`; `net` uses only the camera, the sampling
+//! helpers and candle (never `synth`, `select`, fusion or the maps on disk).
 
-pub mod aggregate;
-pub mod census;
-pub mod complete;
-pub mod conv;
-pub mod data;
+pub mod config;
 pub mod eval;
-pub mod features;
 pub mod infer;
-pub mod loss;
-pub mod model;
-pub mod refine;
-pub mod regress;
-pub mod regularize;
+pub mod net;
 pub mod train;
-pub mod warp;
 
-pub use model::{Architecture, DepthConfig, MsderNet, NetOutput, ViewBatch};
+pub use config::DepthConfig;
+pub use net::{Architecture, MsderNet, NetOutput, ViewBatch, Weights};

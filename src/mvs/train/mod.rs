@@ -2,18 +2,26 @@
 //! paper's loss and schedule (Adam 0.9/0.999, lr halved at 10/12/14 of 16 epochs, scaled to the run length),
 //! checkpoints with optimizer state, resume, and validation on held-out generated scenes.
 //!
-//! Adam is written here because candle_nn's AdamW keeps its moments private, so they could not be checkpointed.
+//! `data` makes the samples (generated scenes, or folders with ground truth), `loss` scores the network's
+//! outputs against them, `optim` is the optimiser and its schedule; this file is the loop.
 
-use super::loss::{downsample_gt, smooth_l1, LossWeights};
-use super::model::{image_tensor, DepthConfig, MsderNet, ViewBatch, Weights};
+pub mod data;
+pub mod loss;
+pub mod optim;
+
+pub use data::{synthetic_sample, synthetic_sample_with, Sample};
+pub use loss::{sample_loss, LossWeights};
+pub use optim::{learning_rate, Adam};
+
+use super::net::{MsderNet, Weights};
+use super::DepthConfig;
 use crate::error::{Error, Result};
-use crate::synth::{PhotoBank, Preset, SynthOptions, SynthScene};
-use candle_core::{DType, Device, Tensor, Var};
+use crate::synth::PhotoBank;
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 /// Everything a training run is configured by.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -39,256 +47,6 @@ pub struct TrainOptions {
     pub photo_share: f64,
     /// The command line, recorded in the model's metadata.
     pub command: String,
-}
-
-/// One training example.
-pub struct Sample {
-    pub batch: ViewBatch,
-    /// Reference ground-truth depth, H*W, 0 = unknown.
-    pub gt: Vec<f32>,
-}
-
-/// Builds a sample from a generated scene: a random preset and reference view, its nearest views as sources.
-pub fn synthetic_sample(
-    seed: u64,
-    width: u32,
-    height: u32,
-    views: usize,
-    device: &Device,
-) -> Result<Sample> {
-    synthetic_sample_with(seed, width, height, views, None, 0.0, device)
-}
-
-/// `synthetic_sample` whose surfaces may also be textured with crops of `photos` (`--texture-dir`).
-pub fn synthetic_sample_with(
-    seed: u64,
-    width: u32,
-    height: u32,
-    views: usize,
-    photos: Option<&Arc<PhotoBank>>,
-    photo_share: f64,
-    device: &Device,
-) -> Result<Sample> {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5151_7a7a);
-    // Mostly DTU-like caps, some rings, and some rectified pairs (stereo: always 2 views, like Middlebury).
-    let u: f64 = rng.random();
-    let preset = if u < 0.55 {
-        Preset::Dtu
-    } else if u < 0.75 {
-        Preset::Ring
-    } else {
-        Preset::Stereo
-    };
-    let n_cams = match preset {
-        Preset::Dtu => rng.random_range(8..=14),
-        Preset::Ring => rng.random_range(10..=18),
-        Preset::Stereo => 2,
-    };
-    // 2 to `views` views, the full count most of the time.
-    let views = if preset == Preset::Stereo || views <= 2 {
-        2
-    } else if rng.random_bool(0.25) {
-        rng.random_range(2..views)
-    } else {
-        views
-    };
-    let opts = SynthOptions {
-        preset,
-        views: n_cams,
-        width,
-        height,
-        seed,
-        gt_spacing: 10.0,
-        lighting_jitter: rng.random_range(0.0..2.0),
-        photos: photos.cloned(),
-        photo_share,
-    };
-    let mut scene = SynthScene::build(&opts)?;
-    if preset == Preset::Stereo {
-        // Baselines from a third to twice the preset's: disparity ranges vary like real stereo rigs'.
-        let b = rng.random_range(20.0..120.0);
-        let left = scene.cameras[0].clone();
-        scene.cameras[1].t = left.t - nalgebra::Vector3::new(b, 0.0, 0.0);
-    }
-    let r = rng.random_range(0..scene.cameras.len());
-    let c0 = scene.cameras[r].center();
-    let mut order: Vec<usize> = (0..scene.cameras.len()).filter(|&i| i != r).collect();
-    order.sort_by(|&a, &b| {
-        (scene.cameras[a].center() - c0)
-            .norm()
-            .total_cmp(&(scene.cameras[b].center() - c0).norm())
-    });
-    // Mostly the nearest views, sometimes a farther one: baselines vary.
-    let mut chosen = vec![r];
-    for k in 0..views - 1 {
-        let pick = if rng.random_bool(0.2) {
-            (k + rng.random_range(0..3)).min(order.len() - 1)
-        } else {
-            k
-        };
-        let v = order[pick.min(order.len() - 1)];
-        if !chosen.contains(&v) {
-            chosen.push(v);
-        } else if let Some(&alt) = order.iter().find(|o| !chosen.contains(o)) {
-            chosen.push(alt);
-        }
-    }
-    let mut imgs = Vec::new();
-    let mut gt = Vec::new();
-    for (k, &v) in chosen.iter().enumerate() {
-        let rendered = scene.render(v);
-        if k == 0 {
-            gt = rendered.depth.data.clone();
-        }
-        imgs.push(image_tensor(&rendered.rgb, device).map_err(|e| Error::Other(e.to_string()))?);
-    }
-    let valid: Vec<f32> = gt.iter().copied().filter(|&d| d > 0.0).collect();
-    if valid.len() < gt.len() / 10 {
-        return Err(Error::Other(format!(
-            "sample {seed}: the reference sees too little"
-        )));
-    }
-    let lo = valid.iter().copied().fold(f32::INFINITY, f32::min) as f64;
-    let hi = valid.iter().copied().fold(0.0f32, f32::max) as f64;
-    let images = Tensor::stack(&imgs, 0).map_err(|e| Error::Other(e.to_string()))?;
-    let cameras = chosen.iter().map(|&v| scene.cameras[v].clone()).collect();
-    Ok(Sample {
-        batch: ViewBatch {
-            images,
-            cameras,
-            depth_min: lo * rng.random_range(0.9..0.98),
-            depth_max: hi * rng.random_range(1.02..1.1),
-        },
-        gt,
-    })
-}
-
-/// Adam with bias correction and no weight decay; its moments can be saved and restored.
-pub struct Adam {
-    vars: Vec<(String, Var)>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
-    pub step: usize,
-    pub beta1: f64,
-    pub beta2: f64,
-    pub eps: f64,
-}
-
-impl Adam {
-    pub fn new(vm: &VarMap) -> candle_core::Result<Self> {
-        let data = vm.data().lock().expect("varmap lock");
-        let mut vars: Vec<(String, Var)> =
-            data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let m = vars
-            .iter()
-            .map(|(_, v)| v.as_tensor().zeros_like())
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let v = m.clone();
-        Ok(Adam {
-            vars,
-            m,
-            v,
-            step: 0,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-        })
-    }
-
-    pub fn apply(
-        &mut self,
-        grads: &candle_core::backprop::GradStore,
-        lr: f64,
-    ) -> candle_core::Result<()> {
-        self.step += 1;
-        let t = self.step as i32;
-        let (c1, c2) = (1.0 - self.beta1.powi(t), 1.0 - self.beta2.powi(t));
-        for (i, (_, var)) in self.vars.iter().enumerate() {
-            let Some(g) = grads.get(var.as_tensor()) else {
-                continue;
-            };
-            self.m[i] = ((&self.m[i] * self.beta1)? + (g * (1.0 - self.beta1))?)?;
-            self.v[i] = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
-            let update = ((&self.m[i] / c1)? / ((&self.v[i] / c2)?.sqrt()? + self.eps)?)?;
-            var.set(&(var.as_tensor() - (update * lr)?)?)?;
-        }
-        Ok(())
-    }
-
-    fn state(&self) -> HashMap<String, Tensor> {
-        let mut out = HashMap::new();
-        for (i, (name, _)) in self.vars.iter().enumerate() {
-            out.insert(format!("adam.m.{name}"), self.m[i].clone());
-            out.insert(format!("adam.v.{name}"), self.v[i].clone());
-        }
-        out
-    }
-
-    fn restore(&mut self, tensors: &HashMap<String, Tensor>, step: usize) -> Result<()> {
-        for (i, (name, _)) in self.vars.iter().enumerate() {
-            let (m, v) = (
-                tensors.get(&format!("adam.m.{name}")),
-                tensors.get(&format!("adam.v.{name}")),
-            );
-            match (m, v) {
-                (Some(m), Some(v)) => {
-                    self.m[i] = m.clone();
-                    self.v[i] = v.clone();
-                }
-                _ => {
-                    return Err(Error::Other(format!(
-                        "checkpoint lacks the optimizer state of {name}"
-                    )))
-                }
-            }
-        }
-        self.step = step;
-        Ok(())
-    }
-}
-
-/// Learning rate at `step` of `total`: halved at 10/16, 12/16 and 14/16 of the run (the paper's 16-epoch schedule).
-pub fn learning_rate(base: f64, step: usize, total: usize) -> f64 {
-    let f = step as f64 / total.max(1) as f64;
-    let halvings = [10.0 / 16.0, 12.0 / 16.0, 14.0 / 16.0]
-        .iter()
-        .filter(|&&m| f >= m)
-        .count();
-    base * 0.5f64.powi(halvings as i32)
-}
-
-/// The loss of one sample, and the refined depth for reporting.
-pub fn sample_loss(
-    net: &MsderNet,
-    cfg: &DepthConfig,
-    s: &Sample,
-    weights: LossWeights,
-) -> candle_core::Result<(Tensor, f64)> {
-    let out = net.forward(&s.batch, cfg, true)?;
-    let (hh, ww) = out.depth2.dims2()?;
-    let dev = out.depth2.device().clone();
-    let lo = s.batch.depth_min as f32;
-    let hi = s.batch.depth_max as f32;
-    let in_range = |d: f32| if d >= lo && d <= hi { 1f32 } else { 0f32 };
-    let gt = Tensor::from_vec(s.gt.clone(), (hh, ww), &dev)?;
-    let mask = Tensor::from_vec(
-        s.gt.iter().map(|&d| in_range(d)).collect::<Vec<_>>(),
-        (hh, ww),
-        &dev,
-    )?;
-    let gt_q = downsample_gt(&s.gt, hh, ww);
-    let mask_q = Tensor::from_vec(
-        gt_q.iter().map(|&d| in_range(d)).collect::<Vec<_>>(),
-        (hh / 4, ww / 4),
-        &dev,
-    )?;
-    let gt_q = Tensor::from_vec(gt_q, (hh / 4, ww / 4), &dev)?;
-    let l1 = smooth_l1(&out.depth1, &gt_q, &mask_q, out.interval1)?;
-    let l2 = smooth_l1(&out.depth2, &gt, &mask, out.interval2)?;
-    let lr = smooth_l1(&out.refined, &gt, &mask, out.interval2)?;
-    let total = ((l1 * weights.stage1)? + (l2 * weights.stage2)? + (lr * weights.refined)?)?;
-    Ok((total, out.interval2))
 }
 
 /// Validation metrics of the refined depth: mean |error| in stage-2 intervals and share within 1% relative.
@@ -321,7 +79,7 @@ fn checkpoint_path(out: &Path) -> PathBuf {
 
 fn save_checkpoint(
     path: &Path,
-    arch: &super::Architecture,
+    arch: &crate::mvs::Architecture,
     vm: &VarMap,
     adam: &Adam,
     meta: &HashMap<String, String>,
@@ -343,7 +101,7 @@ pub fn train(
     let folder = if opts.data == "synthetic" {
         None
     } else {
-        Some(super::data::FolderData::open(Path::new(&opts.data))?)
+        Some(data::FolderData::open(Path::new(&opts.data))?)
     };
     if folder.is_some() && !opts.texture_dirs.is_empty() {
         return Err(Error::Config(
@@ -375,7 +133,7 @@ pub fn train(
                 .get("msder.train.step")
                 .and_then(|s| s.parse().ok())
                 .ok_or_else(|| Error::format(p, "not a training checkpoint (no step)"))?;
-            let arch: super::Architecture = serde_json::from_str(
+            let arch: crate::mvs::Architecture = serde_json::from_str(
                 meta.get("msder.architecture")
                     .map(String::as_str)
                     .unwrap_or("{}"),

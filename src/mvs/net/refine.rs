@@ -6,7 +6,9 @@
 //! Two implementations share the sampling code of `warp`: a fused per-pixel loop for inference, and one composed of
 //! differentiable candle ops (through `sample_at`) for training. Tests check that they agree.
 
-use super::warp::{bilinear_taps, sample, sample_at, ViewWarp};
+use super::warp::sample_at;
+use crate::camera::ViewWarp;
+use crate::sampling::{bilinear_taps, sample};
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 

@@ -2,6 +2,9 @@
 //! valid pixels, normalised by that stage's plane interval; weighted sum over stages plus lambda x the same for
 //! the refined depth.
 
+use super::data::Sample;
+use crate::mvs::net::MsderNet;
+use crate::mvs::DepthConfig;
 use candle_core::{Result, Tensor};
 
 /// Loss weights.
@@ -52,6 +55,39 @@ pub fn downsample_gt(gt: &[f32], h: usize, w: usize) -> Vec<f32> {
         }
     }
     out
+}
+
+/// The loss of one sample, and the refined depth for reporting.
+pub fn sample_loss(
+    net: &MsderNet,
+    cfg: &DepthConfig,
+    s: &Sample,
+    weights: LossWeights,
+) -> Result<(Tensor, f64)> {
+    let out = net.forward(&s.batch, cfg, true)?;
+    let (hh, ww) = out.depth2.dims2()?;
+    let dev = out.depth2.device().clone();
+    let lo = s.batch.depth_min as f32;
+    let hi = s.batch.depth_max as f32;
+    let in_range = |d: f32| if d >= lo && d <= hi { 1f32 } else { 0f32 };
+    let gt = Tensor::from_vec(s.gt.clone(), (hh, ww), &dev)?;
+    let mask = Tensor::from_vec(
+        s.gt.iter().map(|&d| in_range(d)).collect::<Vec<_>>(),
+        (hh, ww),
+        &dev,
+    )?;
+    let gt_q = downsample_gt(&s.gt, hh, ww);
+    let mask_q = Tensor::from_vec(
+        gt_q.iter().map(|&d| in_range(d)).collect::<Vec<_>>(),
+        (hh / 4, ww / 4),
+        &dev,
+    )?;
+    let gt_q = Tensor::from_vec(gt_q, (hh / 4, ww / 4), &dev)?;
+    let l1 = smooth_l1(&out.depth1, &gt_q, &mask_q, out.interval1)?;
+    let l2 = smooth_l1(&out.depth2, &gt, &mask, out.interval2)?;
+    let lr = smooth_l1(&out.refined, &gt, &mask, out.interval2)?;
+    let total = ((l1 * weights.stage1)? + (l2 * weights.stage2)? + (lr * weights.refined)?)?;
+    Ok((total, out.interval2))
 }
 
 #[cfg(test)]

@@ -7,8 +7,8 @@
 //! - edge-aware upsampling (`edge_tolerance`) of the stage-1 depth into stage 2's plane centres;
 //! - stage 2 (`census_weight_stage2`): over each pixel's 3x3 window at its own planes.
 
-use super::model::{upsample4, upsample4_taps};
-use super::warp::ViewWarp;
+use super::upsample::{upsample4, upsample4_taps};
+use crate::camera::ViewWarp;
 use rayon::prelude::*;
 
 /// Half width of the census window (7x7: 48 comparison bits; 5x5 was 0.4 points worse on Middlebury bad-2px).

@@ -3,16 +3,139 @@
 //! depth_map_%04d.pfm`, `Rectified/scanN_train/rect_%03d_%d_r5000.png` with the light index). Samples are resized
 //! to the training size with their cameras.
 
-use super::model::{image_tensor, ViewBatch};
-use super::train::Sample;
 use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::io::{read_pfm, FloatImage};
+use crate::mvs::net::{image_tensor, ViewBatch};
 use crate::scene::mvsnet::{read_cam, read_pairs};
 use crate::scene::{load_rgb, Scene, ViewPairs};
+use crate::synth::{PhotoBank, Preset, SynthOptions, SynthScene};
 use candle_core::{Device, Tensor};
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// One training example.
+pub struct Sample {
+    pub batch: ViewBatch,
+    /// Reference ground-truth depth, H*W, 0 = unknown.
+    pub gt: Vec<f32>,
+}
+
+/// Builds a sample from a generated scene: a random preset and reference view, its nearest views as sources.
+pub fn synthetic_sample(
+    seed: u64,
+    width: u32,
+    height: u32,
+    views: usize,
+    device: &Device,
+) -> Result<Sample> {
+    synthetic_sample_with(seed, width, height, views, None, 0.0, device)
+}
+
+/// `synthetic_sample` whose surfaces may also be textured with crops of `photos` (`--texture-dir`).
+pub fn synthetic_sample_with(
+    seed: u64,
+    width: u32,
+    height: u32,
+    views: usize,
+    photos: Option<&Arc<PhotoBank>>,
+    photo_share: f64,
+    device: &Device,
+) -> Result<Sample> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5151_7a7a);
+    // Mostly DTU-like caps, some rings, and some rectified pairs (stereo: always 2 views, like Middlebury).
+    let u: f64 = rng.random();
+    let preset = if u < 0.55 {
+        Preset::Dtu
+    } else if u < 0.75 {
+        Preset::Ring
+    } else {
+        Preset::Stereo
+    };
+    let n_cams = match preset {
+        Preset::Dtu => rng.random_range(8..=14),
+        Preset::Ring => rng.random_range(10..=18),
+        Preset::Stereo => 2,
+    };
+    // 2 to `views` views, the full count most of the time.
+    let views = if preset == Preset::Stereo || views <= 2 {
+        2
+    } else if rng.random_bool(0.25) {
+        rng.random_range(2..views)
+    } else {
+        views
+    };
+    let opts = SynthOptions {
+        preset,
+        views: n_cams,
+        width,
+        height,
+        seed,
+        gt_spacing: 10.0,
+        lighting_jitter: rng.random_range(0.0..2.0),
+        photos: photos.cloned(),
+        photo_share,
+    };
+    let mut scene = SynthScene::build(&opts)?;
+    if preset == Preset::Stereo {
+        // Baselines from a third to twice the preset's: disparity ranges vary like real stereo rigs'.
+        let b = rng.random_range(20.0..120.0);
+        let left = scene.cameras[0].clone();
+        scene.cameras[1].t = left.t - nalgebra::Vector3::new(b, 0.0, 0.0);
+    }
+    let r = rng.random_range(0..scene.cameras.len());
+    let c0 = scene.cameras[r].center();
+    let mut order: Vec<usize> = (0..scene.cameras.len()).filter(|&i| i != r).collect();
+    order.sort_by(|&a, &b| {
+        (scene.cameras[a].center() - c0)
+            .norm()
+            .total_cmp(&(scene.cameras[b].center() - c0).norm())
+    });
+    // Mostly the nearest views, sometimes a farther one: baselines vary.
+    let mut chosen = vec![r];
+    for k in 0..views - 1 {
+        let pick = if rng.random_bool(0.2) {
+            (k + rng.random_range(0..3)).min(order.len() - 1)
+        } else {
+            k
+        };
+        let v = order[pick.min(order.len() - 1)];
+        if !chosen.contains(&v) {
+            chosen.push(v);
+        } else if let Some(&alt) = order.iter().find(|o| !chosen.contains(o)) {
+            chosen.push(alt);
+        }
+    }
+    let mut imgs = Vec::new();
+    let mut gt = Vec::new();
+    for (k, &v) in chosen.iter().enumerate() {
+        let rendered = scene.render(v);
+        if k == 0 {
+            gt = rendered.depth.data.clone();
+        }
+        imgs.push(image_tensor(&rendered.rgb, device).map_err(|e| Error::Other(e.to_string()))?);
+    }
+    let valid: Vec<f32> = gt.iter().copied().filter(|&d| d > 0.0).collect();
+    if valid.len() < gt.len() / 10 {
+        return Err(Error::Other(format!(
+            "sample {seed}: the reference sees too little"
+        )));
+    }
+    let lo = valid.iter().copied().fold(f32::INFINITY, f32::min) as f64;
+    let hi = valid.iter().copied().fold(0.0f32, f32::max) as f64;
+    let images = Tensor::stack(&imgs, 0).map_err(|e| Error::Other(e.to_string()))?;
+    let cameras = chosen.iter().map(|&v| scene.cameras[v].clone()).collect();
+    Ok(Sample {
+        batch: ViewBatch {
+            images,
+            cameras,
+            depth_min: lo * rng.random_range(0.9..0.98),
+            depth_max: hi * rng.random_range(1.02..1.1),
+        },
+        gt,
+    })
+}
 
 /// One view of a training scene: image file, camera (at the image's resolution), GT depth file.
 #[derive(Clone, Debug)]

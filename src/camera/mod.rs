@@ -1,6 +1,10 @@
 //! Pinhole camera (OpenCV / MVSNet convention): `x_cam = R * X_world + t`, pixel = `K * x_cam / z`,
 //! integer pixel coordinates are pixel centres.
 
+mod warp;
+
+pub use warp::ViewWarp;
+
 use nalgebra::{Matrix3, Matrix4, Point3, Vector2, Vector3};
 
 /// A calibrated, undistorted pinhole camera with its image size.

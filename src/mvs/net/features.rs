@@ -3,7 +3,7 @@
 //! (nearest + 3x3 conv) and fused with the detail branch into FPN level 2 (stage-2 features).
 
 use super::conv::Conv2d;
-use super::Architecture;
+use super::model::Architecture;
 use candle_core::{Result, Tensor};
 use candle_nn::{Module, VarBuilder};
 

@@ -8,9 +8,9 @@
 //! row (the background, as occluded pixels are), and a median over (2r+1)^2 pixels then removes what is left
 //! of isolated mismatches. Fusion never sees completed maps: it filters the raw ones.
 
+use super::{confidence_path, depth_path, read_depth_map};
 use crate::camera::Camera;
 use crate::error::{Error, Result};
-use crate::fusion::{confidence_path, depth_path, read_depth_map};
 use crate::io::{read_pfm, write_pfm, FloatImage};
 use crate::scene::{Scene, ViewPairs};
 use serde::{Deserialize, Serialize};

@@ -1,135 +1,12 @@
 //! Homography warping of source features onto reference depth hypotheses, fused with the variance cost
-//! (paper eq. 3) in one candle CustomOp: no per-view warped volume is ever stored. The bilinear sampling here
-//! (zero outside the image, pixel-centre coordinates) is shared with the Gauss-Newton refinement.
+//! (paper eq. 3) in one candle CustomOp: no per-view warped volume is ever stored; and `sample_at`, bilinear
+//! sampling of features at given coordinates as a differentiable op. The projection is `camera::ViewWarp`, the
+//! sampling `crate::sampling` (zero outside the image, pixel-centre coordinates).
 
-use crate::camera::Camera;
+use crate::camera::ViewWarp;
+use crate::sampling::{bilinear_taps, sample, sample_grad};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
-
-/// Maps a reference pixel (u, v) at depth z to source pixel coordinates: `x = m [u v 1]^T z + b`,
-/// `(u', v') = (x0 / x2, x1 / x2)`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct ViewWarp {
-    pub m: [f64; 9],
-    pub b: [f64; 3],
-}
-
-impl ViewWarp {
-    /// The warp from `reference` pixels to `source` pixels (both cameras at the feature resolution).
-    pub fn new(reference: &Camera, source: &Camera) -> Self {
-        let rel_r = source.r * reference.r.transpose();
-        let m = source.k
-            * rel_r
-            * reference
-                .k
-                .try_inverse()
-                .expect("intrinsics are invertible");
-        let b = source.k * (source.t - rel_r * reference.t);
-        ViewWarp {
-            m: m.transpose().as_slice().try_into().expect("3x3"),
-            b: [b.x, b.y, b.z],
-        }
-    }
-
-    /// `a = m [u v 1]^T`, the per-pixel direction part of the warp.
-    #[inline]
-    pub fn ray(&self, u: f64, v: f64) -> [f64; 3] {
-        let m = &self.m;
-        [
-            m[0] * u + m[1] * v + m[2],
-            m[3] * u + m[4] * v + m[5],
-            m[6] * u + m[7] * v + m[8],
-        ]
-    }
-
-    /// Source pixel of reference pixel (u, v) at depth z, or None behind the source camera.
-    #[inline]
-    pub fn project(&self, a: &[f64; 3], z: f64) -> Option<(f64, f64)> {
-        let x2 = a[2] * z + self.b[2];
-        if x2 <= 1e-9 {
-            return None;
-        }
-        Some(((a[0] * z + self.b[0]) / x2, (a[1] * z + self.b[1]) / x2))
-    }
-
-    /// Source pixel and its derivative with respect to z.
-    #[inline]
-    pub fn project_with_derivative(
-        &self,
-        a: &[f64; 3],
-        z: f64,
-    ) -> Option<((f64, f64), (f64, f64))> {
-        let x = [
-            a[0] * z + self.b[0],
-            a[1] * z + self.b[1],
-            a[2] * z + self.b[2],
-        ];
-        if x[2] <= 1e-9 {
-            return None;
-        }
-        let inv = 1.0 / x[2];
-        let du = (a[0] * x[2] - x[0] * a[2]) * inv * inv;
-        let dv = (a[1] * x[2] - x[1] * a[2]) * inv * inv;
-        Some(((x[0] * inv, x[1] * inv), (du, dv)))
-    }
-}
-
-/// The four bilinear taps of (u, v) in an h x w plane: (flat index, weight); taps outside the image get weight 0
-/// (grid_sample's zero padding with pixel-centre coordinates).
-#[inline]
-pub fn bilinear_taps(u: f64, v: f64, h: usize, w: usize) -> [(usize, f32); 4] {
-    let x0 = u.floor();
-    let y0 = v.floor();
-    let fx = (u - x0) as f32;
-    let fy = (v - y0) as f32;
-    let (x0, y0) = (x0 as i64, y0 as i64);
-    let tap = |x: i64, y: i64, wt: f32| {
-        if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h {
-            (y as usize * w + x as usize, wt)
-        } else {
-            (0, 0.0)
-        }
-    };
-    [
-        tap(x0, y0, (1.0 - fx) * (1.0 - fy)),
-        tap(x0 + 1, y0, fx * (1.0 - fy)),
-        tap(x0, y0 + 1, (1.0 - fx) * fy),
-        tap(x0 + 1, y0 + 1, fx * fy),
-    ]
-}
-
-/// Bilinear sample of one plane.
-#[inline]
-pub fn sample(plane: &[f32], taps: &[(usize, f32); 4]) -> f32 {
-    taps.iter().map(|&(i, w)| plane[i] * w).sum()
-}
-
-/// Gradient of a bilinear sample with respect to (u, v), zero padding included.
-#[inline]
-pub fn sample_grad(plane: &[f32], u: f64, v: f64, h: usize, w: usize) -> (f32, f32) {
-    let x0 = u.floor();
-    let y0 = v.floor();
-    let fx = (u - x0) as f32;
-    let fy = (v - y0) as f32;
-    let (x0, y0) = (x0 as i64, y0 as i64);
-    let at = |x: i64, y: i64| {
-        if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h {
-            plane[y as usize * w + x as usize]
-        } else {
-            0.0
-        }
-    };
-    let (a, b, c, d) = (
-        at(x0, y0),
-        at(x0 + 1, y0),
-        at(x0, y0 + 1),
-        at(x0 + 1, y0 + 1),
-    );
-    (
-        (1.0 - fy) * (b - a) + fy * (d - c),
-        (1.0 - fx) * (c - a) + fx * (d - b),
-    )
-}
 
 fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
     let data = s.as_slice::<f32>()?;
@@ -472,6 +349,7 @@ pub fn sample_at(features: &Tensor, coords: &Tensor) -> candle_core::Result<Tens
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::camera::Camera;
     use candle_core::{Device, Var};
     use nalgebra::{Matrix3, Vector3};
     use rand::{Rng, SeedableRng};
@@ -659,24 +537,6 @@ mod tests {
             nonzero > 10,
             "too few source features receive gradient: {nonzero}"
         );
-    }
-
-    #[test]
-    fn fronto_parallel_plane_follows_the_closed_form_homography() {
-        // Same K and R, source centre moved by b along x: a plane at depth z shifts by f b / z pixels.
-        let k = Matrix3::new(500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0);
-        let r0 = Camera::new(k, Matrix3::identity(), Vector3::zeros(), 640, 480);
-        let b = 0.2;
-        let r1 = Camera::new(k, Matrix3::identity(), Vector3::new(-b, 0.0, 0.0), 640, 480);
-        let wp = ViewWarp::new(&r0, &r1);
-        for (u, v, z) in [(10.0, 20.0, 2.0), (400.0, 300.0, 5.0), (320.0, 240.0, 1.0)] {
-            // H = K (R - t n^T / z) K^-1 with n = (0, 0, 1): a pure shift by -f b / z in u.
-            let (u1, v1) = wp.project(&wp.ray(u, v), z).unwrap();
-            assert!(
-                (u1 - (u - 500.0 * b / z)).abs() < 1e-9 && (v1 - v).abs() < 1e-9,
-                "{u1} {v1}"
-            );
-        }
     }
 
     #[test]

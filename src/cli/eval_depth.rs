@@ -1,0 +1,114 @@
+//! `msder eval-depth`: Measure a model's depth quality: real stereo pairs with dense GT (Middlebury layout) and generated held-out scenes.
+
+use super::common::{parse_size, tempdir_path};
+use msder::config::PipelineConfig;
+use msder::pipeline::ModelSource;
+use msder::{Error, Result};
+use std::path::PathBuf;
+
+// The arguments of `msder eval-depth`; its help text is the doc comment of its `Command` variant.
+#[derive(clap::Args)]
+pub struct EvalDepthArgs {
+    /// Weights file (default: the shipped model).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// A folder of two-view scenes with gt_depth/ (e.g. ../shared/data/middlebury_stereo).
+    #[arg(long)]
+    pub stereo: Option<PathBuf>,
+    /// Number of generated held-out scenes (seeds 2000000 + i, never used in training).
+    #[arg(long, default_value_t = 4)]
+    pub generated: usize,
+    #[arg(long, default_value = "320x256", value_parser = parse_size)]
+    pub size: (u32, u32),
+    #[arg(long, default_value_t = 5)]
+    pub views: usize,
+    /// Write the tables here as JSON.
+    #[arg(short, long)]
+    pub out: Option<PathBuf>,
+    /// pipeline.toml whose [depth] settings to evaluate with (default: the built-in defaults).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+pub fn run(args: EvalDepthArgs) -> Result<()> {
+    let EvalDepthArgs {
+        model,
+        stereo,
+        generated,
+        size,
+        views,
+        out,
+        config,
+    } = args;
+    use msder::mvs::eval::{eval_generated, eval_stereo};
+    let cfg = PipelineConfig::load_or_default(config.as_deref())?;
+    let src = model.map(ModelSource::File).unwrap_or(ModelSource::Shipped);
+    let (weights, _, name) = src.load()?;
+    weights.check_architecture(&cfg.depth.architecture, std::path::Path::new(&name))?;
+    let net = weights.network(&candle_core::Device::Cpu)?;
+    let mut stereo_rows = Vec::new();
+    if let Some(dir) = &stereo {
+        let mut scenes: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map_err(|e| Error::io(dir, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.join("gt_depth").is_dir())
+            .collect();
+        scenes.sort();
+        println!(
+            "{:<14} {:>9} {:>8} {:>10}   network alone: {:>8} {:>10}",
+            "scene", "GT px", "bad 2px", "within 1%", "bad 2px", "within 1%"
+        );
+        for sc in scenes {
+            let r = eval_stereo(&sc, &net, &cfg.depth)?;
+            println!(
+                "{:<14} {:>9} {:>7.1}% {:>9.1}%                  {:>7.1}% {:>9.1}%",
+                r.scene,
+                r.gt_pixels,
+                100.0 * r.bad2,
+                100.0 * r.within_1pct,
+                100.0 * r.bad2_network,
+                100.0 * r.within_1pct_network
+            );
+            stereo_rows.push(r);
+        }
+        let n = stereo_rows.len().max(1) as f64;
+        let total_px: usize = stereo_rows.iter().map(|r| r.gt_pixels).sum();
+        let mean = |f: fn(&msder::mvs::eval::StereoRow) -> f64| {
+            100.0 * stereo_rows.iter().map(f).sum::<f64>() / n
+        };
+        println!(
+            "{:<14} {:>9} {:>7.1}% {:>9.1}%                  {:>7.1}% {:>9.1}%   (mean over scenes)",
+            "all",
+            total_px,
+            mean(|r| r.bad2),
+            mean(|r| r.within_1pct),
+            mean(|r| r.bad2_network),
+            mean(|r| r.within_1pct_network)
+        );
+    }
+    let tmp = tempdir_path("eval");
+    let mut gen_rows = Vec::new();
+    if generated > 0 {
+        println!(
+            "{:<10} {:>9} {:>12} {:>10}",
+            "held-out", "pixels", "median rel", "within 1%"
+        );
+    }
+    for i in 0..generated {
+        let r = eval_generated(2_000_000 + i as u64, size, views, &net, &cfg.depth, &tmp)?;
+        println!(
+            "{:<10} {:>9} {:>11.3}% {:>9.1}%",
+            r.seed,
+            r.pixels,
+            100.0 * r.median_rel_error,
+            100.0 * r.within_1pct
+        );
+        gen_rows.push(r);
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+    if let Some(o) = out {
+        let json = serde_json::json!({"model": name, "stereo": stereo_rows, "generated": gen_rows});
+        msder::io::write_json(&o, &json)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,125 @@
+//! `msder infer`: Infer depth and confidence maps with the MSDER network.
+
+use super::common::{parse_views, progress_bar};
+use msder::config::PipelineConfig;
+use msder::mvs::infer::{infer_view, write_view};
+use msder::mvs::Weights;
+use msder::pipeline::ModelSource;
+use msder::scene::Scene;
+use msder::select::select_views;
+use msder::Result;
+use std::path::PathBuf;
+
+// The arguments of `msder infer`; its help text is the doc comment of its `Command` variant.
+#[derive(clap::Args)]
+pub struct InferArgs {
+    pub scene: PathBuf,
+    /// Weights file (safetensors written by msder; default: the model shipped inside msder).
+    #[arg(long, conflicts_with = "init")]
+    pub model: Option<PathBuf>,
+    /// Create a model instead of loading one: `random` (default architecture, for tests and benchmarks).
+    #[arg(long, value_parser = ["random"])]
+    pub init: Option<String>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Save the created model here.
+    #[arg(long)]
+    pub save_model: Option<PathBuf>,
+    /// Views to infer, `a..b` (end exclusive) or one index; default all.
+    #[arg(long)]
+    pub views: Option<String>,
+    #[arg(short, long)]
+    pub out: PathBuf,
+    /// Downsize images whose longer side exceeds this many pixels.
+    #[arg(long)]
+    pub max_dim: Option<u32>,
+    /// Also write dense completed maps to OUT/depth_dense ([depth.complete]: check against the sources'
+    /// maps, fill the rest from the row's background, median); fusion keeps reading the raw ones.
+    #[arg(long)]
+    pub complete: bool,
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+pub fn run(args: InferArgs) -> Result<()> {
+    let InferArgs {
+        scene,
+        model,
+        init,
+        seed,
+        save_model,
+        views,
+        out,
+        max_dim,
+        complete,
+        config,
+    } = args;
+    let mut cfg = PipelineConfig::load_or_default(config.as_deref())?;
+    if let Some(m) = max_dim {
+        cfg.depth.max_dim = m;
+    }
+    // The shipped model unless a file or a random init is asked for, as `reconstruct`, `demo` and `eval-depth` do.
+    let weights = match (&model, &init) {
+        (None, Some(_)) => Weights::random(&cfg.depth.architecture, seed)?,
+        (file, _) => {
+            let source = file
+                .clone()
+                .map(ModelSource::File)
+                .unwrap_or(ModelSource::Shipped);
+            let (w, _, name) = source.load()?;
+            w.check_architecture(&cfg.depth.architecture, std::path::Path::new(&name))?;
+            w
+        }
+    };
+    if let Some(p) = &save_model {
+        weights.save(p)?;
+        println!("saved the model to {}", p.display());
+    }
+    let loaded = Scene::load(&scene)?;
+    let pairs = match &loaded.pairs {
+        Some(p) => p.clone(),
+        None => {
+            log::info!("{}: no pair.txt, selecting source views", scene.display());
+            select_views(&loaded, &cfg.select)?.pairs
+        }
+    };
+    let range = parse_views(views.as_deref(), loaded.len())?;
+    let device = candle_core::Device::Cpu;
+    let net = weights.network(&device)?;
+    let bar = progress_bar(range.len() as u64, "infer");
+    let start = std::time::Instant::now();
+    for v in range.clone() {
+        let sources: Vec<usize> = pairs
+            .iter()
+            .find(|p| p.reference == v)
+            .map(|p| p.sources.iter().map(|s| s.0).collect())
+            .unwrap_or_default();
+        let r = infer_view(&loaded, &net, &cfg.depth, v, &sources, &device)?;
+        write_view(&out, &loaded, &r)?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    println!(
+        "inferred {} views in {:.1} s ({:.2} s/view); depth maps in {}",
+        range.len(),
+        start.elapsed().as_secs_f64(),
+        start.elapsed().as_secs_f64() / range.len().max(1) as f64,
+        out.join("depth").display()
+    );
+    if complete {
+        let views: Vec<usize> = range.clone().collect();
+        let n = msder::depthmap::complete::complete_run(
+            &loaded,
+            &out,
+            &views,
+            &pairs,
+            cfg.depth.num_views - 1,
+            &cfg.depth.complete,
+        )?;
+        println!(
+            "completed {n} depth maps in {}",
+            out.join("depth_dense").display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,106 @@
+//! `msder train`: Train the MSDER network.
+
+use super::common::{parse_size, progress_bar};
+use msder::config::PipelineConfig;
+use msder::mvs::train::{train, TrainOptions};
+use msder::Result;
+use std::path::PathBuf;
+
+// The arguments of `msder train`; its help text is the doc comment of its `Command` variant.
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// `synthetic` (scenes generated on the fly), or a folder: the DTU training layout (Cameras/train,
+    /// Depths/, Rectified/) or MVSNet-layout scenes with gt_depth/.
+    #[arg(long, default_value = "synthetic")]
+    pub data: String,
+    /// Also texture generated scenes with crops of the photographs in this folder (repeatable).
+    /// Validation scenes stay procedural.
+    #[arg(long = "texture-dir")]
+    pub texture_dirs: Vec<PathBuf>,
+    /// Share of the surfaces (all but one weakly textured object) that take a photo texture.
+    #[arg(long, default_value_t = 0.5)]
+    pub photo_share: f64,
+    /// The model file to write (a checkpoint with optimizer state goes beside it).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue from a checkpoint (OUT.ckpt.safetensors).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Start from a model file with a fresh optimizer and schedule (fine-tuning).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    #[arg(long, default_value_t = 16)]
+    pub epochs: usize,
+    #[arg(long, default_value_t = 100)]
+    pub steps_per_epoch: usize,
+    /// Training image size, WIDTHxHEIGHT (multiples of 8).
+    #[arg(long, default_value = "160x128", value_parser = parse_size)]
+    pub size: (u32, u32),
+    /// Views per sample (reference + sources).
+    #[arg(long, default_value_t = 3)]
+    pub views: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 50)]
+    pub checkpoint_every: usize,
+    #[arg(long, default_value_t = 4)]
+    pub validation_samples: usize,
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+pub fn run(args: TrainArgs) -> Result<()> {
+    let TrainArgs {
+        data,
+        out,
+        resume,
+        init,
+        epochs,
+        steps_per_epoch,
+        size,
+        views,
+        seed,
+        lr,
+        checkpoint_every,
+        validation_samples,
+        config,
+        texture_dirs,
+        photo_share,
+    } = args;
+    let cfg = PipelineConfig::load_or_default(config.as_deref())?;
+    let opts = TrainOptions {
+        texture_dirs,
+        photo_share,
+        data,
+        out: out.clone(),
+        resume,
+        init,
+        epochs,
+        steps_per_epoch,
+        width: size.0,
+        height: size.1,
+        views,
+        seed,
+        lr,
+        checkpoint_every: checkpoint_every.max(1),
+        validation_samples,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+    };
+    let bar = progress_bar((epochs * steps_per_epoch) as u64, "train");
+    let start = std::time::Instant::now();
+    let (err, within) = train(&opts, &cfg.depth, |step, total, loss, lr| {
+        bar.set_position(step as u64);
+        bar.set_message(format!("loss {loss:.4}"));
+        if bar.is_hidden() && (step % 10 == 0 || step == total) {
+            log::info!(
+                "step {step}/{total} loss {loss:.4} lr {lr:.2e} ({:.2} s/step)",
+                start.elapsed().as_secs_f64() / step as f64
+            );
+        }
+    })?;
+    bar.finish_and_clear();
+    println!("trained {} steps in {:.0} s; validation error {err:.3} intervals, {:.1}% within 1%; model {}", epochs * steps_per_epoch, start.elapsed().as_secs_f64(), 100.0 * within, out.display());
+    Ok(())
+}

@@ -1,0 +1,434 @@
+//! The whole network composed from its parts: features, the two-stage cascade (learned variance cost, census
+//! costs, aggregation, regularisation, regression), the Gauss-Newton refinement; and its architecture (what a
+//! weights file must match).
+
+use super::aggregate::{semi_global_logits_tensor, Aggregation};
+use super::census;
+use super::features::FeatureNet;
+use super::refine::{gauss_newton_step, gauss_newton_step_tensor, GnParams};
+use super::regress::{confidence, expected_depth, probabilities};
+use super::regularize::CostRegularizer;
+use super::upsample::upsample4;
+use super::warp::variance_cost;
+use crate::camera::{Camera, ViewWarp};
+use crate::mvs::config::DepthConfig;
+use candle_core::{Device, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+/// What a weights file must match: every shape of the network follows from these.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Architecture {
+    /// Channels of the semantic (1/4 resolution) branch.
+    pub semantic_channels: usize,
+    /// Channels of the full-resolution detail branch (= stage-2 feature channels).
+    pub detail_channels: usize,
+    /// Channels of the FPN level-1 (stage-1) features.
+    pub stage1_channels: usize,
+    /// Width of the spatial regularisation branch.
+    pub reg_width: usize,
+    /// Depth planes of stage 1 (over the whole range) and stage 2 (around the stage-1 depth).
+    pub stage1_planes: usize,
+    pub stage2_planes: usize,
+}
+
+impl Default for Architecture {
+    fn default() -> Self {
+        Architecture {
+            semantic_channels: 32,
+            detail_channels: 8,
+            stage1_channels: 16,
+            reg_width: 8,
+            stage1_planes: 48,
+            stage2_planes: 8,
+        }
+    }
+}
+
+impl Architecture {
+    pub fn stage2_channels(&self) -> usize {
+        self.detail_channels
+    }
+}
+
+/// Input of one inference: views (reference first), images normalised, all of one size that is a multiple of 8.
+pub struct ViewBatch {
+    /// (V, 3, H, W).
+    pub images: Tensor,
+    /// Cameras at the image resolution, reference first.
+    pub cameras: Vec<Camera>,
+    pub depth_min: f64,
+    pub depth_max: f64,
+}
+
+/// Network outputs for the reference view.
+pub struct NetOutput {
+    /// Stage-1 depth at 1/4 resolution (h, w).
+    pub depth1: Tensor,
+    /// Stage-2 depth at full resolution (H, W).
+    pub depth2: Tensor,
+    /// After Gauss-Newton refinement (H, W).
+    pub refined: Tensor,
+    /// Confidence at full resolution, H*W row-major: sqrt(stage-1 confidence (upsampled) x stage-2 confidence).
+    pub confidence: Vec<f32>,
+    /// Stage-1 and stage-2 plane intervals.
+    pub interval1: f64,
+    pub interval2: f64,
+}
+
+/// The network.
+pub struct MsderNet {
+    pub arch: Architecture,
+    features: FeatureNet,
+    reg1: CostRegularizer,
+    reg2: CostRegularizer,
+}
+
+/// Normalises an RGB image (H, W) to a (3, H, W) tensor with zero mean and unit variance per channel (robust to
+/// the lighting changes between views).
+pub fn image_tensor(img: &image::RgbImage, device: &Device) -> candle_core::Result<Tensor> {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let mut data = vec![0f32; 3 * h * w];
+    for (i, px) in img.pixels().enumerate() {
+        for c in 0..3 {
+            data[c * h * w + i] = px.0[c] as f32 / 255.0;
+        }
+    }
+    for c in 0..3 {
+        let plane = &mut data[c * h * w..(c + 1) * h * w];
+        let mean = plane.iter().map(|&v| v as f64).sum::<f64>() / plane.len() as f64;
+        let var = plane
+            .iter()
+            .map(|&v| (v as f64 - mean).powi(2))
+            .sum::<f64>()
+            / plane.len() as f64;
+        let inv = 1.0 / (var.sqrt() + 1e-3);
+        plane
+            .iter_mut()
+            .for_each(|v| *v = ((*v as f64 - mean) * inv) as f32);
+    }
+    Tensor::from_vec(data, (3, h, w), device)
+}
+
+/// Planes per chunk so that a chunk of the cost volume holds about `budget` floats (inference only).
+fn plane_chunk(planes: usize, per_plane: usize, budget: usize) -> usize {
+    (budget / per_plane.max(1)).clamp(1, planes)
+}
+
+impl MsderNet {
+    pub fn new(arch: &Architecture, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(MsderNet {
+            arch: arch.clone(),
+            features: FeatureNet::new(arch, vb.pp("features"))?,
+            reg1: CostRegularizer::new(
+                arch.stage1_channels,
+                arch.reg_width,
+                arch.stage1_planes,
+                vb.pp("reg1"),
+            )?,
+            reg2: CostRegularizer::new(
+                arch.stage2_channels(),
+                arch.reg_width,
+                arch.stage2_planes,
+                vb.pp("reg2"),
+            )?,
+        })
+    }
+
+    /// Regularised logits -> probabilities -> depth, the cost built chunk by chunk of planes when not training.
+    #[allow(clippy::too_many_arguments)]
+    fn stage(
+        &self,
+        reg: &CostRegularizer,
+        f_ref: &Tensor,
+        f_src: &Tensor,
+        hyps: &Tensor,
+        warps: &[ViewWarp],
+        train: bool,
+        sgm: Option<Aggregation>,
+        extra_cost: Option<Tensor>,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let (d, h, w) = hyps.dims3()?;
+        let c = f_ref.dim(0)?;
+        let logits = if train {
+            reg.forward(&variance_cost(f_ref, f_src, hyps, warps)?)?
+        } else {
+            let chunk = plane_chunk(d, c * h * w, 8 << 20);
+            let (mut sp, mut red) = (Vec::new(), Vec::new());
+            let mut start = 0;
+            while start < d {
+                let n = chunk.min(d - start);
+                let cost = variance_cost(f_ref, f_src, &hyps.narrow(0, start, n)?, warps)?;
+                let (s, r) = reg.planes_forward(&cost)?;
+                sp.push(s);
+                red.push(r);
+                start += n;
+            }
+            reg.combine(&Tensor::cat(&sp, 0)?, &Tensor::cat(&red, 0)?)?
+        };
+        let logits = match extra_cost {
+            Some(c) => (logits - c)?,
+            None => logits,
+        };
+        let logits = match sgm {
+            Some(agg) => semi_global_logits_tensor(&logits, agg)?,
+            None => logits,
+        };
+        let prob = probabilities(&logits)?;
+        let depth = expected_depth(&prob, hyps)?;
+        Ok((prob, depth))
+    }
+
+    /// The stage-1 aggregation for this batch: None when off; guided by the reference image averaged over 4x4
+    /// blocks (the stage-1 resolution) when `sgm_edge` > 0.
+    fn aggregation(
+        cfg: &DepthConfig,
+        images: &Tensor,
+        (h, w): (usize, usize),
+    ) -> candle_core::Result<Option<Aggregation>> {
+        let Some(pen) = cfg.sgm() else {
+            return Ok(None);
+        };
+        if pen.edge <= 0.0 {
+            return Ok(Some(Aggregation::constant(pen)));
+        }
+        let guide = images.narrow(0, 0, 1)?.detach().avg_pool2d(4)?;
+        let c = guide.dim(1)?;
+        if guide.dims4()? != (1, c, h, w) {
+            candle_core::bail!(
+                "guide image {:?} does not match the stage-1 size {h}x{w}",
+                guide.dims()
+            );
+        }
+        let data = guide.flatten_all()?.to_vec1::<f32>()?;
+        Ok(Some(Aggregation::guided(pen, data, c)))
+    }
+
+    /// Runs the cascade and the refinement. `train` keeps the graph for backpropagation (whole batch at once,
+    /// differentiable Gauss-Newton); otherwise features are extracted image by image and costs chunk by chunk.
+    pub fn forward(
+        &self,
+        batch: &ViewBatch,
+        cfg: &DepthConfig,
+        train: bool,
+    ) -> candle_core::Result<NetOutput> {
+        let (v, _, hh, ww) = batch.images.dims4()?;
+        if v < 2 || batch.cameras.len() != v {
+            candle_core::bail!("need a reference and at least one source view with cameras ({v} images, {} cameras)", batch.cameras.len());
+        }
+        if hh % 8 != 0 || ww % 8 != 0 {
+            candle_core::bail!("image size {ww}x{hh} must be a multiple of 8 (pad first)");
+        }
+        let dev = batch.images.device().clone();
+        let (f1, f2) = self.extract_features(&batch.images, train)?;
+        let (h, w) = (hh / 4, ww / 4);
+        let (lo, hi) = (batch.depth_min, batch.depth_max);
+        let warps_full: Vec<ViewWarp> = batch.cameras[1..]
+            .iter()
+            .map(|c| ViewWarp::new(&batch.cameras[0], c))
+            .collect();
+        let codes = census_codes(cfg, &batch.images)?;
+
+        // Stage 1: planes over the whole range, at 1/4 resolution.
+        let d1 = self.arch.stage1_planes;
+        let planes = stage1_planes(d1, lo, hi, cfg.inverse_depth);
+        let interval1 = (hi - lo) / (d1 - 1) as f64;
+        let census = match &codes {
+            Some(codes) if cfg.census_weight > 0.0 => {
+                let cost = codes.stage1_cost(&warps_full, &planes);
+                Some((Tensor::from_vec(cost, (d1, h, w), &dev)? * cfg.census_weight)?)
+            }
+            _ => None,
+        };
+        let hyps1 = Tensor::from_vec(planes, (d1, 1, 1), &dev)?
+            .broadcast_as((d1, h, w))?
+            .contiguous()?;
+        let cams1: Vec<Camera> = batch
+            .cameras
+            .iter()
+            .map(|c| c.scaled(w as u32, h as u32))
+            .collect();
+        let warps1: Vec<ViewWarp> = cams1[1..]
+            .iter()
+            .map(|c| ViewWarp::new(&cams1[0], c))
+            .collect();
+        let (prob1, depth1) = self.stage(
+            &self.reg1,
+            &f1.get(0)?,
+            &f1.narrow(0, 1, v - 1)?,
+            &hyps1,
+            &warps1,
+            train,
+            Self::aggregation(cfg, &batch.images, (h, w))?,
+            census,
+        )?;
+
+        // Stage 2: planes around the upsampled, detached stage-1 depth, at full resolution.
+        let d2 = self.arch.stage2_planes;
+        let interval2 = interval1 * cfg.stage2_interval_ratio;
+        let d1_host = depth1.detach().flatten_all()?.to_vec1::<f32>()?;
+        let up = match &codes {
+            Some(codes) if cfg.edge_tolerance > 0.0 => codes.edge_aware_upsample(
+                &d1_host,
+                (h, w),
+                &warps_full,
+                (cfg.edge_tolerance * interval1) as f32,
+            ),
+            _ => upsample4(&d1_host, h, w),
+        };
+        let hyp2 = stage2_planes(&up, d2, interval2, lo);
+        let census2 = match &codes {
+            Some(codes) if cfg.census_weight_stage2 > 0.0 => {
+                let c = codes.pixel_cost(&warps_full, &hyp2, d2);
+                Some((Tensor::from_vec(c, (d2, hh, ww), &dev)? * cfg.census_weight_stage2)?)
+            }
+            _ => None,
+        };
+        let hyps2 = Tensor::from_vec(hyp2, (d2, hh, ww), &dev)?;
+        let warps2 = warps_full;
+        let f2_ref = f2.get(0)?;
+        let f2_src = f2.narrow(0, 1, v - 1)?;
+        let (prob2, depth2) = self.stage(
+            &self.reg2, &f2_ref, &f2_src, &hyps2, &warps2, train, None, census2,
+        )?;
+
+        // Gauss-Newton refinement on the full-resolution features, then the two stages' confidence.
+        let params = GnParams {
+            eps: cfg.gn_eps as f32,
+            max_step: (cfg.gn_max_step_intervals * interval2) as f32,
+        };
+        let refined = refine(
+            &depth2,
+            &f2_ref,
+            &f2_src,
+            &warps2,
+            cfg.gn_steps,
+            params,
+            train,
+        )?;
+        let conf = fused_confidence(&prob1, &prob2, (d1, h, w), (d2, hh, ww))?;
+        Ok(NetOutput {
+            depth1,
+            depth2,
+            refined,
+            confidence: conf,
+            interval1,
+            interval2,
+        })
+    }
+
+    /// Both FPN levels of every view: the whole batch at once when training, else image by image (less memory).
+    fn extract_features(
+        &self,
+        images: &Tensor,
+        train: bool,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        if train {
+            return self.features.forward(images);
+        }
+        let v = images.dim(0)?;
+        let mut l1 = Vec::with_capacity(v);
+        let mut l2 = Vec::with_capacity(v);
+        for i in 0..v {
+            let (a, b) = self.features.forward(&images.narrow(0, i, 1)?)?;
+            l1.push(a);
+            l2.push(b);
+        }
+        Ok((Tensor::cat(&l1, 0)?, Tensor::cat(&l2, 0)?))
+    }
+}
+
+/// The census codes of every view at full resolution, when any of the three census parts is on.
+fn census_codes(
+    cfg: &DepthConfig,
+    images: &Tensor,
+) -> candle_core::Result<Option<census::CensusCodes>> {
+    if !(cfg.census_weight > 0.0 || cfg.census_weight_stage2 > 0.0 || cfg.edge_tolerance > 0.0) {
+        return Ok(None);
+    }
+    let (v, c, hh, ww) = images.dims4()?;
+    let host = images.detach().flatten_all()?.to_vec1::<f32>()?;
+    let views: Vec<Vec<&[f32]>> = (0..v)
+        .map(|i| census::view_channels(&host, i, c, hh * ww))
+        .collect();
+    Ok(Some(census::CensusCodes::new(&views, (hh, ww))))
+}
+
+/// Stage 1's `d1` plane depths from `lo` to `hi`, uniform in depth or in inverse depth.
+fn stage1_planes(d1: usize, lo: f64, hi: f64, inverse_depth: bool) -> Vec<f32> {
+    (0..d1)
+        .map(|k| {
+            let t = k as f64 / (d1 - 1) as f64;
+            if inverse_depth {
+                (1.0 / (1.0 / lo + t * (1.0 / hi - 1.0 / lo))) as f32
+            } else {
+                (lo + t * (hi - lo)) as f32
+            }
+        })
+        .collect()
+}
+
+/// Stage 2's per-pixel planes (plane-major, `d2` x pixels): `d2` steps of `interval2` centred on the upsampled
+/// stage-1 depth, kept above half the near end of the range.
+fn stage2_planes(up: &[f32], d2: usize, interval2: f64, lo: f64) -> Vec<f32> {
+    let n = up.len();
+    let mut hyp2 = vec![0f32; d2 * n];
+    for k in 0..d2 {
+        let off = (k as f64 - (d2 - 1) as f64 / 2.0) * interval2;
+        for (o, &u) in hyp2[k * n..(k + 1) * n].iter_mut().zip(up) {
+            *o = (u as f64 + off).max(lo * 0.5) as f32;
+        }
+    }
+    hyp2
+}
+
+/// `steps` Gauss-Newton steps on the stage-2 depth: differentiable when training, on the host otherwise.
+fn refine(
+    depth2: &Tensor,
+    f_ref: &Tensor,
+    f_src: &Tensor,
+    warps: &[ViewWarp],
+    steps: usize,
+    params: GnParams,
+    train: bool,
+) -> candle_core::Result<Tensor> {
+    let mut refined = depth2.clone();
+    if train {
+        for _ in 0..steps {
+            refined = gauss_newton_step_tensor(&refined, f_ref, f_src, warps, params)?;
+        }
+    } else if steps > 0 {
+        let (hh, ww) = depth2.dims2()?;
+        let c2 = f_ref.dim(0)?;
+        let fr = f_ref.flatten_all()?.to_vec1::<f32>()?;
+        let fs = f_src.flatten_all()?.to_vec1::<f32>()?;
+        let mut d = refined.flatten_all()?.to_vec1::<f32>()?;
+        for _ in 0..steps {
+            d = gauss_newton_step(&d, &fr, &fs, warps, (c2, hh, ww), params).0;
+        }
+        refined = Tensor::from_vec(d, (hh, ww), depth2.device())?;
+    }
+    Ok(refined)
+}
+
+/// The confidence at full resolution: sqrt(stage-1 confidence (upsampled) x stage-2 confidence).
+fn fused_confidence(
+    prob1: &Tensor,
+    prob2: &Tensor,
+    (d1, h, w): (usize, usize, usize),
+    (d2, hh, ww): (usize, usize, usize),
+) -> candle_core::Result<Vec<f32>> {
+    let c1 = confidence(&prob1.detach().flatten_all()?.to_vec1::<f32>()?, d1, h * w);
+    let c1_up = upsample4(&c1, h, w);
+    let c2 = confidence(
+        &prob2.detach().flatten_all()?.to_vec1::<f32>()?,
+        d2,
+        hh * ww,
+    );
+    Ok(c1_up
+        .iter()
+        .zip(&c2)
+        .map(|(a, b)| (a.max(0.0) * b.max(0.0)).sqrt())
+        .collect())
+}
