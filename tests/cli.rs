@@ -57,3 +57,96 @@ fn synth_writes_a_loadable_scene_and_bad_input_fails_cleanly() {
     let err = String::from_utf8_lossy(&r.stderr);
     assert!(!err.contains("panicked"), "{err}");
 }
+
+#[test]
+fn infer_without_a_model_uses_the_shipped_one() {
+    // As reconstruct, demo and eval-depth do: no --model means the model inside the binary, the same maps as
+    // giving models/msder-synth.safetensors by hand.
+    let d = tempfile::tempdir().unwrap();
+    let scene = d.path().join("s");
+    common::run_ok(msder().args(["synth", "--out"]).arg(&scene).args([
+        "--views",
+        "3",
+        "--size",
+        "96x64",
+        "--seed",
+        "4",
+        "--gt-spacing",
+        "4",
+    ]));
+    let (default_run, file_run) = (d.path().join("default"), d.path().join("file"));
+    common::run_ok(
+        msder()
+            .arg("infer")
+            .arg(&scene)
+            .args(["--views", "0", "-o"])
+            .arg(&default_run),
+    );
+    let shipped =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/msder-synth.safetensors");
+    common::run_ok(
+        msder()
+            .arg("infer")
+            .arg(&scene)
+            .args(["--views", "0", "--model"])
+            .arg(&shipped)
+            .arg("-o")
+            .arg(&file_run),
+    );
+    for map in ["depth/00000000.pfm", "confidence/00000000.pfm"] {
+        let a = std::fs::read(default_run.join(map)).unwrap();
+        let b = std::fs::read(file_run.join(map)).unwrap();
+        assert!(
+            a == b,
+            "{map} differs between no --model and the shipped file"
+        );
+    }
+}
+
+#[test]
+fn a_renamed_config_key_is_accepted_with_a_warning_naming_its_new_name() {
+    let d = tempfile::tempdir().unwrap();
+    let scene = d.path().join("s");
+    common::run_ok(msder().args(["synth", "--out"]).arg(&scene).args([
+        "--views",
+        "4",
+        "--size",
+        "96x64",
+        "--seed",
+        "6",
+        "--gt-spacing",
+        "4",
+    ]));
+    let cfg = d.path().join("old.toml");
+    std::fs::write(&cfg, "[select]\nmin_baseline_ratio = 0.01\n").unwrap();
+    let out = common::run_ok(
+        msder()
+            .arg("select-views")
+            .arg(&scene)
+            .arg("--config")
+            .arg(&cfg)
+            .arg("-o")
+            .arg(d.path().join("pair.txt")),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("old.toml")
+            && err.contains("select.min_baseline_ratio")
+            && err.contains("select.min_disparity_px"),
+        "{err}"
+    );
+    // A key that never existed is still refused, naming the file and the key.
+    std::fs::write(&cfg, "[select]\nmin_baseline_ratios = 0.01\n").unwrap();
+    let bad = msder()
+        .arg("select-views")
+        .arg(&scene)
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && err.contains("min_baseline_ratios"),
+        "{err}"
+    );
+}
