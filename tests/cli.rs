@@ -8,6 +8,22 @@ fn msder() -> Command {
     Command::new(env!("CARGO_BIN_EXE_msder"))
 }
 
+/// A small generated DTU-like scene at 96x64 in `dir/s`, through the command line.
+fn small_scene(dir: &std::path::Path, views: &str, seed: &str) -> std::path::PathBuf {
+    let scene = dir.join("s");
+    common::run_ok(msder().args(["synth", "--out"]).arg(&scene).args([
+        "--views",
+        views,
+        "--size",
+        "96x64",
+        "--seed",
+        seed,
+        "--gt-spacing",
+        "4",
+    ]));
+    scene
+}
+
 #[test]
 fn help_lists_every_subcommand() {
     let out = msder().arg("--help").output().unwrap();
@@ -63,17 +79,7 @@ fn infer_without_a_model_uses_the_shipped_one() {
     // As reconstruct, demo and eval-depth do: no --model means the model inside the binary, the same maps as
     // giving models/msder-synth.safetensors by hand.
     let d = tempfile::tempdir().unwrap();
-    let scene = d.path().join("s");
-    common::run_ok(msder().args(["synth", "--out"]).arg(&scene).args([
-        "--views",
-        "3",
-        "--size",
-        "96x64",
-        "--seed",
-        "4",
-        "--gt-spacing",
-        "4",
-    ]));
+    let scene = small_scene(d.path(), "3", "4");
     let (default_run, file_run) = (d.path().join("default"), d.path().join("file"));
     common::run_ok(
         msder()
@@ -106,17 +112,7 @@ fn infer_without_a_model_uses_the_shipped_one() {
 #[test]
 fn a_renamed_config_key_is_accepted_with_a_warning_naming_its_new_name() {
     let d = tempfile::tempdir().unwrap();
-    let scene = d.path().join("s");
-    common::run_ok(msder().args(["synth", "--out"]).arg(&scene).args([
-        "--views",
-        "4",
-        "--size",
-        "96x64",
-        "--seed",
-        "6",
-        "--gt-spacing",
-        "4",
-    ]));
+    let scene = small_scene(d.path(), "4", "6");
     let cfg = d.path().join("old.toml");
     std::fs::write(&cfg, "[select]\nmin_baseline_ratio = 0.01\n").unwrap();
     let out = common::run_ok(
