@@ -124,18 +124,58 @@ pub fn bench_infer(
     let net = crate::mvs::Weights::random(&cfg.architecture, 0)?.network(&Device::Cpu)?;
     let pairs = crate::select::select_views(scene, &crate::select::SelectConfig::default())?.pairs;
     let sources: Vec<usize> = pairs[view].sources.iter().map(|s| s.0).collect();
+    // Each timed run infers the view and writes its maps (as `infer` does), its parts profiled on their own.
+    let out = std::env::temp_dir().join(format!("msder-bench-infer-{}", std::process::id()));
+    let mut parts_per_run: Vec<crate::profile::PartTimes> = Vec::new();
     let s = time_it(runs, || {
-        crate::mvs::infer::infer_view(scene, &net, &cfg, view, &sources, &Device::Cpu).map(|_| ())
-    })?;
+        crate::profile::reset();
+        let r = crate::mvs::infer::infer_view(scene, &net, &cfg, view, &sources, &Device::Cpu)?;
+        crate::mvs::infer::write_view(&out, scene, &r)?;
+        parts_per_run.push(crate::profile::PartTimes::now());
+        Ok(())
+    });
+    let _ = std::fs::remove_dir_all(&out);
+    let s = s?;
+    // The first call is the untimed warm-up.
+    let timed_runs = &parts_per_run[1..];
+    let parts: Vec<(String, f64)> = crate::profile::Part::ALL
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            (
+                p.name().to_string(),
+                median(timed_runs.iter().map(|t| t.0[i].1).collect()),
+            )
+        })
+        .collect();
     let cam = &scene.views[view].camera;
     Ok(serde_json::json!({
         "size": format!("{}x{}", cam.width, cam.height),
         "views": views,
         "runs": runs,
         "median_s_per_view": s,
+        "parts_median_s": crate::profile::PartTimes(parts).to_json(),
         "peak_rss_mb": crate::pipeline::peak_rss_mb(),
         "threads": rayon::current_num_threads(),
     }))
+}
+
+/// `bench_infer`'s row as a table: each part's median seconds and share of their sum.
+pub fn infer_parts_table(row: &serde_json::Value) -> String {
+    let Some(parts) = row["parts_median_s"].as_object() else {
+        return String::new();
+    };
+    let total: f64 = parts.values().filter_map(|v| v.as_f64()).sum();
+    let mut out = format!("{:<24} {:>9} {:>6}\n", "part", "median s", "share");
+    for name in crate::profile::Part::ALL.map(|p| p.name()) {
+        let v = parts.get(name).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+        out += &format!(
+            "{name:<24} {v:>9.3} {:>5.1}%\n",
+            100.0 * v / total.max(1e-12)
+        );
+    }
+    out += &format!("{:<24} {total:>9.3}\n", "sum of parts");
+    out
 }
 
 /// One reference view's filtering and fusion (`fusion::filter::check_view_into`) on one thread, its maps loaded

@@ -16,6 +16,7 @@ pub mod io;
 pub mod mvs;
 pub mod nn;
 pub mod pipeline;
+pub mod profile;
 pub mod sampling;
 pub mod scene;
 pub mod score;

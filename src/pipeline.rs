@@ -76,6 +76,8 @@ pub struct RunReport {
     pub config_fingerprint: String,
     pub config: PipelineConfig,
     pub stages: Vec<StageTime>,
+    /// Seconds per part of inference (`profile::Part`), summed over the views this run inferred.
+    pub inference_parts: serde_json::Value,
     pub peak_rss_mb: Option<f64>,
     pub points: Option<usize>,
     pub fused_ply: Option<String>,
@@ -172,6 +174,7 @@ pub fn reconstruct(
     let device = candle_core::Device::Cpu;
     let net = weights.network(&device)?;
     let (mut inferred, mut reused) = (Vec::new(), Vec::new());
+    crate::profile::reset();
     for (k, v) in range.clone().enumerate() {
         if !opts.force && view_done(&opts.out, v, &stamp) {
             reused.push(v);
@@ -198,6 +201,7 @@ pub fn reconstruct(
         stage: "infer".into(),
         seconds: t.elapsed().as_secs_f64(),
     });
+    let inference_parts = crate::profile::PartTimes::now().to_json();
     // Fusion once every view has its maps.
     let missing: Vec<usize> = (0..scene.len())
         .filter(|&v| !view_done(&opts.out, v, &stamp))
@@ -250,6 +254,7 @@ pub fn reconstruct(
         config_fingerprint: stamp,
         config: opts.config.clone(),
         stages,
+        inference_parts,
         peak_rss_mb: peak_rss_mb(),
         points,
         fused_ply,

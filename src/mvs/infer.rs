@@ -8,6 +8,7 @@ use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::io::preview::{write_preview, ColorMap};
 use crate::io::{write_pfm, FloatImage};
+use crate::profile::{timed, Part};
 use crate::scene::Scene;
 use candle_core::{Device, Tensor};
 use std::path::{Path, PathBuf};
@@ -128,7 +129,9 @@ pub fn infer_view(
              with at least select.min_disparity_px of disparity that sees the same scene)",
         ));
     }
-    let (batch, (w, h)) = prepare_batch(scene, &views, cfg.max_dim, device)?;
+    let (batch, (w, h)) = timed(Part::Decode, || {
+        prepare_batch(scene, &views, cfg.max_dim, device)
+    })?;
     let pw = batch.cameras[0].width as usize;
     let out = net
         .forward(&batch, cfg, false)
@@ -186,6 +189,10 @@ pub fn run_paths(out: &Path, v: usize) -> RunPaths {
 
 /// Writes one view's maps and previews (each file atomically).
 pub fn write_view(out: &Path, scene: &Scene, r: &ViewDepth) -> Result<()> {
+    timed(Part::Write, || write_view_files(out, scene, r))
+}
+
+fn write_view_files(out: &Path, scene: &Scene, r: &ViewDepth) -> Result<()> {
     let p = run_paths(out, r.view);
     let depth = FloatImage::from_vec(r.width, r.height, r.depth.clone());
     let conf = FloatImage::from_vec(r.width, r.height, r.confidence.clone());

@@ -12,6 +12,7 @@ use super::upsample::upsample4;
 use super::warp::variance_cost;
 use crate::camera::{Camera, ViewWarp};
 use crate::mvs::config::DepthConfig;
+use crate::profile::{timed, Part};
 use candle_core::{Device, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
@@ -137,6 +138,7 @@ impl MsderNet {
     }
 
     /// Regularised logits -> probabilities -> depth, the cost built chunk by chunk of planes when not training.
+    /// `parts` are the profile's parts for this stage's learned cost and its regularisation.
     #[allow(clippy::too_many_arguments)]
     fn stage(
         &self,
@@ -148,6 +150,7 @@ impl MsderNet {
         train: bool,
         sgm: Option<Aggregation>,
         extra_cost: Option<Tensor>,
+        (cost_part, reg_part): (Part, Part),
     ) -> candle_core::Result<(Tensor, Tensor)> {
         let (d, h, w) = hyps.dims3()?;
         let c = f_ref.dim(0)?;
@@ -159,25 +162,33 @@ impl MsderNet {
             let mut start = 0;
             while start < d {
                 let n = chunk.min(d - start);
-                let cost = variance_cost(f_ref, f_src, &hyps.narrow(0, start, n)?, warps)?;
-                let (s, r) = reg.planes_forward(&cost)?;
+                let cost = timed(cost_part, || {
+                    variance_cost(f_ref, f_src, &hyps.narrow(0, start, n)?, warps)
+                })?;
+                let (s, r) = timed(reg_part, || reg.planes_forward(&cost))?;
                 sp.push(s);
                 red.push(r);
                 start += n;
             }
-            reg.combine(&Tensor::cat(&sp, 0)?, &Tensor::cat(&red, 0)?)?
+            timed(reg_part, || {
+                reg.combine(&Tensor::cat(&sp, 0)?, &Tensor::cat(&red, 0)?)
+            })?
         };
         let logits = match extra_cost {
             Some(c) => (logits - c)?,
             None => logits,
         };
         let logits = match sgm {
-            Some(agg) => semi_global_logits_tensor(&logits, agg)?,
+            Some(agg) => timed(Part::Aggregation, || {
+                semi_global_logits_tensor(&logits, agg)
+            })?,
             None => logits,
         };
-        let prob = probabilities(&logits)?;
-        let depth = expected_depth(&prob, hyps)?;
-        Ok((prob, depth))
+        timed(Part::Regression, || {
+            let prob = probabilities(&logits)?;
+            let depth = expected_depth(&prob, hyps)?;
+            Ok((prob, depth))
+        })
     }
 
     /// The stage-1 aggregation for this batch: None when off; guided by the reference image averaged over 4x4
@@ -221,14 +232,16 @@ impl MsderNet {
             candle_core::bail!("image size {ww}x{hh} must be a multiple of 8 (pad first)");
         }
         let dev = batch.images.device().clone();
-        let (f1, f2) = self.extract_features(&batch.images, train)?;
+        let (f1, f2) = timed(Part::Features, || {
+            self.extract_features(&batch.images, train)
+        })?;
         let (h, w) = (hh / 4, ww / 4);
         let (lo, hi) = (batch.depth_min, batch.depth_max);
         let warps_full: Vec<ViewWarp> = batch.cameras[1..]
             .iter()
             .map(|c| ViewWarp::new(&batch.cameras[0], c))
             .collect();
-        let codes = census_codes(cfg, &batch.images)?;
+        let codes = timed(Part::CensusCodes, || census_codes(cfg, &batch.images))?;
 
         // Stage 1: planes over the whole range, at 1/4 resolution.
         let d1 = self.arch.stage1_planes;
@@ -236,7 +249,9 @@ impl MsderNet {
         let interval1 = (hi - lo) / (d1 - 1) as f64;
         let census = match &codes {
             Some(codes) if cfg.census_weight > 0.0 => {
-                let cost = codes.stage1_cost(&warps_full, &planes);
+                let cost = timed(Part::CensusStage1, || {
+                    codes.stage1_cost(&warps_full, &planes)
+                });
                 Some((Tensor::from_vec(cost, (d1, h, w), &dev)? * cfg.census_weight)?)
             }
             _ => None,
@@ -262,25 +277,30 @@ impl MsderNet {
             train,
             Self::aggregation(cfg, &batch.images, (h, w))?,
             census,
+            (Part::Stage1Cost, Part::Regularize1),
         )?;
 
         // Stage 2: planes around the upsampled, detached stage-1 depth, at full resolution.
         let d2 = self.arch.stage2_planes;
         let interval2 = interval1 * cfg.stage2_interval_ratio;
         let d1_host = depth1.detach().flatten_all()?.to_vec1::<f32>()?;
-        let up = match &codes {
-            Some(codes) if cfg.edge_tolerance > 0.0 => codes.edge_aware_upsample(
-                &d1_host,
-                (h, w),
-                &warps_full,
-                (cfg.edge_tolerance * interval1) as f32,
-            ),
-            _ => upsample4(&d1_host, h, w),
-        };
-        let hyp2 = stage2_planes(&up, d2, interval2, lo);
+        let hyp2 = timed(Part::Upsampling, || {
+            let up = match &codes {
+                Some(codes) if cfg.edge_tolerance > 0.0 => codes.edge_aware_upsample(
+                    &d1_host,
+                    (h, w),
+                    &warps_full,
+                    (cfg.edge_tolerance * interval1) as f32,
+                ),
+                _ => upsample4(&d1_host, h, w),
+            };
+            stage2_planes(&up, d2, interval2, lo)
+        });
         let census2 = match &codes {
             Some(codes) if cfg.census_weight_stage2 > 0.0 => {
-                let c = codes.pixel_cost(&warps_full, &hyp2, d2);
+                let c = timed(Part::CensusStage2, || {
+                    codes.pixel_cost(&warps_full, &hyp2, d2)
+                });
                 Some((Tensor::from_vec(c, (d2, hh, ww), &dev)? * cfg.census_weight_stage2)?)
             }
             _ => None,
@@ -290,7 +310,15 @@ impl MsderNet {
         let f2_ref = f2.get(0)?;
         let f2_src = f2.narrow(0, 1, v - 1)?;
         let (prob2, depth2) = self.stage(
-            &self.reg2, &f2_ref, &f2_src, &hyps2, &warps2, train, None, census2,
+            &self.reg2,
+            &f2_ref,
+            &f2_src,
+            &hyps2,
+            &warps2,
+            train,
+            None,
+            census2,
+            (Part::Stage2Cost, Part::Regularize2),
         )?;
 
         // Gauss-Newton refinement on the full-resolution features, then the two stages' confidence.
@@ -298,16 +326,20 @@ impl MsderNet {
             eps: cfg.gn_eps as f32,
             max_step: (cfg.gn_max_step_intervals * interval2) as f32,
         };
-        let refined = refine(
-            &depth2,
-            &f2_ref,
-            &f2_src,
-            &warps2,
-            cfg.gn_steps,
-            params,
-            train,
-        )?;
-        let conf = fused_confidence(&prob1, &prob2, (d1, h, w), (d2, hh, ww))?;
+        let refined = timed(Part::Refinement, || {
+            refine(
+                &depth2,
+                &f2_ref,
+                &f2_src,
+                &warps2,
+                cfg.gn_steps,
+                params,
+                train,
+            )
+        })?;
+        let conf = timed(Part::Regression, || {
+            fused_confidence(&prob1, &prob2, (d1, h, w), (d2, hh, ww))
+        })?;
         Ok(NetOutput {
             depth1,
             depth2,

@@ -1,0 +1,167 @@
+//! Where inference time goes: wall time per part of `infer_view` (decoding, each part of the forward pass,
+//! writing), summed over every call since the last `reset`. `msder bench infer` prints it and `run.json` records
+//! it. The forward pass runs its parts one after another (each part spreads its own work over the threads), so
+//! the parts' sum is the inference time.
+
+use serde::Serialize;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+/// A part of inference, in the order it runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Part {
+    /// Reading the images, resizing, normalising and padding them.
+    Decode,
+    /// Both FPN levels of every view.
+    Features,
+    /// The fused warp + variance cost of stage 1 (the learned features).
+    Stage1Cost,
+    /// Census codes of every view.
+    CensusCodes,
+    /// The stage-1 census cost.
+    CensusStage1,
+    /// Stage-1 cost regularisation (both branches).
+    Regularize1,
+    /// Semi-global aggregation of the stage-1 logits.
+    Aggregation,
+    /// Edge-aware (or bilinear) upsampling of the stage-1 depth into stage 2's plane centres.
+    Upsampling,
+    /// The stage-2 census cost.
+    CensusStage2,
+    /// The fused warp + variance cost of stage 2.
+    Stage2Cost,
+    /// Stage-2 cost regularisation.
+    Regularize2,
+    /// Softmax, soft-argmin depth and the confidence of both stages.
+    Regression,
+    /// Gauss-Newton refinement.
+    Refinement,
+    /// Writing the maps and previews.
+    Write,
+}
+
+impl Part {
+    pub const ALL: [Part; 14] = [
+        Part::Decode,
+        Part::Features,
+        Part::Stage1Cost,
+        Part::CensusCodes,
+        Part::CensusStage1,
+        Part::Regularize1,
+        Part::Aggregation,
+        Part::Upsampling,
+        Part::CensusStage2,
+        Part::Stage2Cost,
+        Part::Regularize2,
+        Part::Regression,
+        Part::Refinement,
+        Part::Write,
+    ];
+
+    /// The name in `run.json` and in `msder bench infer`'s table.
+    pub fn name(self) -> &'static str {
+        match self {
+            Part::Decode => "decode",
+            Part::Features => "features",
+            Part::Stage1Cost => "stage1_learned_cost",
+            Part::CensusCodes => "census_codes",
+            Part::CensusStage1 => "census_stage1",
+            Part::Regularize1 => "regularize_stage1",
+            Part::Aggregation => "aggregation",
+            Part::Upsampling => "edge_aware_upsampling",
+            Part::CensusStage2 => "census_stage2",
+            Part::Stage2Cost => "stage2_learned_cost",
+            Part::Regularize2 => "regularize_stage2",
+            Part::Regression => "regression_confidence",
+            Part::Refinement => "gauss_newton",
+            Part::Write => "write_maps_previews",
+        }
+    }
+}
+
+static NANOS: [AtomicU64; Part::ALL.len()] = [const { AtomicU64::new(0) }; Part::ALL.len()];
+
+/// Runs `f`, adding its wall time to `part`.
+#[inline]
+pub fn timed<R>(part: Part, f: impl FnOnce() -> R) -> R {
+    let start = Instant::now();
+    let r = f();
+    NANOS[part as usize].fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    r
+}
+
+/// Sets every part's time to zero.
+pub fn reset() {
+    for n in &NANOS {
+        n.store(0, Ordering::Relaxed);
+    }
+}
+
+/// Seconds per part since the last reset, in the order the parts run.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct PartTimes(pub Vec<(String, f64)>);
+
+impl PartTimes {
+    pub fn now() -> Self {
+        PartTimes(
+            Part::ALL
+                .iter()
+                .map(|&p| {
+                    (
+                        p.name().to_string(),
+                        NANOS[p as usize].load(Ordering::Relaxed) as f64 * 1e-9,
+                    )
+                })
+                .collect(),
+        )
+    }
+
+    pub fn total(&self) -> f64 {
+        self.0.iter().map(|(_, s)| s).sum()
+    }
+
+    /// As a JSON object, part name -> seconds.
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::Value::Object(
+            self.0
+                .iter()
+                .map(|(n, s)| (n.clone(), serde_json::json!(s)))
+                .collect(),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timed_parts_add_up_and_reset() {
+        reset();
+        timed(Part::Write, || {
+            std::thread::sleep(std::time::Duration::from_millis(20))
+        });
+        timed(Part::Write, || {
+            std::thread::sleep(std::time::Duration::from_millis(10))
+        });
+        let t = PartTimes::now();
+        let write =
+            t.0.iter()
+                .find(|(n, _)| n == "write_maps_previews")
+                .unwrap()
+                .1;
+        assert!(write >= 0.03 && write < 1.0, "{write}");
+        assert!(
+            (t.total() - write).abs() < 0.5,
+            "other parts ran meanwhile: {t:?}"
+        );
+        reset();
+        let write = PartTimes::now()
+            .0
+            .iter()
+            .find(|(n, _)| n == "write_maps_previews")
+            .unwrap()
+            .1;
+        assert!(write < 0.03, "{write}");
+    }
+}
