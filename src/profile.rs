@@ -150,7 +150,7 @@ mod tests {
                 .find(|(n, _)| n == "write_maps_previews")
                 .unwrap()
                 .1;
-        assert!(write >= 0.03 && write < 1.0, "{write}");
+        assert!((0.03..1.0).contains(&write), "{write}");
         assert!(
             (t.total() - write).abs() < 0.5,
             "other parts ran meanwhile: {t:?}"
