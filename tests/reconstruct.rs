@@ -85,6 +85,30 @@ fn reconstruct_and_score_a_generated_scene() {
     let report = common::read_json(&run.join("run.json"));
     assert_eq!(report["points"].as_u64(), Some(fused.len() as u64));
     assert_eq!(report["views_inferred"].as_array().unwrap().len(), 6);
+    // Where inference spent its time, per part, summed over the six views: every part of the default pipeline
+    // ran, and the parts add up to no more than the infer stage's wall time.
+    let parts = report["inference_parts"].as_object().unwrap();
+    for part in [
+        "decode",
+        "features",
+        "census_stage1",
+        "aggregation",
+        "gauss_newton",
+        "write_maps_previews",
+    ] {
+        assert!(parts[part].as_f64().unwrap() > 0.0, "{part}: {parts:?}");
+    }
+    let sum: f64 = parts.values().map(|v| v.as_f64().unwrap()).sum();
+    let infer = report["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["stage"] == "infer")
+        .unwrap();
+    assert!(
+        sum <= infer["seconds"].as_f64().unwrap() * 1.01,
+        "{sum} s of parts: {infer}"
+    );
     // A second run reuses every view.
     let st = msder()
         .arg("reconstruct")
