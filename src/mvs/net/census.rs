@@ -16,29 +16,41 @@ const RADIUS: i64 = 3;
 const BITS: f32 = ((2 * RADIUS + 1) * (2 * RADIUS + 1) - 1) as f32;
 
 /// Census bits of an h x w image plane: bit i is set when the i-th window neighbour is darker than the centre
-/// (neighbours outside the image repeat the border).
+/// (neighbours outside the image repeat the border). Row by row: interior pixels compare whole row segments
+/// against shifted segments (no clamping, vectorisable), the RADIUS columns at each border clamp per tap.
 pub fn census_transform(gray: &[f32], h: usize, w: usize) -> Vec<u64> {
     assert_eq!(gray.len(), h * w, "census: image size");
     let mut out = vec![0u64; h * w];
+    let r = RADIUS as usize;
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for (x, o) in row.iter_mut().enumerate() {
-            let c = gray[y * w + x];
-            let mut bits = 0u64;
-            let mut i = 0;
-            for dy in -RADIUS..=RADIUS {
-                let yy = (y as i64 + dy).clamp(0, h as i64 - 1) as usize;
-                for dx in -RADIUS..=RADIUS {
-                    if dx == 0 && dy == 0 {
-                        continue;
-                    }
-                    let xx = (x as i64 + dx).clamp(0, w as i64 - 1) as usize;
-                    if gray[yy * w + xx] < c {
-                        bits |= 1 << i;
-                    }
-                    i += 1;
+        let centre = &gray[y * w..(y + 1) * w];
+        let mut i = 0;
+        for dy in -RADIUS..=RADIUS {
+            let yy = (y as i64 + dy).clamp(0, h as i64 - 1) as usize;
+            let other = &gray[yy * w..(yy + 1) * w];
+            for dx in -RADIUS..=RADIUS {
+                if dx == 0 && dy == 0 {
+                    continue;
                 }
+                let bit = 1u64 << i;
+                if w > 2 * r {
+                    // Interior: x + dx stays inside the row.
+                    let lo = r;
+                    let hi = w - r;
+                    let shifted = &other[(lo as i64 + dx) as usize..(hi as i64 + dx) as usize];
+                    for ((o, &c), &n) in row[lo..hi].iter_mut().zip(&centre[lo..hi]).zip(shifted) {
+                        *o |= if n < c { bit } else { 0 };
+                    }
+                }
+                let border = (0..r.min(w)).chain(w.saturating_sub(r).max(r.min(w))..w);
+                for x in border {
+                    let xx = (x as i64 + dx).clamp(0, w as i64 - 1) as usize;
+                    if other[xx] < centre[x] {
+                        row[x] |= bit;
+                    }
+                }
+                i += 1;
             }
-            *o = bits;
         }
     });
     out
@@ -69,9 +81,19 @@ impl CensusCodes {
                 assert_eq!(planes.len(), channels, "census: channels per view");
                 let per: Vec<Vec<u64>> =
                     planes.iter().map(|p| census_transform(p, hh, ww)).collect();
-                (0..hh * ww)
-                    .flat_map(|p| per.iter().map(move |c| c[p]))
-                    .collect()
+                // Pixel-major, the channels of a pixel side by side (one cache line per lookup).
+                let mut codes = vec![0u64; hh * ww * channels];
+                codes
+                    .par_chunks_mut(ww * channels)
+                    .enumerate()
+                    .for_each(|(y, row)| {
+                        for (x, px) in row.chunks_exact_mut(channels).enumerate() {
+                            for (o, c) in px.iter_mut().zip(&per) {
+                                *o = c[y * ww + x];
+                            }
+                        }
+                    });
+                codes
             })
             .collect();
         CensusCodes {
@@ -354,6 +376,55 @@ mod tests {
                 (s >> 40) as f32
             })
             .collect()
+    }
+
+    /// The per-pixel transform `census_transform` replaced (clamping every tap): the reference it must match.
+    fn census_transform_per_pixel(gray: &[f32], h: usize, w: usize) -> Vec<u64> {
+        let mut out = vec![0u64; h * w];
+        for y in 0..h {
+            for x in 0..w {
+                let c = gray[y * w + x];
+                let mut bits = 0u64;
+                let mut i = 0;
+                for dy in -RADIUS..=RADIUS {
+                    let yy = (y as i64 + dy).clamp(0, h as i64 - 1) as usize;
+                    for dx in -RADIUS..=RADIUS {
+                        if dx == 0 && dy == 0 {
+                            continue;
+                        }
+                        let xx = (x as i64 + dx).clamp(0, w as i64 - 1) as usize;
+                        if gray[yy * w + xx] < c {
+                            bits |= 1 << i;
+                        }
+                        i += 1;
+                    }
+                }
+                out[y * w + x] = bits;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn row_census_equals_the_per_pixel_one_at_any_size() {
+        // Odd sizes, images narrower and shorter than the window, ties (quantised values) and NaN-free noise.
+        for (h, w, seed) in [
+            (1, 1, 1),
+            (2, 5, 2),
+            (7, 7, 3),
+            (6, 9, 4),
+            (13, 3, 5),
+            (31, 57, 6),
+            (64, 80, 7),
+        ] {
+            let mut img = texture(h, w, seed);
+            img.iter_mut().for_each(|v| *v = (*v / 2_097_152.0).floor());
+            assert_eq!(
+                census_transform(&img, h, w),
+                census_transform_per_pixel(&img, h, w),
+                "{h}x{w}"
+            );
+        }
     }
 
     #[test]
