@@ -78,6 +78,13 @@ pub struct NetOutput {
     pub interval2: f64,
 }
 
+/// One cascade stage's probability volume (planes, h, w), depth (h, w) and plane interval.
+struct StageOutput {
+    prob: Tensor,
+    depth: Tensor,
+    interval: f64,
+}
+
 /// The network.
 pub struct MsderNet {
     pub arch: Architecture,
@@ -231,32 +238,82 @@ impl MsderNet {
         if hh % 8 != 0 || ww % 8 != 0 {
             candle_core::bail!("image size {ww}x{hh} must be a multiple of 8 (pad first)");
         }
-        let dev = batch.images.device().clone();
         let (f1, f2) = timed(Part::Features, || {
             self.extract_features(&batch.images, train)
         })?;
-        let (h, w) = (hh / 4, ww / 4);
-        let (lo, hi) = (batch.depth_min, batch.depth_max);
-        let warps_full: Vec<ViewWarp> = batch.cameras[1..]
+        let warps: Vec<ViewWarp> = batch.cameras[1..]
             .iter()
             .map(|c| ViewWarp::new(&batch.cameras[0], c))
             .collect();
         let codes = timed(Part::CensusCodes, || census_codes(cfg, &batch.images))?;
+        let s1 = self.stage1(batch, cfg, &f1, codes.as_ref(), &warps, train)?;
+        let (f2_ref, f2_src) = (f2.get(0)?, f2.narrow(0, 1, v - 1)?);
+        let s2 = self.stage2(
+            batch,
+            cfg,
+            (&f2_ref, &f2_src),
+            codes.as_ref(),
+            &warps,
+            &s1,
+            train,
+        )?;
+        // Gauss-Newton refinement on the full-resolution features, then the two stages' confidence.
+        let params = GnParams {
+            eps: cfg.gn_eps as f32,
+            max_step: (cfg.gn_max_step_intervals * s2.interval) as f32,
+        };
+        let refined = timed(Part::Refinement, || {
+            refine(
+                &s2.depth,
+                &f2_ref,
+                &f2_src,
+                &warps,
+                cfg.gn_steps,
+                params,
+                train,
+            )
+        })?;
+        let (d1, d2) = (self.arch.stage1_planes, self.arch.stage2_planes);
+        let (h, w) = (hh / 4, ww / 4);
+        let conf = timed(Part::Regression, || {
+            fused_confidence(&s1.prob, &s2.prob, (d1, h, w), (d2, hh, ww))
+        })?;
+        Ok(NetOutput {
+            depth1: s1.depth,
+            depth2: s2.depth,
+            refined,
+            confidence: conf,
+            interval1: s1.interval,
+            interval2: s2.interval,
+        })
+    }
 
-        // Stage 1: planes over the whole range, at 1/4 resolution.
+    /// Stage 1 at 1/4 resolution: planes over the whole depth range, the learned cost (and the census cost)
+    /// regularised and aggregated. `warps` are the full-resolution warps (the census works there).
+    fn stage1(
+        &self,
+        batch: &ViewBatch,
+        cfg: &DepthConfig,
+        f1: &Tensor,
+        codes: Option<&census::CensusCodes>,
+        warps: &[ViewWarp],
+        train: bool,
+    ) -> candle_core::Result<StageOutput> {
+        let (v, _, hh, ww) = batch.images.dims4()?;
+        let (h, w) = (hh / 4, ww / 4);
+        let dev = batch.images.device();
+        let (lo, hi) = (batch.depth_min, batch.depth_max);
         let d1 = self.arch.stage1_planes;
         let planes = stage1_planes(d1, lo, hi, cfg.inverse_depth);
-        let interval1 = (hi - lo) / (d1 - 1) as f64;
-        let census = match &codes {
+        let interval = (hi - lo) / (d1 - 1) as f64;
+        let census = match codes {
             Some(codes) if cfg.census_weight > 0.0 => {
-                let cost = timed(Part::CensusStage1, || {
-                    codes.stage1_cost(&warps_full, &planes)
-                });
-                Some((Tensor::from_vec(cost, (d1, h, w), &dev)? * cfg.census_weight)?)
+                let cost = timed(Part::CensusStage1, || codes.stage1_cost(warps, &planes));
+                Some((Tensor::from_vec(cost, (d1, h, w), dev)? * cfg.census_weight)?)
             }
             _ => None,
         };
-        let hyps1 = Tensor::from_vec(planes, (d1, 1, 1), &dev)?
+        let hyps1 = Tensor::from_vec(planes, (d1, 1, 1), dev)?
             .broadcast_as((d1, h, w))?
             .contiguous()?;
         let cams1: Vec<Camera> = batch
@@ -268,7 +325,7 @@ impl MsderNet {
             .iter()
             .map(|c| ViewWarp::new(&cams1[0], c))
             .collect();
-        let (prob1, depth1) = self.stage(
+        let (prob, depth) = self.stage(
             &self.reg1,
             &f1.get(0)?,
             &f1.narrow(0, 1, v - 1)?,
@@ -279,74 +336,67 @@ impl MsderNet {
             census,
             (Part::Stage1Cost, Part::Regularize1),
         )?;
+        Ok(StageOutput {
+            prob,
+            depth,
+            interval,
+        })
+    }
 
-        // Stage 2: planes around the upsampled, detached stage-1 depth, at full resolution.
+    /// Stage 2 at full resolution: planes around the upsampled, detached stage-1 depth (edge-aware when the
+    /// census is on), the learned cost plus the stage-2 census cost, regularised.
+    #[allow(clippy::too_many_arguments)]
+    fn stage2(
+        &self,
+        batch: &ViewBatch,
+        cfg: &DepthConfig,
+        (f2_ref, f2_src): (&Tensor, &Tensor),
+        codes: Option<&census::CensusCodes>,
+        warps: &[ViewWarp],
+        s1: &StageOutput,
+        train: bool,
+    ) -> candle_core::Result<StageOutput> {
+        let (_, _, hh, ww) = batch.images.dims4()?;
+        let (h, w) = (hh / 4, ww / 4);
+        let dev = batch.images.device();
         let d2 = self.arch.stage2_planes;
-        let interval2 = interval1 * cfg.stage2_interval_ratio;
-        let d1_host = depth1.detach().flatten_all()?.to_vec1::<f32>()?;
+        let interval = s1.interval * cfg.stage2_interval_ratio;
+        let d1_host = s1.depth.detach().flatten_all()?.to_vec1::<f32>()?;
         let hyp2 = timed(Part::Upsampling, || {
-            let up = match &codes {
+            let up = match codes {
                 Some(codes) if cfg.edge_tolerance > 0.0 => codes.edge_aware_upsample(
                     &d1_host,
                     (h, w),
-                    &warps_full,
-                    (cfg.edge_tolerance * interval1) as f32,
+                    warps,
+                    (cfg.edge_tolerance * s1.interval) as f32,
                 ),
                 _ => upsample4(&d1_host, h, w),
             };
-            stage2_planes(&up, d2, interval2, lo)
+            stage2_planes(&up, d2, interval, batch.depth_min)
         });
-        let census2 = match &codes {
+        let census2 = match codes {
             Some(codes) if cfg.census_weight_stage2 > 0.0 => {
-                let c = timed(Part::CensusStage2, || {
-                    codes.pixel_cost(&warps_full, &hyp2, d2)
-                });
-                Some((Tensor::from_vec(c, (d2, hh, ww), &dev)? * cfg.census_weight_stage2)?)
+                let c = timed(Part::CensusStage2, || codes.pixel_cost(warps, &hyp2, d2));
+                Some((Tensor::from_vec(c, (d2, hh, ww), dev)? * cfg.census_weight_stage2)?)
             }
             _ => None,
         };
-        let hyps2 = Tensor::from_vec(hyp2, (d2, hh, ww), &dev)?;
-        let warps2 = warps_full;
-        let f2_ref = f2.get(0)?;
-        let f2_src = f2.narrow(0, 1, v - 1)?;
-        let (prob2, depth2) = self.stage(
+        let hyps2 = Tensor::from_vec(hyp2, (d2, hh, ww), dev)?;
+        let (prob, depth) = self.stage(
             &self.reg2,
-            &f2_ref,
-            &f2_src,
+            f2_ref,
+            f2_src,
             &hyps2,
-            &warps2,
+            warps,
             train,
             None,
             census2,
             (Part::Stage2Cost, Part::Regularize2),
         )?;
-
-        // Gauss-Newton refinement on the full-resolution features, then the two stages' confidence.
-        let params = GnParams {
-            eps: cfg.gn_eps as f32,
-            max_step: (cfg.gn_max_step_intervals * interval2) as f32,
-        };
-        let refined = timed(Part::Refinement, || {
-            refine(
-                &depth2,
-                &f2_ref,
-                &f2_src,
-                &warps2,
-                cfg.gn_steps,
-                params,
-                train,
-            )
-        })?;
-        let conf = timed(Part::Regression, || {
-            fused_confidence(&prob1, &prob2, (d1, h, w), (d2, hh, ww))
-        })?;
-        Ok(NetOutput {
-            depth1,
-            depth2,
-            refined,
-            confidence: conf,
-            interval1,
-            interval2,
+        Ok(StageOutput {
+            prob,
+            depth,
+            interval,
         })
     }
 
