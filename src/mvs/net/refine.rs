@@ -3,7 +3,7 @@
 //! Jacobian in d is J_i = dF_i/d(u, v) * d(u, v)/dd, with dF_i/d(u, v) from central differences of bilinear samples.
 //! The step is delta = -(J^T r) / (J^T J + eps), clamped to `max_step`, and kept only where the residual falls.
 //!
-//! Two implementations share the sampling code of `warp`: a fused per-pixel loop for inference, and one composed of
+//! Two implementations share the bilinear sampling of `crate::sampling`: a fused per-pixel loop for inference, and one composed of
 //! differentiable candle ops (through `sample_at`) for training. Tests check that they agree.
 
 use super::warp::sample_at;
