@@ -19,6 +19,14 @@ pub fn purge_freed_memory_at_once() {
     unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, 0) }
 }
 
+/// Inference allocates and frees the same multi-MB tensors view after view: with the default 10 ms purge delay
+/// mimalloc hands them back to the kernel between uses, and every reuse faults in fresh zeroed (huge) pages:
+/// `perf` put 12% of `bench infer` at 640x512 in the kernel's `clear_page_erms`. Keeping freed memory makes those
+/// reuses free. Fusion turns purging back on (`purge_freed_memory_at_once`).
+pub fn keep_freed_memory() {
+    unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+}
+
 /// Turns transparent huge pages off for this process. mimalloc asks the kernel for huge pages
 /// (`madvise(MADV_HUGEPAGE)`), and on a machine whose memory another program has just fragmented (the scorer
 /// benchmark alternates with open3d) each huge-page fault compacts memory first: one `msder score tnt` at 1e6

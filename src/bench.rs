@@ -110,6 +110,7 @@ pub fn bench_conv(shape: ConvShape, runs: usize) -> Result<serde_json::Value> {
 /// Seconds per view of `infer_view` on `scene` (reference `view`, `views` views in all) and the peak RSS after.
 pub fn bench_infer(
     scene: &crate::scene::Scene,
+    weights: &crate::mvs::Weights,
     view: usize,
     views: usize,
     runs: usize,
@@ -121,7 +122,7 @@ pub fn bench_infer(
         max_dim,
         ..depth.clone()
     };
-    let net = crate::mvs::Weights::random(&cfg.architecture, 0)?.network(&Device::Cpu)?;
+    let net = weights.network(&Device::Cpu)?;
     let pairs = crate::select::select_views(scene, &crate::select::SelectConfig::default())?.pairs;
     let sources: Vec<usize> = pairs[view].sources.iter().map(|s| s.0).collect();
     // Each timed run infers the view and writes its maps (as `infer` does), its parts profiled on their own.
@@ -148,8 +149,24 @@ pub fn bench_infer(
             )
         })
         .collect();
+    // The fastest run per part as well: on a shared machine the minimum is the steadier figure for comparing
+    // two kernels (noise only ever adds time), the median the one to quote.
+    let parts_min: Vec<(String, f64)> = crate::profile::Part::ALL
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            (
+                p.name().to_string(),
+                timed_runs
+                    .iter()
+                    .map(|t| t.0[i].1)
+                    .fold(f64::INFINITY, f64::min),
+            )
+        })
+        .collect();
     let cam = &scene.views[view].camera;
     Ok(serde_json::json!({
+        "parts_min_s": crate::profile::PartTimes(parts_min).to_json(),
         "size": format!("{}x{}", cam.width, cam.height),
         "views": views,
         "runs": runs,

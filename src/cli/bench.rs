@@ -27,6 +27,12 @@ pub enum BenchKind {
         /// pipeline.toml whose [depth] settings to use (e.g. to time the stage-1 aggregation off).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Weights file (default: the shipped model, whose smooth depth is what users' runs see).
+        #[arg(long, conflicts_with = "random_weights")]
+        model: Option<PathBuf>,
+        /// Random weights instead (their noisy stage-1 depth scatters stage 2's memory accesses).
+        #[arg(long)]
+        random_weights: bool,
     },
     /// candle's conv2d against ours on the network's conv shapes (and the 48x32x128x160 shape).
     Conv {
@@ -61,8 +67,20 @@ pub fn run(what: BenchKind) -> Result<()> {
             runs,
             max_dim,
             config,
+            model,
+            random_weights,
         } => {
             let cfg = PipelineConfig::load_or_default(config.as_deref())?;
+            let weights = if random_weights {
+                msder::mvs::Weights::random(&cfg.depth.architecture, 0)?
+            } else {
+                let source = model
+                    .map(msder::pipeline::ModelSource::File)
+                    .unwrap_or(msder::pipeline::ModelSource::Shipped);
+                let (w, _, name) = source.load()?;
+                w.check_architecture(&cfg.depth.architecture, std::path::Path::new(&name))?;
+                w
+            };
             let tmp = tempdir_path("bench");
             let root = match scene {
                 Some(s) => s,
@@ -82,7 +100,7 @@ pub fn run(what: BenchKind) -> Result<()> {
                 }
             };
             let loaded = Scene::load(&root)?;
-            let row = msder::bench::bench_infer(&loaded, view, views, runs, max_dim, &cfg.depth)?;
+            let row = msder::bench::bench_infer(&loaded, &weights, view, views, runs, max_dim, &cfg.depth)?;
             let _ = std::fs::remove_dir_all(&tmp);
             eprint!("{}", msder::bench::infer_parts_table(&row));
             println!("{row}");

@@ -84,6 +84,12 @@ impl DepthConfig {
         {
             return Err("depth.architecture: channel counts must be positive".into());
         }
+        let most = super::net::warp::MAX_COST_CHANNELS;
+        if a.stage1_channels > most || a.detail_channels > most {
+            return Err(format!(
+                "depth.architecture: stage1_channels and detail_channels must be at most {most}"
+            ));
+        }
         if self.num_views < 2 {
             return Err("depth.num_views must be >= 2".into());
         }

@@ -129,6 +129,7 @@ pub fn infer_view(
              with at least select.min_disparity_px of disparity that sees the same scene)",
         ));
     }
+    crate::alloc::keep_freed_memory();
     let (batch, (w, h)) = timed(Part::Decode, || {
         prepare_batch(scene, &views, cfg.max_dim, device)
     })?;

@@ -195,8 +195,300 @@ impl CensusCodes {
 
     /// Census cost (d, H, W) in [0, 1] of per-pixel hypotheses `hyps` (d, H, W): the mean share of differing
     /// bits over the pixel's 3x3 window and the sources; 0.5 where no source sees the pixel. Three projections
-    /// per pixel, plane and source instead of nine (the window through the warp's local affine map).
+    /// per pixel, plane and source instead of nine (the window through the warp's local affine map). Row by
+    /// row: per (source, plane) the projections of a whole row first (vectorisable), then its lookups, which
+    /// walk the source along one line instead of jumping between planes.
     pub fn pixel_cost(&self, warps: &[ViewWarp], hyps: &[f32], d: usize) -> Vec<f32> {
+        let (hh, ww) = self.size;
+        let n = hh * ww;
+        assert_eq!(hyps.len(), d * n, "census: hypotheses");
+        assert!(n < NONE as usize, "census: image too large");
+        let bits = BITS * self.channels as f32;
+        let mut per = vec![0f32; n * d];
+        per.par_chunks_mut(ww * d).enumerate().for_each_init(
+            || WindowScratch::new(ww, d),
+            |sc, (y, row)| {
+                sc.sum.iter_mut().for_each(|v| *v = 0);
+                sc.cnt.iter_mut().for_each(|v| *v = 0);
+                for (s, warp) in warps.iter().enumerate() {
+                    for k in 0..d {
+                        let zs = &hyps[k * n + y * ww..k * n + (y + 1) * ww];
+                        local_affine_row(warp, y, zs, &mut sc.affine);
+                        for dy in -1i64..=1 {
+                            let wy = y as i64 + dy;
+                            if wy < 0 || wy >= hh as i64 {
+                                continue;
+                            }
+                            for dx in -1i64..=1 {
+                                window_tap_row(&sc.affine, (dx, dy), (hh, ww), &mut sc.idx);
+                                let wy = wy as usize;
+                                // Window pixels outside the reference are skipped (x + dx in 0..ww).
+                                let lo = (-dx).max(0) as usize;
+                                let hi = (ww as i64 - dx.max(0)).max(0) as usize;
+                                for x in lo..hi.max(lo) {
+                                    let q = sc.idx[x];
+                                    if q == NONE {
+                                        continue;
+                                    }
+                                    let wx = (x as i64 + dx) as usize;
+                                    sc.sum[x * d + k] += self.hamming_at(s, wy * ww + wx, q as usize);
+                                    sc.cnt[x * d + k] += 1;
+                                }
+                            }
+                        }
+                    }
+                }
+                for (i, o) in row.iter_mut().enumerate() {
+                    *o = if sc.cnt[i] > 0 {
+                        sc.sum[i] as f32 / (sc.cnt[i] as f32 * bits)
+                    } else {
+                        0.5
+                    };
+                }
+            },
+        );
+        plane_major(&per, n, d)
+    }
+
+    /// Differing bits between reference pixel `p` and source `s`'s pixel `q` (flat indices).
+    #[inline(always)]
+    fn hamming_at(&self, s: usize, p: usize, q: usize) -> u32 {
+        let c = self.channels;
+        self.codes[0][p * c..p * c + c]
+            .iter()
+            .zip(&self.codes[s + 1][q * c..q * c + c])
+            .map(|(a, b)| (a ^ b).count_ones())
+            .sum()
+    }
+
+    /// Census cost (d, H/4, W/4) in [0, 1], row-major: the Hamming distance between the reference's codes and
+    /// the source's at the nearest pixel of each full-resolution pixel's projection at each plane depth, as a
+    /// share of the bits, averaged over the block's 16 pixels and the sources that see it. A plane no source
+    /// sees at a pixel takes that pixel's mean over the planes that are seen (neutral), or 0.5 when none is.
+    /// Per block row: for each full-resolution row, source and plane, the row's projections first, then its
+    /// lookups (consecutive pixels, consecutive source pixels). The sums are integers, so the order in which
+    /// they are added does not change them.
+    pub fn stage1_cost(&self, warps: &[ViewWarp], planes: &[f32]) -> Vec<f32> {
+        assert_eq!(
+            self.codes.len(),
+            warps.len() + 1,
+            "census: one warp per source"
+        );
+        let (hh, ww) = self.size;
+        assert!(hh * ww < NONE as usize, "census: image too large");
+        let bits = BITS * self.channels as f32;
+        let (h, w, d) = (hh / 4, ww / 4, planes.len());
+        let mut per_pixel = vec![0f32; h * w * d];
+        per_pixel.par_chunks_mut(w * d).enumerate().for_each_init(
+            || (vec![0u32; w * d], vec![0u32; w * d], vec![NONE; 4 * w]),
+            |(sum, count, idx), (y, row)| {
+                sum.iter_mut().for_each(|v| *v = 0);
+                count.iter_mut().for_each(|v| *v = 0);
+                // The block's four rows innermost: at one plane their source lines are neighbours, so the
+                // second row's lookups find the first row's cache lines.
+                for (s, warp) in warps.iter().enumerate() {
+                    for (k, &z) in planes.iter().enumerate() {
+                        for by in 0..4 {
+                            let v = 4 * y + by;
+                            nearest_row(warp, v, z as f64, (hh, ww), idx);
+                            for (u, &q) in idx.iter().enumerate() {
+                                if q == NONE {
+                                    continue;
+                                }
+                                let x = u / 4;
+                                sum[x * d + k] += self.hamming_at(s, v * ww + u, q as usize);
+                                count[x * d + k] += 1;
+                            }
+                        }
+                    }
+                }
+                for x in 0..w {
+                    // Seen planes first, in plane order; the unseen ones take their mean.
+                    let out = &mut row[x * d..(x + 1) * d];
+                    let (sum, count) = (&sum[x * d..(x + 1) * d], &count[x * d..(x + 1) * d]);
+                    let (mut seen_sum, mut seen) = (0f32, 0usize);
+                    for k in 0..d {
+                        if count[k] > 0 {
+                            out[k] = sum[k] as f32 / (count[k] as f32 * bits);
+                            seen_sum += out[k];
+                            seen += 1;
+                        }
+                    }
+                    let neutral = if seen == 0 {
+                        0.5
+                    } else {
+                        seen_sum / seen as f32
+                    };
+                    for k in 0..d {
+                        if count[k] == 0 {
+                            out[k] = neutral;
+                        }
+                    }
+                }
+            },
+        );
+        plane_major(&per_pixel, h * w, d)
+    }
+}
+
+/// No source pixel (outside the source, behind its camera, or not finite).
+const NONE: u32 = u32::MAX;
+
+/// The nearest source pixel (flat index) of the projection `ViewWarp::project` gives, or NONE: the same
+/// arithmetic, with the Option and the integer conversion replaced by comparisons so that a row vectorises.
+#[inline(always)]
+fn nearest_pixel(warp: &ViewWarp, a: &[f64; 3], z: f64, (hh, ww): (usize, usize)) -> u32 {
+    let x2 = a[2] * z + warp.b[2];
+    let su = ((a[0] * z + warp.b[0]) / x2).round();
+    let sv = ((a[1] * z + warp.b[1]) / x2).round();
+    // NaN fails every comparison, so non-finite projections are NONE as they were.
+    if x2 > 1e-9 && su >= 0.0 && su < ww as f64 && sv >= 0.0 && sv < hh as f64 {
+        sv as u32 * ww as u32 + su as u32
+    } else {
+        NONE
+    }
+}
+
+/// `nearest_pixel` of every reference pixel (u, v), u in 0..out.len(), at depth z.
+#[inline(always)]
+fn nearest_row(warp: &ViewWarp, v: usize, z: f64, size: (usize, usize), out: &mut [u32]) {
+    for (u, o) in out.iter_mut().enumerate() {
+        *o = nearest_pixel(warp, &warp.ray(u as f64, v as f64), z, size);
+    }
+}
+
+/// Per pixel of a row: its projection `c` and the steps `gx`, `gy` to its right and lower neighbours'
+/// projections at the pixel's own depth (the warp's local affine map), valid where all three projections are.
+struct AffineRow {
+    c: Vec<(f64, f64)>,
+    gx: Vec<(f64, f64)>,
+    gy: Vec<(f64, f64)>,
+    valid: Vec<bool>,
+}
+
+/// Per-task buffers of `pixel_cost`: the row's local affine maps, one window tap's source pixels, and the
+/// per (pixel, plane) sums and counts.
+struct WindowScratch {
+    affine: AffineRow,
+    idx: Vec<u32>,
+    sum: Vec<u32>,
+    cnt: Vec<u32>,
+}
+
+impl WindowScratch {
+    fn new(ww: usize, d: usize) -> Self {
+        WindowScratch {
+            affine: AffineRow {
+                c: vec![(0.0, 0.0); ww],
+                gx: vec![(0.0, 0.0); ww],
+                gy: vec![(0.0, 0.0); ww],
+                valid: vec![false; ww],
+            },
+            idx: vec![NONE; ww],
+            sum: vec![0; ww * d],
+            cnt: vec![0; ww * d],
+        }
+    }
+}
+
+/// The local affine map of the warp at every pixel x of row y, at depth `zs[x]` (the arithmetic of the
+/// per-pixel version: three `ViewWarp::project` calls, finite results only).
+#[inline(always)]
+fn local_affine_row(warp: &ViewWarp, y: usize, zs: &[f32], out: &mut AffineRow) {
+    let yf = y as f64;
+    for (x, &z) in zs.iter().enumerate() {
+        let (xf, z) = (x as f64, z as f64);
+        let proj = |a: &[f64; 3]| {
+            warp.project(a, z)
+                .filter(|p| p.0.is_finite() && p.1.is_finite())
+        };
+        let c = proj(&warp.ray(xf, yf));
+        let ex = proj(&warp.ray(xf + 1.0, yf));
+        let ey = proj(&warp.ray(xf, yf + 1.0));
+        match (c, ex, ey) {
+            (Some(c), Some(ex), Some(ey)) => {
+                out.c[x] = c;
+                out.gx[x] = (ex.0 - c.0, ex.1 - c.1);
+                out.gy[x] = (ey.0 - c.0, ey.1 - c.1);
+                out.valid[x] = true;
+            }
+            _ => out.valid[x] = false,
+        }
+    }
+}
+
+/// The source pixel of window tap (dx, dy) of every pixel of a row through its local affine map, or NONE.
+#[inline(always)]
+fn window_tap_row(a: &AffineRow, (dx, dy): (i64, i64), (hh, ww): (usize, usize), out: &mut [u32]) {
+    let (fx, fy) = (dx as f64, dy as f64);
+    for (x, o) in out.iter_mut().enumerate() {
+        let (c, gx, gy) = (a.c[x], a.gx[x], a.gy[x]);
+        let su = (c.0 + fx * gx.0 + fy * gy.0).round();
+        let sv = (c.1 + fx * gx.1 + fy * gy.1).round();
+        *o = if a.valid[x] && su >= 0.0 && su < ww as f64 && sv >= 0.0 && sv < hh as f64 {
+            sv as u32 * ww as u32 + su as u32
+        } else {
+            NONE
+        };
+    }
+}
+
+/// (pixels, planes) -> (planes, pixels): the costs are accumulated pixel by pixel, the network wants planes.
+fn plane_major(per_pixel: &[f32], n: usize, d: usize) -> Vec<f32> {
+    let mut out = vec![0f32; d * n];
+    for p in 0..n {
+        for k in 0..d {
+            out[k * n + p] = per_pixel[p * d + k];
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Camera;
+    use nalgebra::{Matrix3, Vector3};
+
+    fn camera(tx: f64, w: u32, h: u32) -> Camera {
+        Camera::new(
+            Matrix3::new(
+                40.0,
+                0.0,
+                w as f64 / 2.0,
+                0.0,
+                40.0,
+                h as f64 / 2.0,
+                0.0,
+                0.0,
+                1.0,
+            ),
+            Matrix3::identity(),
+            Vector3::new(tx, 0.0, 0.0),
+            w,
+            h,
+        )
+    }
+
+    /// A random-dot texture: census distinguishes every position.
+    fn texture(h: usize, w: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..h * w)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (s >> 40) as f32
+            })
+            .collect()
+    }
+
+    /// The per-pixel kernels the row kernels replaced: the references they must match bit for bit.
+    impl CensusCodes {
+    /// Census cost (d, H, W) in [0, 1] of per-pixel hypotheses `hyps` (d, H, W): the mean share of differing
+    /// bits over the pixel's 3x3 window and the sources; 0.5 where no source sees the pixel. Three projections
+    /// per pixel, plane and source instead of nine (the window through the warp's local affine map).
+    fn pixel_cost_reference(&self, warps: &[ViewWarp], hyps: &[f32], d: usize) -> Vec<f32> {
         let (hh, ww) = self.size;
         let n = hh * ww;
         assert_eq!(hyps.len(), d * n, "census: hypotheses");
@@ -266,7 +558,7 @@ impl CensusCodes {
     /// the source's at the nearest pixel of each full-resolution pixel's projection at each plane depth, as a
     /// share of the bits, averaged over the block's 16 pixels and the sources that see it. A plane no source
     /// sees at a pixel takes that pixel's mean over the planes that are seen (neutral), or 0.5 when none is.
-    pub fn stage1_cost(&self, warps: &[ViewWarp], planes: &[f32]) -> Vec<f32> {
+    fn stage1_cost_reference(&self, warps: &[ViewWarp], planes: &[f32]) -> Vec<f32> {
         assert_eq!(
             self.codes.len(),
             warps.len() + 1,
@@ -326,56 +618,6 @@ impl CensusCodes {
             });
         plane_major(&per_pixel, h * w, d)
     }
-}
-
-/// (pixels, planes) -> (planes, pixels): the costs are accumulated pixel by pixel, the network wants planes.
-fn plane_major(per_pixel: &[f32], n: usize, d: usize) -> Vec<f32> {
-    let mut out = vec![0f32; d * n];
-    for p in 0..n {
-        for k in 0..d {
-            out[k * n + p] = per_pixel[p * d + k];
-        }
-    }
-    out
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::camera::Camera;
-    use nalgebra::{Matrix3, Vector3};
-
-    fn camera(tx: f64, w: u32, h: u32) -> Camera {
-        Camera::new(
-            Matrix3::new(
-                40.0,
-                0.0,
-                w as f64 / 2.0,
-                0.0,
-                40.0,
-                h as f64 / 2.0,
-                0.0,
-                0.0,
-                1.0,
-            ),
-            Matrix3::identity(),
-            Vector3::new(tx, 0.0, 0.0),
-            w,
-            h,
-        )
-    }
-
-    /// A random-dot texture: census distinguishes every position.
-    fn texture(h: usize, w: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed;
-        (0..h * w)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                (s >> 40) as f32
-            })
-            .collect()
     }
 
     /// The per-pixel transform `census_transform` replaced (clamping every tap): the reference it must match.
@@ -424,6 +666,55 @@ mod tests {
                 census_transform_per_pixel(&img, h, w),
                 "{h}x{w}"
             );
+        }
+    }
+
+    /// A reference, a source shifted and rotated a little, and one behind the reference (sees nothing).
+    fn three_sources(hh: usize, ww: usize) -> Vec<ViewWarp> {
+        let c0 = camera(0.0, ww as u32, hh as u32);
+        let mut c1 = camera(0.4, ww as u32, hh as u32);
+        c1.r = nalgebra::Rotation3::from_euler_angles(0.03, -0.05, 0.02).into_inner();
+        let mut c2 = camera(-0.3, ww as u32, hh as u32);
+        c2.t = Vector3::new(-0.3, 0.1, 0.2);
+        let mut behind = camera(0.0, ww as u32, hh as u32);
+        behind.r = nalgebra::Rotation3::from_euler_angles(0.0, std::f64::consts::PI, 0.0).into_inner();
+        behind.t = Vector3::new(0.0, 0.0, -0.5);
+        [c1, c2, behind].iter().map(|c| ViewWarp::new(&c0, c)).collect()
+    }
+
+    #[test]
+    fn row_kernels_are_bit_identical_to_the_per_pixel_ones() {
+        for (hh, ww, channels, seed) in [(32usize, 64usize, 3usize, 1u64), (12, 20, 1, 2), (4, 4, 2, 3), (36, 28, 3, 4)] {
+            let warps = three_sources(hh, ww);
+            let views: Vec<Vec<Vec<f32>>> = (0..4)
+                .map(|v| (0..channels).map(|c| texture(hh, ww, seed * 10 + v * 3 + c as u64)).collect())
+                .collect();
+            let planes_of: Vec<Vec<&[f32]>> = views.iter().map(|v| v.iter().map(|p| &p[..]).collect()).collect();
+            let codes = CensusCodes::new(&planes_of, (hh, ww));
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let planes: Vec<f32> = (0..11).map(|k| 0.6 + 0.35 * k as f32).collect();
+            let got = codes.stage1_cost(&warps, &planes);
+            let want = codes.stage1_cost_reference(&warps, &planes);
+            assert_eq!(bits(&got), bits(&want), "stage 1, {hh}x{ww}x{channels}");
+            // Per-pixel hypotheses: smooth, plus noise, plus some behind every camera (negative).
+            let d = 5;
+            let mut rng = seed;
+            let hyps: Vec<f32> = (0..d * hh * ww)
+                .map(|i| {
+                    rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    let noise = (rng >> 40) as f32 / (1u64 << 24) as f32;
+                    if i % 97 == 0 { -1.0 } else { 1.0 + (i % ww) as f32 * 0.02 + noise }
+                })
+                .collect();
+            let got = codes.pixel_cost(&warps, &hyps, d);
+            let want = codes.pixel_cost_reference(&warps, &hyps, d);
+            assert_eq!(bits(&got), bits(&want), "stage 2, {hh}x{ww}x{channels}");
+            // The sources that see the reference are counted (not the neutral 0.5), the behind-source sees nothing.
+            let seen = got.iter().filter(|&&c| c != 0.5).count();
+            assert!(hh < 12 || seen > got.len() / 2, "{seen} of {} seen, {hh}x{ww} (at 4x4 the shifted sources see nothing)", got.len());
+            // (Negative hypotheses lie behind the reference, where the turned-round camera does see them.)
+            let ahead: Vec<f32> = hyps.iter().map(|z| z.abs()).collect();
+            assert!(codes.pixel_cost(&warps[2..], &ahead, d).iter().all(|&c| c == 0.5));
         }
     }
 

@@ -9,7 +9,7 @@ use super::refine::{gauss_newton_step, gauss_newton_step_tensor, GnParams};
 use super::regress::{confidence, expected_depth, probabilities};
 use super::regularize::CostRegularizer;
 use super::upsample::upsample4;
-use super::warp::variance_cost;
+use super::warp::{variance_cost, variance_cost_inference, SourceFeatures};
 use crate::camera::{Camera, ViewWarp};
 use crate::mvs::config::DepthConfig;
 use crate::profile::{timed, Part};
@@ -165,12 +165,13 @@ impl MsderNet {
             reg.forward(&variance_cost(f_ref, f_src, hyps, warps)?)?
         } else {
             let chunk = plane_chunk(d, c * h * w, 8 << 20);
+            let sources = timed(cost_part, || SourceFeatures::new(f_src))?;
             let (mut sp, mut red) = (Vec::new(), Vec::new());
             let mut start = 0;
             while start < d {
                 let n = chunk.min(d - start);
                 let cost = timed(cost_part, || {
-                    variance_cost(f_ref, f_src, &hyps.narrow(0, start, n)?, warps)
+                    variance_cost_inference(f_ref, &sources, &hyps.narrow(0, start, n)?, warps)
                 })?;
                 let (s, r) = timed(reg_part, || reg.planes_forward(&cost))?;
                 sp.push(s);

@@ -90,59 +90,8 @@ impl CustomOp3 for VarianceCost {
             slice_of(s3, l3, "hypotheses")?,
         );
         let Dims { c, h, w, s, d } = dims;
-        let hw = h * w;
-        let n = (s + 1) as f32;
-        // Sources channels-last, so the channels of one bilinear tap are contiguous.
-        let mut fs_hwc = vec![0f32; s * hw * c];
-        fs_hwc
-            .par_chunks_mut(hw * c)
-            .enumerate()
-            .for_each(|(k, dst)| {
-                for ch in 0..c {
-                    let plane = &fs[(k * c + ch) * hw..(k * c + ch + 1) * hw];
-                    for (p, &v) in plane.iter().enumerate() {
-                        dst[p * c + ch] = v;
-                    }
-                }
-            });
-        let mut out = vec![0f32; d * c * hw];
-        out.par_chunks_mut(c * hw)
-            .enumerate()
-            .for_each(|(plane, o)| {
-                let mut sum = vec![0f32; c];
-                let mut sq = vec![0f32; c];
-                for y in 0..h {
-                    for x in 0..w {
-                        let p = y * w + x;
-                        let z = hyp[plane * hw + p] as f64;
-                        for ch in 0..c {
-                            let f0 = fr[ch * hw + p];
-                            sum[ch] = f0;
-                            sq[ch] = f0 * f0;
-                        }
-                        for (k, wp) in self.warps.iter().enumerate() {
-                            let a = wp.ray(x as f64, y as f64);
-                            let Some((u, v)) = wp.project(&a, z) else {
-                                continue;
-                            };
-                            // Interpolated values (zero padding outside).
-                            let taps = bilinear_taps(u, v, h, w);
-                            for ch in 0..c {
-                                let mut f = 0.0f32;
-                                for &(idx, wt) in &taps {
-                                    f += fs_hwc[(k * hw + idx) * c + ch] * wt;
-                                }
-                                sum[ch] += f;
-                                sq[ch] += f * f;
-                            }
-                        }
-                        for ch in 0..c {
-                            let mean = sum[ch] / n;
-                            o[ch * hw + p] = (sq[ch] / n - mean * mean).max(0.0);
-                        }
-                    }
-                }
-            });
+        let sources = channels_last(fs, s, c, h * w);
+        let out = variance_host(fr, &sources, hyp, &self.warps, (c, h, w, d));
         Ok((CpuStorage::F32(out), Shape::from((d, c, h, w))))
     }
 
@@ -223,6 +172,166 @@ impl CustomOp3 for VarianceCost {
             None,
         ))
     }
+}
+
+/// Source features (S, C, H, W) channels-last (S, H, W, C): the C values of one bilinear tap side by side.
+/// Built once per stage and shared by its plane chunks (`SourceFeatures`).
+pub fn channels_last(fs: &[f32], s: usize, c: usize, hw: usize) -> Vec<f32> {
+    assert_eq!(fs.len(), s * c * hw, "variance cost: source features");
+    const BLOCK: usize = 4096;
+    let mut out = vec![0f32; s * hw * c];
+    for (k, dst_k) in out.chunks_mut(hw * c).enumerate() {
+        dst_k
+            .par_chunks_mut(BLOCK * c)
+            .enumerate()
+            .for_each(|(b, dst)| {
+                let p0 = b * BLOCK;
+                let n = dst.len() / c;
+                for ch in 0..c {
+                    let plane = &fs[(k * c + ch) * hw + p0..(k * c + ch) * hw + p0 + n];
+                    for (p, &v) in plane.iter().enumerate() {
+                        dst[p * c + ch] = v;
+                    }
+                }
+            });
+    }
+    out
+}
+
+/// A raw pointer shared by tasks that write disjoint parts of one buffer.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// The variance cost on the host: reference (C, H, W), channels-last sources (S, H, W, C), hypotheses (D, H, W)
+/// -> (D, C, H, W). One task per (plane, row), so that a chunk of one plane still uses every core. The
+/// network's channel counts get kernels whose per-pixel accumulators live in registers.
+pub fn variance_host(
+    fr: &[f32],
+    fs_hwc: &[f32],
+    hyp: &[f32],
+    warps: &[ViewWarp],
+    (c, h, w, d): (usize, usize, usize, usize),
+) -> Vec<f32> {
+    let hw = h * w;
+    assert_eq!(fs_hwc.len(), warps.len() * hw * c, "variance cost: sources");
+    assert_eq!(hyp.len(), d * hw, "variance cost: hypotheses");
+    assert!(c <= MAX_COST_CHANNELS, "variance cost: {c} channels (at most {MAX_COST_CHANNELS})");
+    let mut out = vec![0f32; d * c * hw];
+    let dst = SharedOut(out.as_mut_ptr());
+    let args = (fr, fs_hwc, hyp, warps, (h, w));
+    (0..d * h).into_par_iter().for_each(|t| match c {
+        8 => variance_row::<8>(8, args, t, dst),
+        16 => variance_row::<16>(16, args, t, dst),
+        32 => variance_row::<32>(32, args, t, dst),
+        _ => variance_row::<MAX_COST_CHANNELS>(c, args, t, dst),
+    });
+    out
+}
+
+/// Feature channels the variance cost takes (`DepthConfig::validate` holds the architecture to it).
+pub const MAX_COST_CHANNELS: usize = 64;
+
+type VarianceArgs<'a> = (&'a [f32], &'a [f32], &'a [f32], &'a [ViewWarp], (usize, usize));
+
+/// Row `t % h` of plane `t / h` of the variance cost, `c` <= N channels.
+#[inline(always)]
+fn variance_row<const N: usize>(
+    c: usize,
+    (fr, fs_hwc, hyp, warps, (h, w)): VarianceArgs,
+    t: usize,
+    dst: SharedOut,
+) {
+    let hw = h * w;
+    let n = (warps.len() + 1) as f32;
+    let (plane, y) = (t / h, t % h);
+    for x in 0..w {
+        let p = y * w + x;
+        let z = hyp[plane * hw + p] as f64;
+        let (mut sum, mut sq) = ([0f32; N], [0f32; N]);
+        for ch in 0..c {
+            let f0 = fr[ch * hw + p];
+            sum[ch] = f0;
+            sq[ch] = f0 * f0;
+        }
+        for (k, wp) in warps.iter().enumerate() {
+            let a = wp.ray(x as f64, y as f64);
+            let Some((u, v)) = wp.project(&a, z) else {
+                continue;
+            };
+            // Interpolated values (zero padding outside): per channel the taps in order, as
+            // `sampling::sample` adds them.
+            let mut f = [0f32; N];
+            for (idx, wt) in bilinear_taps(u, v, h, w) {
+                let tap = &fs_hwc[(k * hw + idx) * c..(k * hw + idx + 1) * c];
+                for ch in 0..c {
+                    f[ch] += tap[ch] * wt;
+                }
+            }
+            for ch in 0..c {
+                sum[ch] += f[ch];
+                sq[ch] += f[ch] * f[ch];
+            }
+        }
+        for ch in 0..c {
+            let mean = sum[ch] / n;
+            // SAFETY: task (plane, y) alone writes row y of every channel of this plane.
+            unsafe {
+                *dst.get().add((plane * c + ch) * hw + p) = (sq[ch] / n - mean * mean).max(0.0);
+            }
+        }
+    }
+}
+
+/// Source features made channels-last once per stage, for the plane chunks of inference.
+pub struct SourceFeatures {
+    hwc: Vec<f32>,
+}
+
+impl SourceFeatures {
+    /// From source features (S, C, H, W).
+    pub fn new(sources: &Tensor) -> candle_core::Result<Self> {
+        let (s, c, h, w) = sources.dims4()?;
+        let fs = sources
+            .to_device(&candle_core::Device::Cpu)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        Ok(SourceFeatures {
+            hwc: channels_last(&fs, s, c, h * w),
+        })
+    }
+}
+
+/// `variance_cost` for inference (no gradient): the sources already channels-last.
+pub fn variance_cost_inference(
+    reference: &Tensor,
+    sources: &SourceFeatures,
+    hypotheses: &Tensor,
+    warps: &[ViewWarp],
+) -> candle_core::Result<Tensor> {
+    let dev = reference.device().clone();
+    let (c, h, w) = reference.dims3()?;
+    let (d, h2, w2) = hypotheses.dims3()?;
+    if (h2, w2) != (h, w) || sources.hwc.len() != warps.len() * h * w * c {
+        candle_core::bail!(
+            "variance cost: reference {:?}, hypotheses {:?} and {} sources disagree",
+            reference.dims(),
+            hypotheses.dims(),
+            warps.len()
+        );
+    }
+    let cpu = candle_core::Device::Cpu;
+    let fr = reference.to_device(&cpu)?.flatten_all()?.to_vec1::<f32>()?;
+    let hyp = hypotheses.to_device(&cpu)?.flatten_all()?.to_vec1::<f32>()?;
+    let out = variance_host(&fr, &sources.hwc, &hyp, warps, (c, h, w, d));
+    Tensor::from_vec(out, (d, c, h, w), &dev)
 }
 
 /// Variance cost of `reference` (C, H, W) and `sources` (S, C, H, W) over `hypotheses` (D, H, W) -> (D, C, H, W).
@@ -460,6 +569,98 @@ mod tests {
             .fold(0.0, f64::max);
         assert!(worst < 1e-5, "worst abs difference {worst}");
         assert!(want.iter().any(|&v| v > 0.1), "test data too tame");
+    }
+
+    /// The kernel `variance_host` replaced (one task per plane, sources transposed per call), kept as the
+    /// bit-for-bit reference of the row-parallel one.
+    fn variance_per_plane(
+        fr: &[f32],
+        fs: &[f32],
+        hyp: &[f32],
+        warps: &[ViewWarp],
+        (c, h, w, d): (usize, usize, usize, usize),
+    ) -> Vec<f32> {
+        let s = warps.len();
+        let hw = h * w;
+        let n = (s + 1) as f32;
+        let mut fs_hwc = vec![0f32; s * hw * c];
+        for k in 0..s {
+            for ch in 0..c {
+                for p in 0..hw {
+                    fs_hwc[(k * hw + p) * c + ch] = fs[(k * c + ch) * hw + p];
+                }
+            }
+        }
+        let mut out = vec![0f32; d * c * hw];
+        for plane in 0..d {
+            let (mut sum, mut sq) = (vec![0f32; c], vec![0f32; c]);
+            for y in 0..h {
+                for x in 0..w {
+                    let p = y * w + x;
+                    let z = hyp[plane * hw + p] as f64;
+                    for ch in 0..c {
+                        sum[ch] = fr[ch * hw + p];
+                        sq[ch] = fr[ch * hw + p] * fr[ch * hw + p];
+                    }
+                    for (k, wp) in warps.iter().enumerate() {
+                        let a = wp.ray(x as f64, y as f64);
+                        let Some((u, v)) = wp.project(&a, z) else {
+                            continue;
+                        };
+                        let taps = bilinear_taps(u, v, h, w);
+                        for ch in 0..c {
+                            let mut f = 0.0f32;
+                            for &(idx, wt) in &taps {
+                                f += fs_hwc[(k * hw + idx) * c + ch] * wt;
+                            }
+                            sum[ch] += f;
+                            sq[ch] += f * f;
+                        }
+                    }
+                    for ch in 0..c {
+                        let mean = sum[ch] / n;
+                        out[(plane * c + ch) * hw + p] = (sq[ch] / n - mean * mean).max(0.0);
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn row_parallel_kernel_is_bit_identical_to_the_per_plane_one() {
+        // Odd sizes, 1..16 channels, and a third source behind the reference (sees nothing at any depth).
+        let mut cams = cams();
+        let back = nalgebra::Rotation3::from_euler_angles(0.0, std::f64::consts::PI, 0.0).into_inner();
+        let k = cams[0].k;
+        for (c, h, w, d) in [(3, 6, 7, 4), (16, 9, 13, 3), (1, 1, 5, 2), (8, 11, 1, 5)] {
+            cams.truncate(3);
+            let resized: Vec<Camera> = cams
+                .iter()
+                .map(|cam| Camera::new(k, cam.r, cam.t, w as u32, h as u32))
+                .chain([Camera::new(k, back, Vector3::new(0.0, 0.0, -1.0), w as u32, h as u32)])
+                .collect();
+            let warps: Vec<ViewWarp> = resized[1..]
+                .iter()
+                .map(|s| ViewWarp::new(&resized[0], s))
+                .collect();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64((c * h * w * d) as u64);
+            let hw = h * w;
+            let fr: Vec<f32> = (0..c * hw).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let fs: Vec<f32> = (0..warps.len() * c * hw)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let hyp: Vec<f32> = (0..d * hw).map(|_| rng.random_range(0.5..6.0)).collect();
+            let want = variance_per_plane(&fr, &fs, &hyp, &warps, (c, h, w, d));
+            let hwc = channels_last(&fs, warps.len(), c, hw);
+            let got = variance_host(&fr, &hwc, &hyp, &warps, (c, h, w, d));
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "{c}x{h}x{w}, {d} planes");
+            // The test covers a view that sees nothing: the source behind the reference projects nowhere.
+            assert!((0..d * hw).all(|i| warps[2]
+                .project(&warps[2].ray((i % w) as f64, ((i / w) % h) as f64), hyp[i] as f64)
+                .is_none()));
+        }
     }
 
     #[test]
