@@ -19,12 +19,14 @@ pub fn purge_freed_memory_at_once() {
     unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, 0) }
 }
 
-/// Inference allocates and frees the same multi-MB tensors view after view: with the default 10 ms purge delay
-/// mimalloc hands them back to the kernel between uses, and every reuse faults in fresh zeroed (huge) pages:
-/// `perf` put 12% of `bench infer` at 640x512 in the kernel's `clear_page_erms`. Keeping freed memory makes those
-/// reuses free. Fusion turns purging back on (`purge_freed_memory_at_once`).
+/// Inference allocates and frees the same multi-MB tensors plane chunk after plane chunk: with the default
+/// 10 ms purge delay mimalloc hands them back to the kernel between uses, and every reuse faults in fresh zeroed
+/// (huge) pages: `perf` put 12% of `bench infer` at 640x512 in the kernel's `clear_page_erms`. A delay longer
+/// than a chunk keeps them for the next one. Measured on dtu_scan65 (1600x1200, 5 views, one run each): never
+/// purging 19.7 s/view and 1.92 GB peak, 1000 ms 18.8 s and 1.68 GB, 200 ms 24.0 s and 1.66 GB, 10 ms 25.6 s and
+/// 1.60 GB. Fusion turns purging back on (`purge_freed_memory_at_once`).
 pub fn keep_freed_memory() {
-    unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+    unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, 1000) }
 }
 
 /// Turns transparent huge pages off for this process. mimalloc asks the kernel for huge pages

@@ -18,3 +18,21 @@ pub mod weights;
 
 pub use model::{image_tensor, Architecture, MsderNet, NetOutput, ViewBatch};
 pub use weights::Weights;
+
+/// Runs `f` on the f32 values of `t` (row-major), in place when `t` is a contiguous CPU tensor (the large
+/// feature maps and images are read where they are instead of copied), else on a host copy.
+pub fn with_host_values<R>(
+    t: &candle_core::Tensor,
+    f: impl FnOnce(&[f32]) -> R,
+) -> candle_core::Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let candle_core::Storage::Cpu(cpu) = &*storage {
+            if let (Ok(all), Some((a, b))) = (cpu.as_slice::<f32>(), layout.contiguous_offsets()) {
+                return Ok(f(&all[a..b]));
+            }
+        }
+    }
+    let host = t.flatten_all()?.to_vec1::<f32>()?;
+    Ok(f(&host))
+}

@@ -10,6 +10,7 @@ use super::regress::{confidence, expected_depth, probabilities};
 use super::regularize::CostRegularizer;
 use super::upsample::upsample4;
 use super::warp::{variance_cost, variance_cost_inference, SourceFeatures};
+use super::with_host_values;
 use crate::camera::{Camera, ViewWarp};
 use crate::mvs::config::DepthConfig;
 use crate::profile::{timed, Part};
@@ -253,7 +254,7 @@ impl MsderNet {
             batch,
             cfg,
             (&f2_ref, &f2_src),
-            codes.as_ref(),
+            codes,
             &warps,
             &s1,
             train,
@@ -352,7 +353,7 @@ impl MsderNet {
         batch: &ViewBatch,
         cfg: &DepthConfig,
         (f2_ref, f2_src): (&Tensor, &Tensor),
-        codes: Option<&census::CensusCodes>,
+        codes: Option<census::CensusCodes>,
         warps: &[ViewWarp],
         s1: &StageOutput,
         train: bool,
@@ -364,7 +365,7 @@ impl MsderNet {
         let interval = s1.interval * cfg.stage2_interval_ratio;
         let d1_host = s1.depth.detach().flatten_all()?.to_vec1::<f32>()?;
         let hyp2 = timed(Part::Upsampling, || {
-            let up = match codes {
+            let up = match &codes {
                 Some(codes) if cfg.edge_tolerance > 0.0 => codes.edge_aware_upsample(
                     &d1_host,
                     (h, w),
@@ -375,13 +376,15 @@ impl MsderNet {
             };
             stage2_planes(&up, d2, interval, batch.depth_min)
         });
-        let census2 = match codes {
+        let census2 = match &codes {
             Some(codes) if cfg.census_weight_stage2 > 0.0 => {
                 let c = timed(Part::CensusStage2, || codes.pixel_cost(warps, &hyp2, d2));
                 Some((Tensor::from_vec(c, (d2, hh, ww), dev)? * cfg.census_weight_stage2)?)
             }
             _ => None,
         };
+        // The census parts are done: the codes (0.23 GB at 1600x1200 x 5 views) go before the learned cost.
+        drop(codes);
         let hyps2 = Tensor::from_vec(hyp2, (d2, hh, ww), dev)?;
         let (prob, depth) = self.stage(
             &self.reg2,
@@ -410,15 +413,30 @@ impl MsderNet {
         if train {
             return self.features.forward(images);
         }
+        // Each view's maps are appended to one buffer per level as they come (a `Tensor::cat` at the end would
+        // hold every view's maps twice: 0.3 GB more at 1600x1200).
         let v = images.dim(0)?;
-        let mut l1 = Vec::with_capacity(v);
-        let mut l2 = Vec::with_capacity(v);
+        let (mut l1, mut l2) = (Vec::new(), Vec::new());
+        let mut shapes = None;
         for i in 0..v {
             let (a, b) = self.features.forward(&images.narrow(0, i, 1)?)?;
-            l1.push(a);
-            l2.push(b);
+            let (sa, sb) = (a.dims4()?, b.dims4()?);
+            if i == 0 {
+                l1.reserve_exact(v * a.elem_count());
+                l2.reserve_exact(v * b.elem_count());
+                shapes = Some((sa, sb));
+            }
+            with_host_values(&a, |x| l1.extend_from_slice(x))?;
+            with_host_values(&b, |x| l2.extend_from_slice(x))?;
         }
-        Ok((Tensor::cat(&l1, 0)?, Tensor::cat(&l2, 0)?))
+        let Some(((_, c1, h1, w1), (_, c2, h2, w2))) = shapes else {
+            candle_core::bail!("no views to extract features from");
+        };
+        let dev = images.device();
+        Ok((
+            Tensor::from_vec(l1, (v, c1, h1, w1), dev)?,
+            Tensor::from_vec(l2, (v, c2, h2, w2), dev)?,
+        ))
     }
 }
 
@@ -431,11 +449,12 @@ fn census_codes(
         return Ok(None);
     }
     let (v, c, hh, ww) = images.dims4()?;
-    let host = images.detach().flatten_all()?.to_vec1::<f32>()?;
-    let views: Vec<Vec<&[f32]>> = (0..v)
-        .map(|i| census::view_channels(&host, i, c, hh * ww))
-        .collect();
-    Ok(Some(census::CensusCodes::new(&views, (hh, ww))))
+    with_host_values(images, |host| {
+        let views: Vec<Vec<&[f32]>> = (0..v)
+            .map(|i| census::view_channels(host, i, c, hh * ww))
+            .collect();
+        Some(census::CensusCodes::new(&views, (hh, ww)))
+    })
 }
 
 /// Stage 1's `d1` plane depths from `lo` to `hi`, uniform in depth or in inverse depth.
@@ -484,12 +503,14 @@ fn refine(
     } else if steps > 0 {
         let (hh, ww) = depth2.dims2()?;
         let c2 = f_ref.dim(0)?;
-        let fr = f_ref.flatten_all()?.to_vec1::<f32>()?;
-        let fs = f_src.flatten_all()?.to_vec1::<f32>()?;
         let mut d = refined.flatten_all()?.to_vec1::<f32>()?;
-        for _ in 0..steps {
-            d = gauss_newton_step(&d, &fr, &fs, warps, (c2, hh, ww), params).0;
-        }
+        with_host_values(f_ref, |fr| {
+            with_host_values(f_src, |fs| {
+                for _ in 0..steps {
+                    d = gauss_newton_step(&d, fr, fs, warps, (c2, hh, ww), params).0;
+                }
+            })
+        })??;
         refined = Tensor::from_vec(d, (hh, ww), depth2.device())?;
     }
     Ok(refined)

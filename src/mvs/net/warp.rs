@@ -299,12 +299,8 @@ impl SourceFeatures {
     /// From source features (S, C, H, W).
     pub fn new(sources: &Tensor) -> candle_core::Result<Self> {
         let (s, c, h, w) = sources.dims4()?;
-        let fs = sources
-            .to_device(&candle_core::Device::Cpu)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
         Ok(SourceFeatures {
-            hwc: channels_last(&fs, s, c, h * w),
+            hwc: super::with_host_values(sources, |fs| channels_last(fs, s, c, h * w))?,
         })
     }
 }
@@ -327,10 +323,11 @@ pub fn variance_cost_inference(
             warps.len()
         );
     }
-    let cpu = candle_core::Device::Cpu;
-    let fr = reference.to_device(&cpu)?.flatten_all()?.to_vec1::<f32>()?;
-    let hyp = hypotheses.to_device(&cpu)?.flatten_all()?.to_vec1::<f32>()?;
-    let out = variance_host(&fr, &sources.hwc, &hyp, warps, (c, h, w, d));
+    let out = super::with_host_values(reference, |fr| {
+        super::with_host_values(hypotheses, |hyp| {
+            variance_host(fr, &sources.hwc, hyp, warps, (c, h, w, d))
+        })
+    })??;
     Tensor::from_vec(out, (d, c, h, w), &dev)
 }
 
