@@ -226,6 +226,7 @@ impl CensusCodes {
                                 let lo = (-dx).max(0) as usize;
                                 let hi = (ww as i64 - dx.max(0)).max(0) as usize;
                                 for x in lo..hi.max(lo) {
+                                    self.prefetch(s, sc.idx.get(x + PREFETCH_AHEAD));
                                     let q = sc.idx[x];
                                     if q == NONE {
                                         continue;
@@ -248,6 +249,22 @@ impl CensusCodes {
             },
         );
         plane_major(&per, n, d)
+    }
+
+    /// Asks the cache for source `s`'s codes at pixel `q` (a lookup PREFETCH_AHEAD pixels ahead): the row's
+    /// source pixels are known before its lookups start, and the lookups are bound by memory latency.
+    #[inline(always)]
+    fn prefetch(&self, s: usize, q: Option<&u32>) {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(&q) = q {
+            if q != NONE {
+                let p = self.codes[s + 1].as_ptr().wrapping_add(q as usize * self.channels);
+                // SAFETY: a prefetch is a hint; it never faults, whatever the address.
+                unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p as *const i8) };
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (s, q);
     }
 
     /// Differing bits between reference pixel `p` and source `s`'s pixel `q` (flat indices).
@@ -292,6 +309,7 @@ impl CensusCodes {
                             let v = 4 * y + by;
                             nearest_row(warp, v, z as f64, (hh, ww), idx);
                             for (u, &q) in idx.iter().enumerate() {
+                                self.prefetch(s, idx.get(u + PREFETCH_AHEAD));
                                 if q == NONE {
                                     continue;
                                 }
@@ -330,6 +348,9 @@ impl CensusCodes {
         plane_major(&per_pixel, h * w, d)
     }
 }
+
+/// How many lookups ahead `CensusCodes::prefetch` asks for.
+const PREFETCH_AHEAD: usize = 16;
 
 /// No source pixel (outside the source, behind its camera, or not finite).
 const NONE: u32 = u32::MAX;
