@@ -100,7 +100,9 @@ pub fn run(what: BenchKind) -> Result<()> {
                 }
             };
             let loaded = Scene::load(&root)?;
-            let row = msder::bench::bench_infer(&loaded, &weights, view, views, runs, max_dim, &cfg.depth)?;
+            let row = msder::bench::bench_infer(
+                &loaded, &weights, view, views, runs, max_dim, &cfg.depth,
+            )?;
             let _ = std::fs::remove_dir_all(&tmp);
             eprint!("{}", msder::bench::infer_parts_table(&row));
             println!("{row}");

@@ -232,7 +232,8 @@ impl CensusCodes {
                                         continue;
                                     }
                                     let wx = (x as i64 + dx) as usize;
-                                    sc.sum[x * d + k] += self.hamming_at(s, wy * ww + wx, q as usize);
+                                    sc.sum[x * d + k] +=
+                                        self.hamming_at(s, wy * ww + wx, q as usize);
                                     sc.cnt[x * d + k] += 1;
                                 }
                             }
@@ -258,9 +259,15 @@ impl CensusCodes {
         #[cfg(target_arch = "x86_64")]
         if let Some(&q) = q {
             if q != NONE {
-                let p = self.codes[s + 1].as_ptr().wrapping_add(q as usize * self.channels);
+                let p = self.codes[s + 1]
+                    .as_ptr()
+                    .wrapping_add(q as usize * self.channels);
                 // SAFETY: a prefetch is a hint; it never faults, whatever the address.
-                unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p as *const i8) };
+                unsafe {
+                    std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                        p as *const i8,
+                    )
+                };
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -506,139 +513,140 @@ mod tests {
 
     /// The per-pixel kernels the row kernels replaced: the references they must match bit for bit.
     impl CensusCodes {
-    /// Census cost (d, H, W) in [0, 1] of per-pixel hypotheses `hyps` (d, H, W): the mean share of differing
-    /// bits over the pixel's 3x3 window and the sources; 0.5 where no source sees the pixel. Three projections
-    /// per pixel, plane and source instead of nine (the window through the warp's local affine map).
-    fn pixel_cost_reference(&self, warps: &[ViewWarp], hyps: &[f32], d: usize) -> Vec<f32> {
-        let (hh, ww) = self.size;
-        let n = hh * ww;
-        assert_eq!(hyps.len(), d * n, "census: hypotheses");
-        let bits = BITS * self.channels as f32;
-        let mut per = vec![0f32; n * d];
-        per.par_chunks_mut(ww * d).enumerate().for_each(|(y, row)| {
-            let (mut sum, mut cnt) = (vec![0u32; d], vec![0u32; d]);
-            for x in 0..ww {
-                sum.iter_mut().for_each(|v| *v = 0);
-                cnt.iter_mut().for_each(|v| *v = 0);
-                let (xf, yf) = (x as f64, y as f64);
-                for (s, warp) in warps.iter().enumerate() {
-                    // The window through the local affine map of the warp (the centre and its two neighbours'
-                    // projections): exact for rectified pairs and to first order elsewhere.
-                    let rays = [
-                        warp.ray(xf, yf),
-                        warp.ray(xf + 1.0, yf),
-                        warp.ray(xf, yf + 1.0),
-                    ];
-                    for k in 0..d {
-                        let z = hyps[k * n + y * ww + x] as f64;
-                        let proj = |a: &[f64; 3]| {
-                            warp.project(a, z)
-                                .filter(|p| p.0.is_finite() && p.1.is_finite())
-                        };
-                        let (Some(c), Some(ex), Some(ey)) =
-                            (proj(&rays[0]), proj(&rays[1]), proj(&rays[2]))
-                        else {
-                            continue;
-                        };
-                        let (gx, gy) = ((ex.0 - c.0, ex.1 - c.1), (ey.0 - c.0, ey.1 - c.1));
-                        for dy in -1i64..=1 {
-                            let wy = y as i64 + dy;
-                            if wy < 0 || wy >= hh as i64 {
+        /// Census cost (d, H, W) in [0, 1] of per-pixel hypotheses `hyps` (d, H, W): the mean share of differing
+        /// bits over the pixel's 3x3 window and the sources; 0.5 where no source sees the pixel. Three projections
+        /// per pixel, plane and source instead of nine (the window through the warp's local affine map).
+        fn pixel_cost_reference(&self, warps: &[ViewWarp], hyps: &[f32], d: usize) -> Vec<f32> {
+            let (hh, ww) = self.size;
+            let n = hh * ww;
+            assert_eq!(hyps.len(), d * n, "census: hypotheses");
+            let bits = BITS * self.channels as f32;
+            let mut per = vec![0f32; n * d];
+            per.par_chunks_mut(ww * d).enumerate().for_each(|(y, row)| {
+                let (mut sum, mut cnt) = (vec![0u32; d], vec![0u32; d]);
+                for x in 0..ww {
+                    sum.iter_mut().for_each(|v| *v = 0);
+                    cnt.iter_mut().for_each(|v| *v = 0);
+                    let (xf, yf) = (x as f64, y as f64);
+                    for (s, warp) in warps.iter().enumerate() {
+                        // The window through the local affine map of the warp (the centre and its two neighbours'
+                        // projections): exact for rectified pairs and to first order elsewhere.
+                        let rays = [
+                            warp.ray(xf, yf),
+                            warp.ray(xf + 1.0, yf),
+                            warp.ray(xf, yf + 1.0),
+                        ];
+                        for k in 0..d {
+                            let z = hyps[k * n + y * ww + x] as f64;
+                            let proj = |a: &[f64; 3]| {
+                                warp.project(a, z)
+                                    .filter(|p| p.0.is_finite() && p.1.is_finite())
+                            };
+                            let (Some(c), Some(ex), Some(ey)) =
+                                (proj(&rays[0]), proj(&rays[1]), proj(&rays[2]))
+                            else {
                                 continue;
-                            }
-                            for dx in -1i64..=1 {
-                                let wx = x as i64 + dx;
-                                if wx < 0 || wx >= ww as i64 {
+                            };
+                            let (gx, gy) = ((ex.0 - c.0, ex.1 - c.1), (ey.0 - c.0, ey.1 - c.1));
+                            for dy in -1i64..=1 {
+                                let wy = y as i64 + dy;
+                                if wy < 0 || wy >= hh as i64 {
                                     continue;
                                 }
-                                let (fx, fy) = (dx as f64, dy as f64);
-                                let su = (c.0 + fx * gx.0 + fy * gy.0).round() as i64;
-                                let sv = (c.1 + fx * gx.1 + fy * gy.1).round() as i64;
-                                let px = (wx as usize, wy as usize);
-                                if let Some(h) = self.hamming_px(s, px, (su, sv)) {
-                                    sum[k] += h;
-                                    cnt[k] += 1;
-                                }
-                            }
-                        }
-                    }
-                }
-                for k in 0..d {
-                    row[x * d + k] = if cnt[k] > 0 {
-                        sum[k] as f32 / (cnt[k] as f32 * bits)
-                    } else {
-                        0.5
-                    };
-                }
-            }
-        });
-        plane_major(&per, n, d)
-    }
-
-    /// Census cost (d, H/4, W/4) in [0, 1], row-major: the Hamming distance between the reference's codes and
-    /// the source's at the nearest pixel of each full-resolution pixel's projection at each plane depth, as a
-    /// share of the bits, averaged over the block's 16 pixels and the sources that see it. A plane no source
-    /// sees at a pixel takes that pixel's mean over the planes that are seen (neutral), or 0.5 when none is.
-    fn stage1_cost_reference(&self, warps: &[ViewWarp], planes: &[f32]) -> Vec<f32> {
-        assert_eq!(
-            self.codes.len(),
-            warps.len() + 1,
-            "census: one warp per source"
-        );
-        let (hh, ww) = self.size;
-        let channels = self.channels;
-        let bits = BITS * channels as f32;
-        let (h, w, d) = (hh / 4, ww / 4, planes.len());
-        let mut per_pixel = vec![0f32; h * w * d];
-        per_pixel
-            .par_chunks_mut(w * d)
-            .enumerate()
-            .for_each(|(y, row)| {
-                let mut sum = vec![0f32; d];
-                let mut count = vec![0u32; d];
-                for x in 0..w {
-                    sum.iter_mut().for_each(|s| *s = 0.0);
-                    count.iter_mut().for_each(|c| *c = 0);
-                    for by in 0..4 {
-                        let v = 4 * y + by;
-                        for bx in 0..4 {
-                            let u = 4 * x + bx;
-                            for (s, warp) in warps.iter().enumerate() {
-                                let a = warp.ray(u as f64, v as f64);
-                                for (k, &z) in planes.iter().enumerate() {
-                                    if let Some(diff) = self.hamming(s, warp, &a, (u, v), z as f64)
-                                    {
-                                        sum[k] += diff as f32;
-                                        count[k] += 1;
+                                for dx in -1i64..=1 {
+                                    let wx = x as i64 + dx;
+                                    if wx < 0 || wx >= ww as i64 {
+                                        continue;
+                                    }
+                                    let (fx, fy) = (dx as f64, dy as f64);
+                                    let su = (c.0 + fx * gx.0 + fy * gy.0).round() as i64;
+                                    let sv = (c.1 + fx * gx.1 + fy * gy.1).round() as i64;
+                                    let px = (wx as usize, wy as usize);
+                                    if let Some(h) = self.hamming_px(s, px, (su, sv)) {
+                                        sum[k] += h;
+                                        cnt[k] += 1;
                                     }
                                 }
                             }
                         }
                     }
-                    // Seen planes first, in plane order; the unseen ones take their mean.
-                    let out = &mut row[x * d..(x + 1) * d];
-                    let (mut seen_sum, mut seen) = (0f32, 0usize);
                     for k in 0..d {
-                        if count[k] > 0 {
-                            out[k] = sum[k] / (count[k] as f32 * bits);
-                            seen_sum += out[k];
-                            seen += 1;
-                        }
-                    }
-                    let neutral = if seen == 0 {
-                        0.5
-                    } else {
-                        seen_sum / seen as f32
-                    };
-                    for k in 0..d {
-                        if count[k] == 0 {
-                            out[k] = neutral;
-                        }
+                        row[x * d + k] = if cnt[k] > 0 {
+                            sum[k] as f32 / (cnt[k] as f32 * bits)
+                        } else {
+                            0.5
+                        };
                     }
                 }
             });
-        plane_major(&per_pixel, h * w, d)
-    }
+            plane_major(&per, n, d)
+        }
+
+        /// Census cost (d, H/4, W/4) in [0, 1], row-major: the Hamming distance between the reference's codes and
+        /// the source's at the nearest pixel of each full-resolution pixel's projection at each plane depth, as a
+        /// share of the bits, averaged over the block's 16 pixels and the sources that see it. A plane no source
+        /// sees at a pixel takes that pixel's mean over the planes that are seen (neutral), or 0.5 when none is.
+        fn stage1_cost_reference(&self, warps: &[ViewWarp], planes: &[f32]) -> Vec<f32> {
+            assert_eq!(
+                self.codes.len(),
+                warps.len() + 1,
+                "census: one warp per source"
+            );
+            let (hh, ww) = self.size;
+            let channels = self.channels;
+            let bits = BITS * channels as f32;
+            let (h, w, d) = (hh / 4, ww / 4, planes.len());
+            let mut per_pixel = vec![0f32; h * w * d];
+            per_pixel
+                .par_chunks_mut(w * d)
+                .enumerate()
+                .for_each(|(y, row)| {
+                    let mut sum = vec![0f32; d];
+                    let mut count = vec![0u32; d];
+                    for x in 0..w {
+                        sum.iter_mut().for_each(|s| *s = 0.0);
+                        count.iter_mut().for_each(|c| *c = 0);
+                        for by in 0..4 {
+                            let v = 4 * y + by;
+                            for bx in 0..4 {
+                                let u = 4 * x + bx;
+                                for (s, warp) in warps.iter().enumerate() {
+                                    let a = warp.ray(u as f64, v as f64);
+                                    for (k, &z) in planes.iter().enumerate() {
+                                        if let Some(diff) =
+                                            self.hamming(s, warp, &a, (u, v), z as f64)
+                                        {
+                                            sum[k] += diff as f32;
+                                            count[k] += 1;
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                        // Seen planes first, in plane order; the unseen ones take their mean.
+                        let out = &mut row[x * d..(x + 1) * d];
+                        let (mut seen_sum, mut seen) = (0f32, 0usize);
+                        for k in 0..d {
+                            if count[k] > 0 {
+                                out[k] = sum[k] / (count[k] as f32 * bits);
+                                seen_sum += out[k];
+                                seen += 1;
+                            }
+                        }
+                        let neutral = if seen == 0 {
+                            0.5
+                        } else {
+                            seen_sum / seen as f32
+                        };
+                        for k in 0..d {
+                            if count[k] == 0 {
+                                out[k] = neutral;
+                            }
+                        }
+                    }
+                });
+            plane_major(&per_pixel, h * w, d)
+        }
     }
 
     /// The per-pixel transform `census_transform` replaced (clamping every tap): the reference it must match.
@@ -698,19 +706,35 @@ mod tests {
         let mut c2 = camera(-0.3, ww as u32, hh as u32);
         c2.t = Vector3::new(-0.3, 0.1, 0.2);
         let mut behind = camera(0.0, ww as u32, hh as u32);
-        behind.r = nalgebra::Rotation3::from_euler_angles(0.0, std::f64::consts::PI, 0.0).into_inner();
+        behind.r =
+            nalgebra::Rotation3::from_euler_angles(0.0, std::f64::consts::PI, 0.0).into_inner();
         behind.t = Vector3::new(0.0, 0.0, -0.5);
-        [c1, c2, behind].iter().map(|c| ViewWarp::new(&c0, c)).collect()
+        [c1, c2, behind]
+            .iter()
+            .map(|c| ViewWarp::new(&c0, c))
+            .collect()
     }
 
     #[test]
     fn row_kernels_are_bit_identical_to_the_per_pixel_ones() {
-        for (hh, ww, channels, seed) in [(32usize, 64usize, 3usize, 1u64), (12, 20, 1, 2), (4, 4, 2, 3), (36, 28, 3, 4)] {
+        for (hh, ww, channels, seed) in [
+            (32usize, 64usize, 3usize, 1u64),
+            (12, 20, 1, 2),
+            (4, 4, 2, 3),
+            (36, 28, 3, 4),
+        ] {
             let warps = three_sources(hh, ww);
             let views: Vec<Vec<Vec<f32>>> = (0..4)
-                .map(|v| (0..channels).map(|c| texture(hh, ww, seed * 10 + v * 3 + c as u64)).collect())
+                .map(|v| {
+                    (0..channels)
+                        .map(|c| texture(hh, ww, seed * 10 + v * 3 + c as u64))
+                        .collect()
+                })
                 .collect();
-            let planes_of: Vec<Vec<&[f32]>> = views.iter().map(|v| v.iter().map(|p| &p[..]).collect()).collect();
+            let planes_of: Vec<Vec<&[f32]>> = views
+                .iter()
+                .map(|v| v.iter().map(|p| &p[..]).collect())
+                .collect();
             let codes = CensusCodes::new(&planes_of, (hh, ww));
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             let planes: Vec<f32> = (0..11).map(|k| 0.6 + 0.35 * k as f32).collect();
@@ -722,9 +746,15 @@ mod tests {
             let mut rng = seed;
             let hyps: Vec<f32> = (0..d * hh * ww)
                 .map(|i| {
-                    rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    rng = rng
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
                     let noise = (rng >> 40) as f32 / (1u64 << 24) as f32;
-                    if i % 97 == 0 { -1.0 } else { 1.0 + (i % ww) as f32 * 0.02 + noise }
+                    if i % 97 == 0 {
+                        -1.0
+                    } else {
+                        1.0 + (i % ww) as f32 * 0.02 + noise
+                    }
                 })
                 .collect();
             let got = codes.pixel_cost(&warps, &hyps, d);
@@ -732,10 +762,17 @@ mod tests {
             assert_eq!(bits(&got), bits(&want), "stage 2, {hh}x{ww}x{channels}");
             // The sources that see the reference are counted (not the neutral 0.5), the behind-source sees nothing.
             let seen = got.iter().filter(|&&c| c != 0.5).count();
-            assert!(hh < 12 || seen > got.len() / 2, "{seen} of {} seen, {hh}x{ww} (at 4x4 the shifted sources see nothing)", got.len());
+            assert!(
+                hh < 12 || seen > got.len() / 2,
+                "{seen} of {} seen, {hh}x{ww} (at 4x4 the shifted sources see nothing)",
+                got.len()
+            );
             // (Negative hypotheses lie behind the reference, where the turned-round camera does see them.)
             let ahead: Vec<f32> = hyps.iter().map(|z| z.abs()).collect();
-            assert!(codes.pixel_cost(&warps[2..], &ahead, d).iter().all(|&c| c == 0.5));
+            assert!(codes
+                .pixel_cost(&warps[2..], &ahead, d)
+                .iter()
+                .all(|&c| c == 0.5));
         }
     }
 

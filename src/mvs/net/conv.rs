@@ -73,6 +73,87 @@ impl TiledConv {
         (lo.min(wo as i64) as usize, hi.max(lo) as usize)
     }
 
+    /// The forward pass over tiles: input (b, c, h, w), weight (o, c, k, k) -> (b, o, ho, wo); `epilogue` adds a
+    /// bias per output channel (and applies a ReLU) to each tile after its gemm.
+    fn forward_tiles(
+        &self,
+        x: &[f32],
+        wt: &[f32],
+        (b, c, h, w): (usize, usize, usize, usize),
+        o: usize,
+        epilogue: Option<(&[f32], bool)>,
+    ) -> Vec<f32> {
+        let (ho, wo) = self.out_size(h, w);
+        let (ckk, hw) = (c * self.k * self.k, ho * wo);
+        // Every element is written by exactly one tile's gemm (which does not read its destination), so the
+        // buffer needs no zeroing first.
+        let mut y: Vec<f32> = Vec::with_capacity(b * o * hw);
+        #[allow(clippy::uninit_vec)]
+        unsafe {
+            y.set_len(b * o * hw)
+        };
+        let yp = SharedMut(y.as_mut_ptr());
+        self.tiles(b, ho, wo, ckk)
+            .into_par_iter()
+            .for_each(|(bi, r0, r1)| {
+                let t = (r1 - r0) * wo;
+                with_scratch(ckk * t, 0, |cols, _| {
+                    self.build_cols(
+                        &x[bi * c * h * w..(bi + 1) * c * h * w],
+                        c,
+                        h,
+                        w,
+                        wo,
+                        (r0, r1),
+                        cols,
+                    );
+                    // y[bi, o, r0*wo + i] (t x O) = cols^T (t x CKK) x W^T (CKK x O); tiles write disjoint pixels.
+                    unsafe {
+                        gemm::gemm(
+                            t,
+                            o,
+                            ckk,
+                            yp.get().add(bi * o * hw + r0 * wo),
+                            hw as isize,
+                            1,
+                            false,
+                            cols.as_ptr(),
+                            t as isize,
+                            1,
+                            wt.as_ptr(),
+                            ckk as isize,
+                            1,
+                            0.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
+                        );
+                    }
+                    if let Some((bias, relu)) = epilogue {
+                        // Bias (and ReLU) on the tile while it is in cache: the same `y + b` and `max(0)` as
+                        // candle's broadcast_add and relu, without a pass over the whole output for each.
+                        for (oc, &bo) in bias.iter().enumerate() {
+                            let row = unsafe {
+                                std::slice::from_raw_parts_mut(
+                                    yp.get().add(bi * o * hw + oc * hw + r0 * wo),
+                                    t,
+                                )
+                            };
+                            for v in row.iter_mut() {
+                                *v += bo;
+                                if relu {
+                                    *v = v.max(0f32);
+                                }
+                            }
+                        }
+                    }
+                })
+            });
+        y
+    }
+
     /// Output rows per tile: about TILE_COL_FLOATS / ckk pixels, and at least enough rows that tiles two apart never touch
     /// the same input rows (the backward pass scatters even tiles, then odd ones).
     fn tile_rows(&self, wo: usize, ho: usize, ckk: usize) -> usize {
@@ -297,56 +378,8 @@ impl CustomOp2 for TiledConv {
         }
         let x = slice_of(xs, xl, "input")?;
         let wt = slice_of(ws, wl, "weight")?;
+        let y = self.forward_tiles(x, wt, (b, c, h, w), o, None);
         let (ho, wo) = self.out_size(h, w);
-        let (ckk, hw) = (c * k * k, ho * wo);
-        // Every element is written by exactly one tile's gemm (which does not read its destination), so the
-        // buffer needs no zeroing first.
-        let mut y: Vec<f32> = Vec::with_capacity(b * o * hw);
-        #[allow(clippy::uninit_vec)]
-        unsafe {
-            y.set_len(b * o * hw)
-        };
-        let yp = SharedMut(y.as_mut_ptr());
-        self.tiles(b, ho, wo, ckk)
-            .into_par_iter()
-            .for_each(|(bi, r0, r1)| {
-                let t = (r1 - r0) * wo;
-                with_scratch(ckk * t, 0, |cols, _| {
-                    self.build_cols(
-                        &x[bi * c * h * w..(bi + 1) * c * h * w],
-                        c,
-                        h,
-                        w,
-                        wo,
-                        (r0, r1),
-                        cols,
-                    );
-                    // y[bi, o, r0*wo + i] (t x O) = cols^T (t x CKK) x W^T (CKK x O); tiles write disjoint pixels.
-                    unsafe {
-                        gemm::gemm(
-                            t,
-                            o,
-                            ckk,
-                            yp.get().add(bi * o * hw + r0 * wo),
-                            hw as isize,
-                            1,
-                            false,
-                            cols.as_ptr(),
-                            t as isize,
-                            1,
-                            wt.as_ptr(),
-                            ckk as isize,
-                            1,
-                            0.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::None,
-                        );
-                    }
-                })
-            });
         Ok((CpuStorage::F32(y), Shape::from((b, o, ho, wo))))
     }
 
@@ -486,6 +519,46 @@ impl CustomOp2 for TiledConv {
     }
 }
 
+/// Inference-only convolution with the bias and an optional ReLU applied tile by tile (no gradient: used only
+/// when neither input nor weight is tracked).
+struct FusedConv {
+    conv: TiledConv,
+    bias: Vec<f32>,
+    relu: bool,
+}
+
+impl CustomOp2 for FusedConv {
+    fn name(&self) -> &'static str {
+        "msder-tiled-conv-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        xs: &CpuStorage,
+        xl: &Layout,
+        ws: &CpuStorage,
+        wl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = xl.shape().dims4()?;
+        let (o, wc, k, k2) = wl.shape().dims4()?;
+        if wc != c || k != self.conv.k || k2 != self.conv.k || self.bias.len() != o {
+            candle_core::bail!(
+                "conv: weight {:?} and {} biases do not fit input {:?}",
+                wl.shape(),
+                self.bias.len(),
+                xl.shape()
+            );
+        }
+        let x = slice_of(xs, xl, "input")?;
+        let wt = slice_of(ws, wl, "weight")?;
+        let y = self
+            .conv
+            .forward_tiles(x, wt, (b, c, h, w), o, Some((&self.bias, self.relu)));
+        let (ho, wo) = self.conv.out_size(h, w);
+        Ok((CpuStorage::F32(y), Shape::from((b, o, ho, wo))))
+    }
+}
+
 /// A 2D convolution (dilation 1, one group) with candle_nn's parameter layout.
 pub struct Conv2d {
     weight: Tensor,
@@ -529,17 +602,58 @@ impl Conv2d {
     }
 }
 
+impl Conv2d {
+    /// `relu(conv(x))`: with the bias and the ReLU fused into the tiles at inference (same values as the
+    /// separate ops).
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        match self.forward_fused(x, true)? {
+            Some(y) => Ok(y),
+            None => self.forward(x)?.relu(),
+        }
+    }
+
+    /// The fused path, when it applies: our conv on the CPU, a bias, and nothing to differentiate.
+    fn forward_fused(&self, x: &Tensor, relu: bool) -> Result<Option<Tensor>> {
+        let Some(bias) = &self.bias else {
+            return Ok(None);
+        };
+        if stock_conv()
+            || !x.device().is_cpu()
+            || x.track_op()
+            || self.weight.track_op()
+            || bias.track_op()
+        {
+            return Ok(None);
+        }
+        let op = FusedConv {
+            conv: self.geometry()?,
+            bias: bias.flatten_all()?.to_vec1::<f32>()?,
+            relu,
+        };
+        Ok(Some(
+            x.contiguous()?.apply_op2(&self.weight.contiguous()?, op)?,
+        ))
+    }
+
+    fn geometry(&self) -> Result<TiledConv> {
+        let (_, _, k, _) = self.weight.dims4()?;
+        Ok(TiledConv {
+            k,
+            stride: self.stride,
+            padding: self.padding,
+        })
+    }
+}
+
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if stock_conv() || !x.device().is_cpu() {
             return self.stock.forward(x);
         }
-        let (_, _, k, _) = self.weight.dims4()?;
-        let op = TiledConv {
-            k,
-            stride: self.stride,
-            padding: self.padding,
-        };
+        if let Some(y) = self.forward_fused(x, false)? {
+            return Ok(y);
+        }
+        let op = self.geometry()?;
         let y = x.contiguous()?.apply_op2(&self.weight.contiguous()?, op)?;
         let o = self.weight.dim(0)?;
         match &self.bias {
@@ -557,6 +671,58 @@ mod tests {
 
     fn rand_vec(n: usize, rng: &mut impl Rng) -> Vec<f32> {
         (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
+    }
+
+    #[test]
+    fn fused_bias_and_relu_equal_the_separate_ops_bit_for_bit() {
+        let dev = Device::Cpu;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for &(b, c, o, h, w, k, stride) in &[
+            (1, 3, 4, 9, 7, 3, 1),
+            (2, 5, 3, 8, 10, 3, 2),
+            (3, 4, 6, 6, 6, 1, 1),
+            (1, 4, 5, 181, 163, 3, 2),
+        ] {
+            let x =
+                Tensor::from_vec(rand_vec(b * c * h * w, &mut rng), (b, c, h, w), &dev).unwrap();
+            let wt =
+                Tensor::from_vec(rand_vec(o * c * k * k, &mut rng), (o, c, k, k), &dev).unwrap();
+            let bias = Tensor::from_vec(rand_vec(o, &mut rng), o, &dev).unwrap();
+            let conv = Conv2d::new(wt.clone(), Some(bias.clone()), stride, k / 2);
+            let op = TiledConv {
+                k,
+                stride,
+                padding: k / 2,
+            };
+            let plain = x
+                .apply_op2(&wt, op)
+                .unwrap()
+                .broadcast_add(&bias.reshape((1, o, 1, 1)).unwrap())
+                .unwrap();
+            let bits = |t: &Tensor| {
+                t.flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect::<Vec<_>>()
+            };
+            assert!(
+                conv.forward_fused(&x, false).unwrap().is_some(),
+                "the fused path applies"
+            );
+            assert_eq!(
+                bits(&conv.forward(&x).unwrap()),
+                bits(&plain),
+                "bias, {b}x{c}x{h}x{w} k{k} s{stride}"
+            );
+            assert_eq!(
+                bits(&conv.forward_relu(&x).unwrap()),
+                bits(&plain.relu().unwrap()),
+                "bias + relu, {b}x{c}x{h}x{w} k{k} s{stride}"
+            );
+        }
     }
 
     #[test]

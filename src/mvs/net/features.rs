@@ -48,14 +48,12 @@ impl FeatureNet {
         let (_, _, h, w) = x.dims4()?;
         let mut s = x.clone();
         for c in &self.semantic {
-            s = c.forward(&s)?.relu()?;
+            s = c.forward_relu(&s)?;
         }
         let level1 = self.level1_out.forward(&s)?;
         let t = self.transition.forward(&s)?.upsample_nearest2d(h, w)?;
         let t = self.up_conv.forward(&t)?;
-        let d = self.detail[1]
-            .forward(&self.detail[0].forward(x)?.relu()?)?
-            .relu()?;
+        let d = self.detail[1].forward_relu(&self.detail[0].forward_relu(x)?)?;
         let level2 = self.fuse.forward(&(t + d)?.relu()?)?;
         Ok((level1, level2))
     }

@@ -250,15 +250,7 @@ impl MsderNet {
         let codes = timed(Part::CensusCodes, || census_codes(cfg, &batch.images))?;
         let s1 = self.stage1(batch, cfg, &f1, codes.as_ref(), &warps, train)?;
         let (f2_ref, f2_src) = (f2.get(0)?, f2.narrow(0, 1, v - 1)?);
-        let s2 = self.stage2(
-            batch,
-            cfg,
-            (&f2_ref, &f2_src),
-            codes,
-            &warps,
-            &s1,
-            train,
-        )?;
+        let s2 = self.stage2(batch, cfg, (&f2_ref, &f2_src), codes, &warps, &s1, train)?;
         // Gauss-Newton refinement on the full-resolution features, then the two stages' confidence.
         let params = GnParams {
             eps: cfg.gn_eps as f32,

@@ -42,12 +42,9 @@ impl CostRegularizer {
     /// Spatial logits and the per-plane 1x1 reduction of a chunk of planes: cost (d, C, h, w) -> ((d, h, w), (d, h, w)).
     pub fn planes_forward(&self, cost: &Tensor) -> Result<(Tensor, Tensor)> {
         let (d, _, h, w) = cost.dims4()?;
-        let x0 = self.s_in.forward(cost)?.relu()?;
-        let x1 = self
-            .s_mid
-            .forward(&self.s_down.forward(&x0)?.relu()?)?
-            .relu()?;
-        let up = self.s_up.forward(&x1.upsample_nearest2d(h, w)?)?.relu()?;
+        let x0 = self.s_in.forward_relu(cost)?;
+        let x1 = self.s_mid.forward_relu(&self.s_down.forward_relu(&x0)?)?;
+        let up = self.s_up.forward_relu(&x1.upsample_nearest2d(h, w)?)?;
         let spatial = self.s_out.forward(&(up + x0)?)?.reshape((d, h, w))?;
         let reduced = self.c_reduce.forward(cost)?.reshape((d, h, w))?;
         Ok((spatial, reduced))
@@ -61,7 +58,7 @@ impl CostRegularizer {
         }
         let r = reduced.reshape((1, d, h, w))?;
         let ctx = self.c_mix[1]
-            .forward(&self.c_mix[0].forward(&r)?.relu()?)?
+            .forward(&self.c_mix[0].forward_relu(&r)?)?
             .reshape((d, h, w))?;
         spatial + ctx
     }

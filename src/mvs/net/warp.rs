@@ -223,7 +223,10 @@ pub fn variance_host(
     let hw = h * w;
     assert_eq!(fs_hwc.len(), warps.len() * hw * c, "variance cost: sources");
     assert_eq!(hyp.len(), d * hw, "variance cost: hypotheses");
-    assert!(c <= MAX_COST_CHANNELS, "variance cost: {c} channels (at most {MAX_COST_CHANNELS})");
+    assert!(
+        c <= MAX_COST_CHANNELS,
+        "variance cost: {c} channels (at most {MAX_COST_CHANNELS})"
+    );
     let mut out = vec![0f32; d * c * hw];
     let dst = SharedOut(out.as_mut_ptr());
     let args = (fr, fs_hwc, hyp, warps, (h, w));
@@ -239,7 +242,13 @@ pub fn variance_host(
 /// Feature channels the variance cost takes (`DepthConfig::validate` holds the architecture to it).
 pub const MAX_COST_CHANNELS: usize = 64;
 
-type VarianceArgs<'a> = (&'a [f32], &'a [f32], &'a [f32], &'a [ViewWarp], (usize, usize));
+type VarianceArgs<'a> = (
+    &'a [f32],
+    &'a [f32],
+    &'a [f32],
+    &'a [ViewWarp],
+    (usize, usize),
+);
 
 /// Row `t % h` of plane `t / h` of the variance cost, `c` <= N channels.
 #[inline(always)]
@@ -628,14 +637,21 @@ mod tests {
     fn row_parallel_kernel_is_bit_identical_to_the_per_plane_one() {
         // Odd sizes, 1..16 channels, and a third source behind the reference (sees nothing at any depth).
         let mut cams = cams();
-        let back = nalgebra::Rotation3::from_euler_angles(0.0, std::f64::consts::PI, 0.0).into_inner();
+        let back =
+            nalgebra::Rotation3::from_euler_angles(0.0, std::f64::consts::PI, 0.0).into_inner();
         let k = cams[0].k;
         for (c, h, w, d) in [(3, 6, 7, 4), (16, 9, 13, 3), (1, 1, 5, 2), (8, 11, 1, 5)] {
             cams.truncate(3);
             let resized: Vec<Camera> = cams
                 .iter()
                 .map(|cam| Camera::new(k, cam.r, cam.t, w as u32, h as u32))
-                .chain([Camera::new(k, back, Vector3::new(0.0, 0.0, -1.0), w as u32, h as u32)])
+                .chain([Camera::new(
+                    k,
+                    back,
+                    Vector3::new(0.0, 0.0, -1.0),
+                    w as u32,
+                    h as u32,
+                )])
                 .collect();
             let warps: Vec<ViewWarp> = resized[1..]
                 .iter()
@@ -655,7 +671,10 @@ mod tests {
             assert_eq!(bits(&got), bits(&want), "{c}x{h}x{w}, {d} planes");
             // The test covers a view that sees nothing: the source behind the reference projects nowhere.
             assert!((0..d * hw).all(|i| warps[2]
-                .project(&warps[2].ray((i % w) as f64, ((i / w) % h) as f64), hyp[i] as f64)
+                .project(
+                    &warps[2].ray((i % w) as f64, ((i / w) % h) as f64),
+                    hyp[i] as f64
+                )
                 .is_none()));
         }
     }
