@@ -164,8 +164,27 @@ pub fn bench_infer(
             )
         })
         .collect();
+    // The convolutions' arithmetic per part (the same in every run) and the rate each reaches, against the rate
+    // of one large gemm on all threads: the physical limit of a convolution done as im2col + gemm here.
+    let gflop = crate::profile::conv_gflop();
+    let gemm = gemm_gflops()?;
+    let conv_rates: serde_json::Map<String, serde_json::Value> = gflop
+        .iter()
+        .map(|(name, g)| {
+            let t = parts
+                .iter()
+                .find(|(n, _)| n == name)
+                .map_or(f64::NAN, |p| p.1);
+            (
+                name.clone(),
+                serde_json::json!({"gflop": g, "gflops": g / t, "share_of_gemm": g / t / gemm}),
+            )
+        })
+        .collect();
     let cam = &scene.views[view].camera;
     Ok(serde_json::json!({
+        "conv_arithmetic": conv_rates,
+        "gemm_gflops": gemm,
         "parts_min_s": crate::profile::PartTimes(parts_min).to_json(),
         "size": format!("{}x{}", cam.width, cam.height),
         "views": views,
@@ -175,6 +194,23 @@ pub fn bench_infer(
         "peak_rss_mb": crate::pipeline::peak_rss_mb(),
         "threads": rayon::current_num_threads(),
     }))
+}
+
+/// GFLOP/s of a 1024^3 f32 matmul on all threads (candle's, i.e. the gemm crate), the best of 5.
+fn gemm_gflops() -> Result<f64> {
+    let ce = |e: candle_core::Error| crate::error::Error::Other(e.to_string());
+    let n = 1024;
+    let a = Tensor::ones((n, n), candle_core::DType::F32, &Device::Cpu).map_err(ce)?;
+    let b = (Tensor::ones((n, n), candle_core::DType::F32, &Device::Cpu).map_err(ce)? * 0.5)
+        .map_err(ce)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..5 {
+        let t = std::time::Instant::now();
+        let c = a.matmul(&b).map_err(ce)?;
+        drop(c);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (n * n * n) as f64 / best / 1e9)
 }
 
 /// `bench_infer`'s row as a table: each part's median seconds and share of their sum.
@@ -192,6 +228,24 @@ pub fn infer_parts_table(row: &serde_json::Value) -> String {
         );
     }
     out += &format!("{:<24} {total:>9.3}\n", "sum of parts");
+    if let (Some(conv), Some(gemm)) = (
+        row["conv_arithmetic"].as_object(),
+        row["gemm_gflops"].as_f64(),
+    ) {
+        out += &format!(
+            "\nconvolutions            {:>9} {:>8} {:>8}   (1024^3 gemm: {gemm:.1} GFLOP/s)\n",
+            "GFLOP", "GFLOP/s", "of gemm"
+        );
+        for (name, v) in conv {
+            let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+            out += &format!(
+                "{name:<24} {:>9.2} {:>8.1} {:>7.0}%\n",
+                f("gflop"),
+                f("gflops"),
+                100.0 * f("share_of_gemm")
+            );
+        }
+    }
     out
 }
 

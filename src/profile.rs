@@ -4,7 +4,7 @@
 //! the parts' sum is the inference time.
 
 use serde::Serialize;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Instant;
 
 /// A part of inference, in the order it runs.
@@ -80,21 +80,48 @@ impl Part {
 }
 
 static NANOS: [AtomicU64; Part::ALL.len()] = [const { AtomicU64::new(0) }; Part::ALL.len()];
+/// Convolution arithmetic (floating-point operations, a multiply-add counted as two) per part.
+static FLOPS: [AtomicU64; Part::ALL.len()] = [const { AtomicU64::new(0) }; Part::ALL.len()];
+/// The part `timed` is running now (Part::ALL.len() = none); parts do not nest.
+static CURRENT: AtomicUsize = AtomicUsize::new(Part::ALL.len());
 
 /// Runs `f`, adding its wall time to `part`.
 #[inline]
 pub fn timed<R>(part: Part, f: impl FnOnce() -> R) -> R {
     let start = Instant::now();
+    let outer = CURRENT.swap(part as usize, Ordering::Relaxed);
     let r = f();
+    CURRENT.store(outer, Ordering::Relaxed);
     NANOS[part as usize].fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
     r
 }
 
-/// Sets every part's time to zero.
+/// Adds `flops` of convolution arithmetic to the part running now (none outside `timed`).
+pub fn add_flops(flops: u64) {
+    if let Some(f) = FLOPS.get(CURRENT.load(Ordering::Relaxed)) {
+        f.fetch_add(flops, Ordering::Relaxed);
+    }
+}
+
+/// Sets every part's time and arithmetic to zero.
 pub fn reset() {
-    for n in &NANOS {
+    for n in NANOS.iter().chain(&FLOPS) {
         n.store(0, Ordering::Relaxed);
     }
+}
+
+/// Convolution GFLOP per part since the last reset (parts without convolutions left out).
+pub fn conv_gflop() -> Vec<(String, f64)> {
+    Part::ALL
+        .iter()
+        .map(|&p| {
+            (
+                p.name().to_string(),
+                FLOPS[p as usize].load(Ordering::Relaxed) as f64 * 1e-9,
+            )
+        })
+        .filter(|(_, g)| *g > 0.0)
+        .collect()
 }
 
 /// Seconds per part since the last reset, in the order the parts run.

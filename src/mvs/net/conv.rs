@@ -602,12 +602,24 @@ impl Conv2d {
     }
 }
 
+/// Adds the multiply-adds of a convolution (2 x B x O x C x k x k x Ho x Wo) to the running profile part.
+fn count_flops(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Result<()> {
+    let (b, c, h, w) = x.dims4()?;
+    let (o, _, k, _) = weight.dims4()?;
+    let (ho, wo) = TiledConv { k, stride, padding }.out_size(h, w);
+    crate::profile::add_flops(2 * (b * o * c * k * k * ho * wo) as u64);
+    Ok(())
+}
+
 impl Conv2d {
     /// `relu(conv(x))`: with the bias and the ReLU fused into the tiles at inference (same values as the
     /// separate ops).
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
         match self.forward_fused(x, true)? {
-            Some(y) => Ok(y),
+            Some(y) => {
+                count_flops(x, &self.weight, self.stride, self.padding)?;
+                Ok(y)
+            }
             None => self.forward(x)?.relu(),
         }
     }
@@ -647,6 +659,7 @@ impl Conv2d {
 
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        count_flops(x, &self.weight, self.stride, self.padding)?;
         if stock_conv() || !x.device().is_cpu() {
             return self.stock.forward(x);
         }
