@@ -146,3 +146,57 @@ fn a_renamed_config_key_is_accepted_with_a_warning_naming_its_new_name() {
         "{err}"
     );
 }
+
+/// `bench infer`'s JSON row at one size and view count.
+fn bench_infer_row(size: &str, views: &str) -> serde_json::Value {
+    let out = msder()
+        .args([
+            "bench", "infer", "--size", size, "--views", views, "--runs", "1",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let table = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        table.contains("census_stage1") && table.contains("of gemm"),
+        "{table}"
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn bench_infer_counts_conv_arithmetic_in_proportion_to_pixels_and_views() {
+    let small = bench_infer_row("128x96", "2");
+    let large = bench_infer_row("256x192", "2");
+    let more_views = bench_infer_row("128x96", "3");
+    let gflop = |row: &serde_json::Value, part: &str| {
+        row["conv_arithmetic"][part]["gflop"].as_f64().unwrap()
+    };
+    for part in ["features", "regularize_stage1", "regularize_stage2"] {
+        let g = gflop(&small, part);
+        assert!(g > 0.0, "{part}: {small}");
+        // Every conv's output is a fixed fraction of the image (sizes are multiples of 8).
+        let r = gflop(&large, part) / g;
+        assert!(
+            (r - 4.0).abs() < 1e-9,
+            "{part}: 4x the pixels gave {r}x the arithmetic"
+        );
+    }
+    // Features are per view; the regularisers work on one cost volume whatever the number of views.
+    let r = gflop(&more_views, "features") / gflop(&small, "features");
+    assert!((r - 1.5).abs() < 1e-9, "features: 3 views / 2 views = {r}");
+    assert_eq!(
+        gflop(&more_views, "regularize_stage2"),
+        gflop(&small, "regularize_stage2")
+    );
+    assert!(small["gemm_gflops"].as_f64().unwrap() > 0.0);
+    for key in ["parts_median_s", "parts_min_s"] {
+        let parts = small[key].as_object().unwrap();
+        assert_eq!(parts.len(), 14, "{key}");
+        assert!(parts.values().all(|v| v.as_f64().unwrap() >= 0.0));
+    }
+}
