@@ -419,29 +419,27 @@ impl WindowScratch {
     }
 }
 
-/// The local affine map of the warp at every pixel x of row y, at depth `zs[x]` (the arithmetic of the
-/// per-pixel version: three `ViewWarp::project` calls, finite results only).
+/// The local affine map of the warp at every pixel x of row y, at depth `zs[x]`: the arithmetic of three
+/// `ViewWarp::project` calls (finite results only), with the Options replaced by a validity flag so that the
+/// row vectorises (an invalid pixel's map is computed but never used).
 #[inline(always)]
 fn local_affine_row(warp: &ViewWarp, y: usize, zs: &[f32], out: &mut AffineRow) {
     let yf = y as f64;
+    let b = warp.b;
     for (x, &z) in zs.iter().enumerate() {
         let (xf, z) = (x as f64, z as f64);
-        let proj = |a: &[f64; 3]| {
-            warp.project(a, z)
-                .filter(|p| p.0.is_finite() && p.1.is_finite())
+        let project = |a: [f64; 3]| {
+            let x2 = a[2] * z + b[2];
+            let (u, v) = ((a[0] * z + b[0]) / x2, (a[1] * z + b[1]) / x2);
+            (u, v, x2 > 1e-9 && u.is_finite() && v.is_finite())
         };
-        let c = proj(&warp.ray(xf, yf));
-        let ex = proj(&warp.ray(xf + 1.0, yf));
-        let ey = proj(&warp.ray(xf, yf + 1.0));
-        match (c, ex, ey) {
-            (Some(c), Some(ex), Some(ey)) => {
-                out.c[x] = c;
-                out.gx[x] = (ex.0 - c.0, ex.1 - c.1);
-                out.gy[x] = (ey.0 - c.0, ey.1 - c.1);
-                out.valid[x] = true;
-            }
-            _ => out.valid[x] = false,
-        }
+        let (cu, cv, ok_c) = project(warp.ray(xf, yf));
+        let (eu, ev, ok_e) = project(warp.ray(xf + 1.0, yf));
+        let (fu, fv, ok_f) = project(warp.ray(xf, yf + 1.0));
+        out.c[x] = (cu, cv);
+        out.gx[x] = (eu - cu, ev - cv);
+        out.gy[x] = (fu - cu, fv - cv);
+        out.valid[x] = ok_c & ok_e & ok_f;
     }
 }
 
