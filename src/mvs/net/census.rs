@@ -328,27 +328,8 @@ impl CensusCodes {
                     }
                 }
                 for x in 0..w {
-                    // Seen planes first, in plane order; the unseen ones take their mean.
-                    let out = &mut row[x * d..(x + 1) * d];
                     let (sum, count) = (&sum[x * d..(x + 1) * d], &count[x * d..(x + 1) * d]);
-                    let (mut seen_sum, mut seen) = (0f32, 0usize);
-                    for k in 0..d {
-                        if count[k] > 0 {
-                            out[k] = sum[k] as f32 / (count[k] as f32 * bits);
-                            seen_sum += out[k];
-                            seen += 1;
-                        }
-                    }
-                    let neutral = if seen == 0 {
-                        0.5
-                    } else {
-                        seen_sum / seen as f32
-                    };
-                    for k in 0..d {
-                        if count[k] == 0 {
-                            out[k] = neutral;
-                        }
-                    }
+                    block_costs(&mut row[x * d..(x + 1) * d], |k| sum[k] as f32, count, bits);
                 }
             },
         );
@@ -456,6 +437,30 @@ fn window_tap_row(a: &AffineRow, (dx, dy): (i64, i64), (hh, ww): (usize, usize),
         } else {
             NONE
         };
+    }
+}
+
+/// One stage-1 pixel's costs over its planes from the sums and counts of differing bits: seen planes first, in
+/// plane order; the unseen ones take their mean (0.5 when none is seen).
+#[inline]
+fn block_costs(out: &mut [f32], sum: impl Fn(usize) -> f32, count: &[u32], bits: f32) {
+    let (mut seen_sum, mut seen) = (0f32, 0usize);
+    for (k, o) in out.iter_mut().enumerate() {
+        if count[k] > 0 {
+            *o = sum(k) / (count[k] as f32 * bits);
+            seen_sum += *o;
+            seen += 1;
+        }
+    }
+    let neutral = if seen == 0 {
+        0.5
+    } else {
+        seen_sum / seen as f32
+    };
+    for (o, &n) in out.iter_mut().zip(count) {
+        if n == 0 {
+            *o = neutral;
+        }
     }
 }
 
@@ -621,26 +626,7 @@ mod tests {
                                 }
                             }
                         }
-                        // Seen planes first, in plane order; the unseen ones take their mean.
-                        let out = &mut row[x * d..(x + 1) * d];
-                        let (mut seen_sum, mut seen) = (0f32, 0usize);
-                        for k in 0..d {
-                            if count[k] > 0 {
-                                out[k] = sum[k] / (count[k] as f32 * bits);
-                                seen_sum += out[k];
-                                seen += 1;
-                            }
-                        }
-                        let neutral = if seen == 0 {
-                            0.5
-                        } else {
-                            seen_sum / seen as f32
-                        };
-                        for k in 0..d {
-                            if count[k] == 0 {
-                                out[k] = neutral;
-                            }
-                        }
+                        block_costs(&mut row[x * d..(x + 1) * d], |k| sum[k], &count, bits);
                     }
                 });
             plane_major(&per_pixel, h * w, d)

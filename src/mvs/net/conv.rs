@@ -73,6 +73,30 @@ impl TiledConv {
         (lo.min(wo as i64) as usize, hi.max(lo) as usize)
     }
 
+    /// The CustomOp forward of both convolution ops: shapes checked, then `forward_tiles`.
+    fn cpu_forward(
+        &self,
+        (xs, xl): (&CpuStorage, &Layout),
+        (ws, wl): (&CpuStorage, &Layout),
+        epilogue: Option<(&[f32], bool)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = xl.shape().dims4()?;
+        let (o, wc, k, k2) = wl.shape().dims4()?;
+        let biases = epilogue.map_or(o, |(bias, _)| bias.len());
+        if wc != c || k != self.k || k2 != self.k || biases != o {
+            candle_core::bail!(
+                "conv: weight {:?} ({biases} biases) does not fit input {:?}",
+                wl.shape(),
+                xl.shape()
+            );
+        }
+        let x = slice_of(xs, xl, "input")?;
+        let wt = slice_of(ws, wl, "weight")?;
+        let y = self.forward_tiles(x, wt, (b, c, h, w), o, epilogue);
+        let (ho, wo) = self.out_size(h, w);
+        Ok((CpuStorage::F32(y), Shape::from((b, o, ho, wo))))
+    }
+
     /// The forward pass over tiles: input (b, c, h, w), weight (o, c, k, k) -> (b, o, ho, wo); `epilogue` adds a
     /// bias per output channel (and applies a ReLU) to each tile after its gemm.
     fn forward_tiles(
@@ -367,20 +391,7 @@ impl CustomOp2 for TiledConv {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (b, c, h, w) = xl.shape().dims4()?;
-        let (o, wc, k, k2) = wl.shape().dims4()?;
-        if wc != c || k != self.k || k2 != self.k {
-            candle_core::bail!(
-                "conv: weight {:?} does not fit input {:?}",
-                wl.shape(),
-                xl.shape()
-            );
-        }
-        let x = slice_of(xs, xl, "input")?;
-        let wt = slice_of(ws, wl, "weight")?;
-        let y = self.forward_tiles(x, wt, (b, c, h, w), o, None);
-        let (ho, wo) = self.out_size(h, w);
-        Ok((CpuStorage::F32(y), Shape::from((b, o, ho, wo))))
+        self.cpu_forward((xs, xl), (ws, wl), None)
     }
 
     fn bwd(
@@ -539,23 +550,8 @@ impl CustomOp2 for FusedConv {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (b, c, h, w) = xl.shape().dims4()?;
-        let (o, wc, k, k2) = wl.shape().dims4()?;
-        if wc != c || k != self.conv.k || k2 != self.conv.k || self.bias.len() != o {
-            candle_core::bail!(
-                "conv: weight {:?} and {} biases do not fit input {:?}",
-                wl.shape(),
-                self.bias.len(),
-                xl.shape()
-            );
-        }
-        let x = slice_of(xs, xl, "input")?;
-        let wt = slice_of(ws, wl, "weight")?;
-        let y = self
-            .conv
-            .forward_tiles(x, wt, (b, c, h, w), o, Some((&self.bias, self.relu)));
-        let (ho, wo) = self.conv.out_size(h, w);
-        Ok((CpuStorage::F32(y), Shape::from((b, o, ho, wo))))
+        self.conv
+            .cpu_forward((xs, xl), (ws, wl), Some((&self.bias, self.relu)))
     }
 }
 
@@ -686,16 +682,27 @@ mod tests {
         (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
     }
 
+    /// (batch, in channels, out channels, height, width, kernel, stride) of the conv tests.
+    const CONV_SHAPES: &[(usize, usize, usize, usize, usize, usize, usize)] = &[
+        (1, 3, 4, 9, 7, 3, 1),
+        (2, 5, 3, 8, 10, 3, 2),
+        (3, 4, 6, 6, 6, 1, 1),
+        (2, 2, 3, 7, 9, 3, 2),
+        // Several tiles per image (TILE_COL_FLOATS / (C*k*k) pixels each): the tile seams and the even/odd
+        // scatter, with odd widths for the stride-2 column phases.
+        (2, 3, 4, 50, 90, 3, 1),
+        (1, 4, 5, 181, 163, 3, 2),
+        (1, 16, 3, 63, 61, 3, 2),
+        // The generic strided path (the network uses strides 1 and 2 only).
+        (1, 2, 3, 10, 13, 3, 3),
+        (1, 2, 3, 9, 700, 3, 1),
+    ];
+
     #[test]
     fn fused_bias_and_relu_equal_the_separate_ops_bit_for_bit() {
         let dev = Device::Cpu;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        for &(b, c, o, h, w, k, stride) in &[
-            (1, 3, 4, 9, 7, 3, 1),
-            (2, 5, 3, 8, 10, 3, 2),
-            (3, 4, 6, 6, 6, 1, 1),
-            (1, 4, 5, 181, 163, 3, 2),
-        ] {
+        for &(b, c, o, h, w, k, stride) in CONV_SHAPES {
             let x =
                 Tensor::from_vec(rand_vec(b * c * h * w, &mut rng), (b, c, h, w), &dev).unwrap();
             let wt =
@@ -742,20 +749,7 @@ mod tests {
     fn forward_and_gradients_match_stock_candle() {
         let dev = Device::Cpu;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        for &(b, c, o, h, w, k, stride) in &[
-            (1, 3, 4, 9, 7, 3, 1),
-            (2, 5, 3, 8, 10, 3, 2),
-            (3, 4, 6, 6, 6, 1, 1),
-            (2, 2, 3, 7, 9, 3, 2),
-            // Several tiles per image (TILE_COL_FLOATS / (C*k*k) pixels each): the tile seams and the even/odd
-            // scatter, with odd widths for the stride-2 column phases.
-            (2, 3, 4, 50, 90, 3, 1),
-            (1, 4, 5, 181, 163, 3, 2),
-            (1, 16, 3, 63, 61, 3, 2),
-            // The generic strided path (the network uses strides 1 and 2 only).
-            (1, 2, 3, 10, 13, 3, 3),
-            (1, 2, 3, 9, 700, 3, 1),
-        ] {
+        for &(b, c, o, h, w, k, stride) in CONV_SHAPES {
             let x = Var::from_vec(rand_vec(b * c * h * w, &mut rng), (b, c, h, w), &dev).unwrap();
             let wt = Var::from_vec(rand_vec(o * c * k * k, &mut rng), (o, c, k, k), &dev).unwrap();
             let bias = Var::from_vec(rand_vec(o, &mut rng), o, &dev).unwrap();
