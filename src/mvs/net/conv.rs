@@ -43,15 +43,15 @@ pub struct TiledConv {
 /// (Measured with `msder bench conv`: 2048 pixels for every shape was 10-20% slower on the wide layers.)
 const TILE_COL_FLOATS: usize = 1 << 17;
 
-/// A raw pointer shared by tiles that write disjoint parts of one buffer.
+/// A raw pointer shared by tasks (conv tiles, the variance cost's rows) that write disjoint parts of one buffer.
 #[derive(Clone, Copy)]
-struct SharedMut(*mut f32);
+pub(crate) struct SharedMut(pub(crate) *mut f32);
 unsafe impl Send for SharedMut {}
 unsafe impl Sync for SharedMut {}
 
 impl SharedMut {
     /// Through a method, so closures capture the Send + Sync wrapper and not the bare pointer field.
-    fn get(self) -> *mut f32 {
+    pub(crate) fn get(self) -> *mut f32 {
         self.0
     }
 }

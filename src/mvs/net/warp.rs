@@ -3,6 +3,7 @@
 //! sampling of features at given coordinates as a differentiable op. The projection is `camera::ViewWarp`, the
 //! sampling `crate::sampling` (zero outside the image, pixel-centre coordinates).
 
+use super::conv::SharedMut;
 use crate::camera::ViewWarp;
 use crate::sampling::{bilinear_taps, sample, sample_grad};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
@@ -198,17 +199,6 @@ pub fn channels_last(fs: &[f32], s: usize, c: usize, hw: usize) -> Vec<f32> {
     out
 }
 
-/// A raw pointer shared by tasks that write disjoint parts of one buffer.
-#[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
-unsafe impl Send for SharedOut {}
-unsafe impl Sync for SharedOut {}
-
-impl SharedOut {
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
 
 /// The variance cost on the host: reference (C, H, W), channels-last sources (S, H, W, C), hypotheses (D, H, W)
 /// -> (D, C, H, W). One task per (plane, row), so that a chunk of one plane still uses every core. The
@@ -228,7 +218,7 @@ pub fn variance_host(
         "variance cost: {c} channels (at most {MAX_COST_CHANNELS})"
     );
     let mut out = vec![0f32; d * c * hw];
-    let dst = SharedOut(out.as_mut_ptr());
+    let dst = SharedMut(out.as_mut_ptr());
     let args = (fr, fs_hwc, hyp, warps, (h, w));
     (0..d * h).into_par_iter().for_each(|t| match c {
         8 => variance_row::<8>(8, args, t, dst),
@@ -256,7 +246,7 @@ fn variance_row<const N: usize>(
     c: usize,
     (fr, fs_hwc, hyp, warps, (h, w)): VarianceArgs,
     t: usize,
-    dst: SharedOut,
+    dst: SharedMut,
 ) {
     let hw = h * w;
     let n = (warps.len() + 1) as f32;
