@@ -302,6 +302,10 @@ impl CensusCodes {
         assert!(hh * ww < NONE as usize, "census: image too large");
         let bits = BITS * self.channels as f32;
         let (h, w, d) = (hh / 4, ww / 4, planes.len());
+        if h * w * d == 0 {
+            // An image below one 4x4 block (or no planes) has no stage-1 pixel.
+            return Vec::new();
+        }
         let mut per_pixel = vec![0f32; h * w * d];
         per_pixel.par_chunks_mut(w * d).enumerate().for_each_init(
             || (vec![0u32; w * d], vec![0u32; w * d], vec![NONE; 4 * w]),
@@ -706,6 +710,10 @@ mod tests {
             (12, 20, 1, 2),
             (4, 4, 2, 3),
             (36, 28, 3, 4),
+            // Odd sizes (stage 1 uses the whole 4x4 blocks inside), a single column and a single row.
+            (13, 17, 3, 5),
+            (7, 1, 2, 6),
+            (1, 9, 1, 7),
         ] {
             let warps = three_sources(hh, ww);
             let views: Vec<Vec<Vec<f32>>> = (0..4)
@@ -723,8 +731,13 @@ mod tests {
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             let planes: Vec<f32> = (0..11).map(|k| 0.6 + 0.35 * k as f32).collect();
             let got = codes.stage1_cost(&warps, &planes);
-            let want = codes.stage1_cost_reference(&warps, &planes);
-            assert_eq!(bits(&got), bits(&want), "stage 1, {hh}x{ww}x{channels}");
+            if hh >= 4 && ww >= 4 {
+                let want = codes.stage1_cost_reference(&warps, &planes);
+                assert_eq!(bits(&got), bits(&want), "stage 1, {hh}x{ww}x{channels}");
+            } else {
+                // (The per-pixel kernel panicked here: a zero chunk size.)
+                assert!(got.is_empty());
+            }
             // Per-pixel hypotheses: smooth, plus noise, plus some behind every camera (negative).
             let d = 5;
             let mut rng = seed;

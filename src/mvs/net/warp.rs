@@ -199,7 +199,6 @@ pub fn channels_last(fs: &[f32], s: usize, c: usize, hw: usize) -> Vec<f32> {
     out
 }
 
-
 /// The variance cost on the host: reference (C, H, W), channels-last sources (S, H, W, C), hypotheses (D, H, W)
 /// -> (D, C, H, W). One task per (plane, row), so that a chunk of one plane still uses every core. The
 /// network's channel counts get kernels whose per-pixel accumulators live in registers.
