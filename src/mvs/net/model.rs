@@ -16,6 +16,7 @@ use crate::mvs::config::DepthConfig;
 use crate::profile::{timed, Part};
 use candle_core::{Device, Tensor};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// What a weights file must match: every shape of the network follows from these.
@@ -523,7 +524,7 @@ fn fused_confidence(
         hh * ww,
     );
     Ok(c1_up
-        .iter()
+        .par_iter()
         .zip(&c2)
         .map(|(a, b)| (a.max(0.0) * b.max(0.0)).sqrt())
         .collect())

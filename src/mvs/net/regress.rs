@@ -1,6 +1,7 @@
 //! Soft-argmin depth regression and MVSNet-style confidence.
 
 use candle_core::{Result, Tensor};
+use rayon::prelude::*;
 
 /// Probabilities over planes (softmax over dim 0 of the logits (D, h, w)); `candle_nn::ops::softmax` is used
 /// because `softmax_last_dim` has no gradient.
@@ -17,6 +18,7 @@ pub fn expected_depth(prob: &Tensor, hypotheses: &Tensor) -> Result<Tensor> {
 /// `prob` is (D, h*w) flattened on the host.
 pub fn confidence(prob: &[f32], planes: usize, pixels: usize) -> Vec<f32> {
     (0..pixels)
+        .into_par_iter()
         .map(|p| {
             let idx: f32 = (0..planes).map(|k| prob[k * pixels + p] * k as f32).sum();
             let i0 = idx.floor() as i64;

@@ -1,6 +1,8 @@
 //! 4x bilinear upsampling of stage-1 maps to the full resolution: the cascade's stage-2 plane centres and the
 //! confidence use it, and the census's edge-aware upsampling shares its taps (so it lives below both).
 
+use rayon::prelude::*;
+
 /// The two source rows (or columns) of a map of `n` rows that output row `i` of a 4x bilinear upsampling blends,
 /// and the weight of the second (pixel-centre aligned, clamped at the borders).
 #[inline]
@@ -16,14 +18,17 @@ pub fn upsample4_taps(i: usize, n: usize) -> (usize, usize, f32) {
 pub fn upsample4(src: &[f32], h: usize, w: usize) -> Vec<f32> {
     let (oh, ow) = (4 * h, 4 * w);
     let mut out = vec![0f32; oh * ow];
-    for y in 0..oh {
+    if ow == 0 {
+        return out;
+    }
+    out.par_chunks_mut(ow).enumerate().for_each(|(y, row)| {
         let (y0, y1, fy) = upsample4_taps(y, h);
-        for x in 0..ow {
+        for (x, o) in row.iter_mut().enumerate() {
             let (x0, x1, fx) = upsample4_taps(x, w);
             let a = src[y0 * w + x0] * (1.0 - fx) + src[y0 * w + x1] * fx;
             let b = src[y1 * w + x0] * (1.0 - fx) + src[y1 * w + x1] * fx;
-            out[y * ow + x] = a * (1.0 - fy) + b * fy;
+            *o = a * (1.0 - fy) + b * fy;
         }
-    }
+    });
     out
 }
