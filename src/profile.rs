@@ -82,7 +82,7 @@ impl Part {
 static NANOS: [AtomicU64; Part::ALL.len()] = [const { AtomicU64::new(0) }; Part::ALL.len()];
 /// Convolution arithmetic (floating-point operations, a multiply-add counted as two) per part.
 static FLOPS: [AtomicU64; Part::ALL.len()] = [const { AtomicU64::new(0) }; Part::ALL.len()];
-/// The part `timed` is running now (Part::ALL.len() = none); parts do not nest.
+/// The part `timed` is running now (Part::ALL.len() = none); a nested `timed` restores the outer one on return.
 static CURRENT: AtomicUsize = AtomicUsize::new(Part::ALL.len());
 
 /// Runs `f`, adding its wall time to `part`.

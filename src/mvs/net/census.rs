@@ -103,25 +103,6 @@ impl CensusCodes {
         }
     }
 
-    /// Differing bits between reference pixel (u, v) and source `s`'s pixel (x, y), None outside the source.
-    #[inline]
-    fn hamming_px(&self, s: usize, (u, v): (usize, usize), (x, y): (i64, i64)) -> Option<u32> {
-        let (hh, ww) = self.size;
-        if x < 0 || y < 0 || x >= ww as i64 || y >= hh as i64 {
-            return None;
-        }
-        let c = self.channels;
-        let p = (v * ww + u) * c;
-        let q = (y as usize * ww + x as usize) * c;
-        Some(
-            self.codes[0][p..p + c]
-                .iter()
-                .zip(&self.codes[s + 1][q..q + c])
-                .map(|(a, b)| (a ^ b).count_ones())
-                .sum(),
-        )
-    }
-
     /// Differing bits between reference pixel (u, v) and source `s` (0 = the first source) at the nearest pixel
     /// of its projection at depth z through `warp`; None where the source does not see it.
     #[inline]
@@ -133,11 +114,8 @@ impl CensusCodes {
         (u, v): (usize, usize),
         z: f64,
     ) -> Option<u32> {
-        let (su, sv) = warp.project(a, z)?;
-        if !(su.is_finite() && sv.is_finite()) {
-            return None;
-        }
-        self.hamming_px(s, (u, v), (su.round() as i64, sv.round() as i64))
+        let q = nearest_pixel(warp, a, z, self.size);
+        (q != NONE).then(|| self.hamming_at(s, v * self.size.1 + u, q as usize))
     }
 
     /// Full-resolution depth from the stage-1 map (h x w, a quarter of the size) that keeps depth edges sharp:
@@ -226,7 +204,6 @@ impl CensusCodes {
                                 let lo = (-dx).max(0) as usize;
                                 let hi = (ww as i64 - dx.max(0)).max(0) as usize;
                                 for x in lo..hi.max(lo) {
-                                    self.prefetch(s, sc.idx.get(x + PREFETCH_AHEAD));
                                     let q = sc.idx[x];
                                     if q == NONE {
                                         continue;
@@ -518,8 +495,51 @@ mod tests {
             .collect()
     }
 
-    /// The per-pixel kernels the row kernels replaced: the references they must match bit for bit.
+    /// The per-pixel kernels the row kernels replaced: the references they must match bit for bit, with the
+    /// per-pixel projection and lookup they used.
     impl CensusCodes {
+        /// Differing bits between reference pixel (u, v) and source `s`'s pixel (x, y), None outside the source.
+        #[inline]
+        fn hamming_px_reference(
+            &self,
+            s: usize,
+            (u, v): (usize, usize),
+            (x, y): (i64, i64),
+        ) -> Option<u32> {
+            let (hh, ww) = self.size;
+            if x < 0 || y < 0 || x >= ww as i64 || y >= hh as i64 {
+                return None;
+            }
+            let c = self.channels;
+            let p = (v * ww + u) * c;
+            let q = (y as usize * ww + x as usize) * c;
+            Some(
+                self.codes[0][p..p + c]
+                    .iter()
+                    .zip(&self.codes[s + 1][q..q + c])
+                    .map(|(a, b)| (a ^ b).count_ones())
+                    .sum(),
+            )
+        }
+
+        /// Differing bits between reference pixel (u, v) and source `s` (0 = the first source) at the nearest pixel
+        /// of its projection at depth z through `warp`; None where the source does not see it.
+        #[inline]
+        fn hamming_reference(
+            &self,
+            s: usize,
+            warp: &ViewWarp,
+            a: &[f64; 3],
+            (u, v): (usize, usize),
+            z: f64,
+        ) -> Option<u32> {
+            let (su, sv) = warp.project(a, z)?;
+            if !(su.is_finite() && sv.is_finite()) {
+                return None;
+            }
+            self.hamming_px_reference(s, (u, v), (su.round() as i64, sv.round() as i64))
+        }
+
         /// Census cost (d, H, W) in [0, 1] of per-pixel hypotheses `hyps` (d, H, W): the mean share of differing
         /// bits over the pixel's 3x3 window and the sources; 0.5 where no source sees the pixel. Three projections
         /// per pixel, plane and source instead of nine (the window through the warp's local affine map).
@@ -569,7 +589,7 @@ mod tests {
                                     let su = (c.0 + fx * gx.0 + fy * gy.0).round() as i64;
                                     let sv = (c.1 + fx * gx.1 + fy * gy.1).round() as i64;
                                     let px = (wx as usize, wy as usize);
-                                    if let Some(h) = self.hamming_px(s, px, (su, sv)) {
+                                    if let Some(h) = self.hamming_px_reference(s, px, (su, sv)) {
                                         sum[k] += h;
                                         cnt[k] += 1;
                                     }
@@ -621,7 +641,7 @@ mod tests {
                                     let a = warp.ray(u as f64, v as f64);
                                     for (k, &z) in planes.iter().enumerate() {
                                         if let Some(diff) =
-                                            self.hamming(s, warp, &a, (u, v), z as f64)
+                                            self.hamming_reference(s, warp, &a, (u, v), z as f64)
                                         {
                                             sum[k] += diff as f32;
                                             count[k] += 1;

@@ -471,6 +471,14 @@ mod tests {
         ]
     }
 
+    /// The warps from the first camera to each of the others.
+    fn warps_from_first(cams: &[Camera]) -> Vec<ViewWarp> {
+        cams[1..]
+            .iter()
+            .map(|c| ViewWarp::new(&cams[0], c))
+            .collect()
+    }
+
     /// Slow reference: plain loops in f64 with an explicit bilinear sample, zero outside.
     #[allow(clippy::too_many_arguments)]
     fn reference_cost(
@@ -541,10 +549,7 @@ mod tests {
     #[test]
     fn forward_matches_slow_reference() {
         let cams = cams();
-        let warps: Vec<ViewWarp> = cams[1..]
-            .iter()
-            .map(|c| ViewWarp::new(&cams[0], c))
-            .collect();
+        let warps = warps_from_first(&cams);
         let (fr, fs, hyp, (c, h, w, d)) = random_inputs(1);
         let dev = Device::Cpu;
         let tr = Tensor::from_vec(fr.clone(), (c, h, w), &dev).unwrap();
@@ -642,10 +647,7 @@ mod tests {
                     h as u32,
                 )])
                 .collect();
-            let warps: Vec<ViewWarp> = resized[1..]
-                .iter()
-                .map(|s| ViewWarp::new(&resized[0], s))
-                .collect();
+            let warps = warps_from_first(&resized);
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64((c * h * w * d) as u64);
             let hw = h * w;
             let fr: Vec<f32> = (0..c * hw).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -671,10 +673,7 @@ mod tests {
     #[test]
     fn backward_matches_finite_differences() {
         let cams = cams();
-        let warps: Vec<ViewWarp> = cams[1..]
-            .iter()
-            .map(|c| ViewWarp::new(&cams[0], c))
-            .collect();
+        let warps = warps_from_first(&cams);
         let (fr, fs, hyp, (c, h, w, d)) = random_inputs(2);
         let dev = Device::Cpu;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
