@@ -8,6 +8,7 @@
 pub mod alloc;
 pub mod bench;
 pub mod camera;
+pub mod colmap_dense;
 pub mod config;
 pub mod depthmap;
 pub mod error;

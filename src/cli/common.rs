@@ -26,7 +26,8 @@ pub fn tempdir_path(tag: &str) -> PathBuf {
     std::env::temp_dir().join(format!("msder-{tag}-{}", std::process::id()))
 }
 
-/// Source views: RUN/pair.txt, else the scene's pair.txt, else view selection.
+/// Source views: RUN/pair.txt (or, for COLMAP's stereo folder, its patch-match.cfg where it names them), else the
+/// scene's pair.txt, else view selection.
 pub fn scene_pairs(
     scene: &Scene,
     run: &std::path::Path,
@@ -35,6 +36,10 @@ pub fn scene_pairs(
     let run_pairs = run.join("pair.txt");
     if run_pairs.is_file() {
         return msder::scene::mvsnet::read_pairs(&run_pairs, Some(scene.len()));
+    }
+    if let Some(p) = msder::colmap_dense::read_patch_match_cfg(&run.join("patch-match.cfg"), scene)?
+    {
+        return Ok(p);
     }
     match &scene.pairs {
         Some(p) => Ok(p.clone()),

@@ -37,6 +37,9 @@ pub struct InferArgs {
     /// maps, fill the rest from the row's background, median); fusion keeps reading the raw ones.
     #[arg(long)]
     pub complete: bool,
+    /// Also write the maps as a COLMAP dense workspace here (see `msder colmap-export`).
+    #[arg(long)]
+    pub colmap_out: Option<PathBuf>,
     #[arg(long)]
     pub config: Option<PathBuf>,
 }
@@ -52,6 +55,7 @@ pub fn run(args: InferArgs) -> Result<()> {
         out,
         max_dim,
         complete,
+        colmap_out,
         config,
     } = args;
     let mut cfg = PipelineConfig::load_or_default(config.as_deref())?;
@@ -106,6 +110,10 @@ pub fn run(args: InferArgs) -> Result<()> {
         start.elapsed().as_secs_f64() / range.len().max(1) as f64,
         out.join("depth").display()
     );
+    if let Some(dir) = &colmap_out {
+        let e = msder::colmap_dense::export_workspace(&loaded, &pairs, &out, &cfg.fusion, dir)?;
+        super::colmap_export::print_export(&e);
+    }
     if complete {
         let views: Vec<usize> = range.clone().collect();
         let n = msder::depthmap::complete::complete_run(

@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 use msder::Result;
 
 mod bench;
+mod colmap_export;
 mod common;
 mod demo;
 mod eval_depth;
@@ -36,6 +37,8 @@ enum Command {
     Infer(infer::InferArgs),
     /// Filter depth maps by photometric and geometric consistency and fuse them into a PLY.
     Fuse(fuse::FuseArgs),
+    /// Write a run's depth maps as a COLMAP dense workspace (images/, sparse/, stereo/ with .bin maps and configs).
+    ColmapExport(colmap_export::ColmapExportArgs),
     /// Score a point cloud DTU-style or Tanks-and-Temples-style.
     Score {
         #[command(subcommand)]
@@ -62,6 +65,7 @@ pub fn run() -> Result<()> {
         Command::SelectViews(args) => select_views::run(args),
         Command::Infer(args) => infer::run(args),
         Command::Fuse(args) => fuse::run(args),
+        Command::ColmapExport(args) => colmap_export::run(args),
         Command::Score { kind } => score::run(kind),
         Command::Train(args) => train::run(args),
         Command::EvalDepth(args) => eval_depth::run(args),

@@ -27,6 +27,9 @@ pub struct ReconstructArgs {
     /// Recompute every view and redo view selection.
     #[arg(long)]
     pub force: bool,
+    /// Also write the maps as a COLMAP dense workspace here (see `msder colmap-export`).
+    #[arg(long)]
+    pub colmap_out: Option<PathBuf>,
     /// No progress output.
     #[arg(long)]
     pub quiet: bool,
@@ -41,6 +44,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         views,
         max_dim,
         force,
+        colmap_out,
         quiet,
     } = args;
     let mut cfg = PipelineConfig::load_or_default(config.as_deref())?;
@@ -63,6 +67,19 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     let report = run_reconstruct(&opts, quiet)?;
     if !quiet {
         print_report(&report, &opts.out);
+    }
+    if let Some(dir) = &colmap_out {
+        let scene = Scene::load(&opts.scene)?;
+        let pairs =
+            msder::scene::mvsnet::read_pairs(&opts.out.join("pair.txt"), Some(scene.len()))?;
+        let e = msder::colmap_dense::export_workspace(
+            &scene,
+            &pairs,
+            &opts.out,
+            &opts.config.fusion,
+            dir,
+        )?;
+        super::colmap_export::print_export(&e);
     }
     Ok(())
 }

@@ -356,13 +356,18 @@ pub fn fusion_sources(
         .unwrap_or_default()
 }
 
-/// View `r`'s confidence map, which must match its depth map; missing only where the photometric filter is off.
+/// View `r`'s confidence map, which must match its depth map; missing only where the photometric filter is off
+/// (or the maps are COLMAP's, which have none).
 pub fn load_confidence(
     run: &Path,
     r: usize,
     reference: &ViewMaps,
     cfg: &FusionConfig,
 ) -> Result<Option<FloatImage>> {
+    if crate::depthmap::is_colmap_stereo(run) {
+        // COLMAP's maps have no confidence: its geometric maps are filtered already.
+        return Ok(None);
+    }
     let conf_path = confidence_path(run, r);
     if !conf_path.is_file() {
         if cfg.conf_threshold > 0.0 {

@@ -1,9 +1,11 @@
-//! File formats: PFM depth maps, PLY point clouds, PNG previews.
+//! File formats: PFM depth maps, COLMAP's dense arrays, PLY point clouds, PNG previews.
 
+pub mod colmap_array;
 pub mod pfm;
 pub mod ply;
 pub mod preview;
 
+pub use colmap_array::{read_colmap_array, write_colmap_array};
 pub use pfm::{read_pfm, write_pfm, FloatImage};
 pub use ply::{read_ply, write_ply, write_ply_parts, PlyLayout, PlyStream, PointCloud};
 
