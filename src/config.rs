@@ -11,6 +11,7 @@ pub struct PipelineConfig {
     pub select: crate::select::SelectConfig,
     pub depth: crate::mvs::DepthConfig,
     pub fusion: crate::fusion::FusionConfig,
+    pub sfm: crate::sfm::SfmConfig,
 }
 
 impl PipelineConfig {
@@ -59,7 +60,8 @@ impl PipelineConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
         self.select.validate()?;
         self.depth.validate()?;
-        self.fusion.validate()
+        self.fusion.validate()?;
+        self.sfm.validate()
     }
 }
 

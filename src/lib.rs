@@ -22,6 +22,7 @@ pub mod sampling;
 pub mod scene;
 pub mod score;
 pub mod select;
+pub mod sfm;
 pub mod synth;
 
 pub use error::{Error, Result};

@@ -67,6 +67,10 @@ pub struct StageTime {
 #[derive(Clone, Debug, Serialize)]
 pub struct RunReport {
     pub scene: String,
+    /// The scene the dense pipeline read: `scene` itself, or COLMAP's undistorted workspace of plain photos.
+    pub calibrated_scene: String,
+    /// COLMAP's calibration of plain photos (registered images, reprojection error, times), when there was one.
+    pub sfm: Option<crate::sfm::SfmReport>,
     pub format: String,
     pub views_total: usize,
     pub views_inferred: Vec<usize>,
@@ -133,8 +137,27 @@ pub fn reconstruct(
 ) -> Result<RunReport> {
     let mut stages = Vec::new();
     let mut warnings = Vec::new();
+    // Plain photos are calibrated first (COLMAP's SfM into OUT/sfm), then the dense pipeline reads its workspace.
+    let (scene_root, sfm) = match crate::sfm::plain_photos_dir(&opts.scene) {
+        Some(photos) => {
+            check_writable(&opts.out)?;
+            let t = Instant::now();
+            let r =
+                crate::sfm::calibrate(&photos, &opts.out.join("sfm"), &opts.config.sfm, progress)?;
+            if !r.reused {
+                crate::sfm::invalidate_dense_run(&opts.out)?;
+            }
+            warnings.extend(r.warnings.iter().cloned());
+            stages.push(StageTime {
+                stage: "sfm".into(),
+                seconds: t.elapsed().as_secs_f64(),
+            });
+            (PathBuf::from(&r.workspace), Some(r))
+        }
+        None => (opts.scene.clone(), None),
+    };
     let t = Instant::now();
-    let scene = Scene::load(&opts.scene)?;
+    let scene = Scene::load(&scene_root)?;
     check_writable(&opts.out)?;
     let (weights, model_fp, model_name) = opts.model.load()?;
     let model_path = match &opts.model {
@@ -239,12 +262,14 @@ pub fn reconstruct(
             "{} view(s) have no depth yet (first: {}): fuse after every part has run (`msder fuse {} --depths {}`)",
             missing.len(),
             missing[0],
-            opts.scene.display(),
+            scene_root.display(),
             opts.out.display()
         ));
     }
     let report = RunReport {
         scene: opts.scene.display().to_string(),
+        calibrated_scene: scene_root.display().to_string(),
+        sfm,
         format: format!("{:?}", scene.format),
         views_total: scene.len(),
         views_inferred: inferred,

@@ -366,3 +366,86 @@ fn bad_workspaces_are_clear_errors() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("no depth maps to export"), "{err}");
 }
+
+#[test]
+fn infer_writes_a_colmap_workspace_of_an_mvsnet_scene() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("scene");
+    let o = msder::synth::SynthOptions {
+        width: 160,
+        height: 128,
+        ..common::small_options(Preset::Dtu, 3, 64)
+    };
+    msder::synth::write_scene(&o, &root).unwrap();
+    let ws = d.path().join("ws");
+    let out = common::run_ok(
+        msder()
+            .arg("infer")
+            .arg(&root)
+            .arg("-o")
+            .arg(d.path().join("run"))
+            .arg("--colmap-out")
+            .arg(&ws),
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("COLMAP workspace"));
+    let names: Vec<String> = Scene::load(&root)
+        .unwrap()
+        .views
+        .iter()
+        .map(|v| v.name.clone())
+        .collect();
+    let cfg = std::fs::read_to_string(ws.join("stereo/fusion.cfg")).unwrap();
+    assert_eq!(cfg.lines().collect::<Vec<_>>(), names);
+    for n in &names {
+        for kind in ["depth_maps", "normal_maps"] {
+            assert!(ws
+                .join(format!("stereo/{kind}/{n}.geometric.bin"))
+                .is_file());
+        }
+    }
+}
+
+#[test]
+fn a_scene_from_colmap_goes_back_with_its_own_sparse_points_and_cameras() {
+    let Some(data) = common::real_data() else {
+        eprintln!("skipped: MSDER_DATA is not set");
+        return;
+    };
+    let scene_dir = data.join("templeSparseRing_colmap");
+    let d = tempfile::tempdir().unwrap();
+    let ws = d.path().join("ws");
+    let out = common::run_ok(
+        msder()
+            .arg("infer")
+            .arg(&scene_dir)
+            .args(["--views", "0..4", "--max-dim", "200", "-o"])
+            .arg(d.path().join("run"))
+            .arg("--colmap-out")
+            .arg(&ws),
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("the scene's own"));
+    let (ours, back) = (Scene::load(&scene_dir).unwrap(), Scene::load(&ws).unwrap());
+    assert_eq!(ours.len(), back.len());
+    for (a, b) in ours.views.iter().zip(&back.views) {
+        assert_eq!(
+            a.name, b.name,
+            "views keep COLMAP's id order and their names"
+        );
+        assert!((a.camera.k - b.camera.k).abs().max() < 1e-9);
+        assert!((a.camera.r - b.camera.r).abs().max() < 1e-9);
+        assert!((a.camera.t - b.camera.t).abs().max() < 1e-9);
+    }
+    let (p, q) = (ours.sparse.unwrap(), back.sparse.unwrap());
+    assert_eq!(p.len(), q.len());
+    assert!(p
+        .iter()
+        .zip(&q)
+        .all(|(a, b)| a.track == b.track && (a.xyz - b.xyz).norm() < 1e-9));
+    assert_eq!(
+        std::fs::read_to_string(ws.join("stereo/fusion.cfg"))
+            .unwrap()
+            .lines()
+            .count(),
+        4
+    );
+}

@@ -51,11 +51,17 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     if let Some(m) = max_dim {
         cfg.depth.max_dim = m;
     }
-    let n = Scene::load(&scene)?.len();
-    let views = views
-        .as_deref()
-        .map(|v| parse_views(Some(v), n))
-        .transpose()?;
+    let views = match views.as_deref() {
+        Some(_) if msder::sfm::plain_photos_dir(&scene).is_some() => {
+            return Err(msder::Error::Config(format!(
+                "--views needs calibrated cameras, and {} holds plain photos: run `msder reconstruct` on it once \
+                 without --views (it calibrates them into OUT/sfm/dense), then share OUT/sfm/dense",
+                scene.display()
+            )))
+        }
+        Some(v) => Some(parse_views(Some(v), Scene::load(&scene)?.len())?),
+        None => None,
+    };
     let opts = ReconstructOptions {
         scene,
         out,
@@ -69,7 +75,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         print_report(&report, &opts.out);
     }
     if let Some(dir) = &colmap_out {
-        let scene = Scene::load(&opts.scene)?;
+        let scene = Scene::load(std::path::Path::new(&report.calibrated_scene))?;
         let pairs =
             msder::scene::mvsnet::read_pairs(&opts.out.join("pair.txt"), Some(scene.len()))?;
         let e = msder::colmap_dense::export_workspace(
@@ -120,6 +126,17 @@ pub fn run_reconstruct(
 pub fn print_report(r: &msder::pipeline::RunReport, out: &std::path::Path) {
     for w in &r.warnings {
         log::warn!("{w}");
+    }
+    if let Some(s) = &r.sfm {
+        println!(
+            "{} COLMAP registered {} of {} photos ({} sparse points, mean reprojection error {:.2} px) -> {}",
+            if s.reused { "calibration reused:" } else { "calibrated:" },
+            s.registered,
+            s.images,
+            s.points3d,
+            s.mean_reprojection_error_px,
+            s.workspace
+        );
     }
     let times: Vec<String> = r
         .stages

@@ -99,10 +99,17 @@ impl Scene {
         if colmap::find_model_dir(root).is_some() {
             return colmap::load_workspace(root);
         }
+        if crate::sfm::plain_photos_dir(root).is_some() {
+            return Err(Error::format(
+                root,
+                "photos without cameras: `msder reconstruct` calibrates them with COLMAP (its SfM) and keeps the \
+                 calibrated workspace in OUT/sfm/dense, which the other commands then take",
+            ));
+        }
         Err(Error::format(
             root,
-            "neither an MVSNet scene (images/ + cams/) nor a COLMAP workspace (images/ + sparse/): \
-             nothing to load",
+            "neither an MVSNet scene (images/ + cams/) nor a COLMAP workspace (images/ + sparse/) nor a folder \
+             of photos: nothing to load",
         ))
     }
 
