@@ -23,6 +23,7 @@ pub mod scene;
 pub mod score;
 pub mod select;
 pub mod sfm;
+pub mod slurm;
 pub mod synth;
 
 pub use error::{Error, Result};

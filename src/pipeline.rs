@@ -55,6 +55,25 @@ pub struct ReconstructOptions {
     pub model: ModelSource,
     pub views: Option<std::ops::Range<usize>>,
     pub force: bool,
+    /// Which stages run (a cluster's depth tasks and its fusion job run one each).
+    pub stage: Stage,
+    /// Where the run report goes (default OUT/run.json): depth tasks sharing a folder each write their own.
+    pub report: Option<PathBuf>,
+    /// A folder of depth tasks' reports to merge into this run's report (`tasks`).
+    pub task_reports: Option<PathBuf>,
+}
+
+/// The stages `reconstruct` runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    /// Depth for the views that lack it, then fusion once every view has it.
+    #[default]
+    All,
+    /// Depth only (never fuses).
+    Depth,
+    /// Fusion only: an error naming the views whose depth is missing.
+    Fuse,
 }
 
 #[derive(Clone, Debug, Default, Serialize)]
@@ -86,6 +105,28 @@ pub struct RunReport {
     pub points: Option<usize>,
     pub fused_ply: Option<String>,
     pub warnings: Vec<String>,
+    pub stage: Stage,
+    /// The machine this ran on, and its Slurm job (array job and task) where it ran under Slurm.
+    pub host: String,
+    pub slurm_job: Option<String>,
+    /// The depth tasks' reports, where this run fused a scene that a cluster's tasks inferred.
+    pub tasks: Vec<serde_json::Value>,
+}
+
+/// This machine's name.
+pub fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_else(|_| std::env::var("HOSTNAME").unwrap_or_default())
+}
+
+/// The Slurm job this process runs in: `ARRAY_TASK` for an array task, the job id otherwise.
+pub fn slurm_job() -> Option<String> {
+    let var = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
+    match (var("SLURM_ARRAY_JOB_ID"), var("SLURM_ARRAY_TASK_ID")) {
+        (Some(a), Some(t)) => Some(format!("{a}_{t}")),
+        _ => var("SLURM_JOB_ID"),
+    }
 }
 
 /// Peak resident memory of this process (Linux), in MB.
@@ -97,7 +138,7 @@ pub fn peak_rss_mb() -> Option<f64> {
 }
 
 /// The fingerprint a view's outputs are stamped with: depth-related config and model.
-fn view_stamp(cfg: &PipelineConfig, model_fp: u64) -> String {
+pub fn view_stamp(cfg: &PipelineConfig, model_fp: u64) -> String {
     let relevant = serde_json::json!({ "depth": cfg.depth, "select": cfg.select });
     format!(
         "{:016x}-{:016x}",
@@ -179,7 +220,12 @@ pub fn reconstruct(
             sel.pairs
         }
     };
-    mvsnet::write_pairs(&opts.out.join("pair.txt"), &pairs)?;
+    // Written only when it changes: processes sharing the folder (`--views` shards) then never write it at once.
+    let pair_path = opts.out.join("pair.txt");
+    let unchanged = mvsnet::read_pairs(&pair_path, Some(scene.len())).is_ok_and(|p| p == pairs);
+    if !unchanged {
+        mvsnet::write_pairs(&pair_path, &pairs)?;
+    }
     stages.push(StageTime {
         stage: "select".into(),
         seconds: t.elapsed().as_secs_f64(),
@@ -198,7 +244,12 @@ pub fn reconstruct(
     let net = weights.network(&device)?;
     let (mut inferred, mut reused) = (Vec::new(), Vec::new());
     crate::profile::reset();
-    for (k, v) in range.clone().enumerate() {
+    let infer_range = if opts.stage == Stage::Fuse {
+        0..0
+    } else {
+        range.clone()
+    };
+    for (k, v) in infer_range.enumerate() {
         if !opts.force && view_done(&opts.out, v, &stamp) {
             reused.push(v);
         } else {
@@ -211,7 +262,8 @@ pub fn reconstruct(
                 warnings.push(format!("view {v}: no source view, skipped"));
                 continue;
             }
-            let r = infer_view(&scene, &net, &opts.config.depth, v, &sources, &device)?;
+            let r = infer_view(&scene, &net, &opts.config.depth, v, &sources, &device)
+                .map_err(|e| Error::Other(format!("view {v} ('{}'): {e}", scene.views[v].name)))?;
             write_view(&opts.out, &scene, &r)?;
             write_atomic(&stamp_path(&opts.out, v), |w| {
                 std::io::Write::write_all(w, stamp.as_bytes())
@@ -230,7 +282,18 @@ pub fn reconstruct(
         .filter(|&v| !view_done(&opts.out, v, &stamp))
         .collect();
     let (mut points, mut fused_ply) = (None, None);
-    if missing.is_empty() {
+    if opts.stage == Stage::Fuse && !missing.is_empty() {
+        let list: Vec<String> = missing.iter().take(20).map(|v| v.to_string()).collect();
+        return Err(Error::Other(format!(
+            "not fusing {}: {} of its {} views have no depth yet (views {}{}); rerun the depth tasks for them",
+            scene_root.display(),
+            missing.len(),
+            scene.len(),
+            list.join(", "),
+            if missing.len() > 20 { ", ..." } else { "" }
+        )));
+    }
+    if missing.is_empty() && opts.stage != Stage::Depth {
         let t = Instant::now();
         let done = std::sync::atomic::AtomicUsize::new(0);
         let n = scene.len();
@@ -257,7 +320,7 @@ pub fn reconstruct(
             stage: "fuse".into(),
             seconds: t.elapsed().as_secs_f64(),
         });
-    } else {
+    } else if opts.stage == Stage::All {
         warnings.push(format!(
             "{} view(s) have no depth yet (first: {}): fuse after every part has run (`msder fuse {} --depths {}`)",
             missing.len(),
@@ -284,7 +347,36 @@ pub fn reconstruct(
         points,
         fused_ply,
         warnings,
+        stage: opts.stage,
+        host: host_name(),
+        slurm_job: slurm_job(),
+        tasks: match &opts.task_reports {
+            Some(dir) => read_task_reports(dir)?,
+            None => Vec::new(),
+        },
     };
-    crate::io::write_json(&opts.out.join("run.json"), &report)?;
+    let report_path = opts
+        .report
+        .clone()
+        .unwrap_or_else(|| opts.out.join("run.json"));
+    crate::io::write_json(&report_path, &report)?;
     Ok(report)
+}
+
+/// The JSON reports in `dir`, in file-name order.
+fn read_task_reports(dir: &Path) -> Result<Vec<serde_json::Value>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .collect();
+    files.sort();
+    files
+        .iter()
+        .map(|f| {
+            let text = std::fs::read_to_string(f).map_err(|e| Error::io(f, e))?;
+            serde_json::from_str(&text)
+                .map_err(|e| Error::format(f, format!("not a run report: {e}")))
+        })
+        .collect()
 }

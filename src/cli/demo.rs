@@ -69,6 +69,9 @@ fn demo(
         model: model.map(ModelSource::File).unwrap_or(ModelSource::Shipped),
         views: None,
         force: false,
+        stage: Default::default(),
+        report: None,
+        task_reports: None,
     };
     let report = run_reconstruct(&opts, false)?;
     print_report(&report, &run);

@@ -9,10 +9,15 @@ use std::path::PathBuf;
 // The arguments of `msder fuse`; its help text is the doc comment of its `Command` variant.
 #[derive(clap::Args)]
 pub struct FuseArgs {
-    pub scene: PathBuf,
-    /// The run folder with depth/ and confidence/ (what `msder infer -o RUN` wrote).
-    #[arg(long)]
-    pub depths: PathBuf,
+    #[arg(required_unless_present = "merge")]
+    pub scene: Option<PathBuf>,
+    /// The run folder with depth/ and confidence/ (what `msder infer -o RUN` wrote), or COLMAP's stereo/ folder.
+    #[arg(long, required_unless_present = "merge")]
+    pub depths: Option<PathBuf>,
+    /// Merge parts that `fuse --views a..b -o PART` wrote, given in view order, into the -o file (the same bytes
+    /// as one unsplit fusion with fusion.voxel_size = 0); nothing is fused.
+    #[arg(long, num_args = 1.., conflicts_with_all = ["scene", "depths", "views", "masks"], requires = "out")]
+    pub merge: Vec<PathBuf>,
     /// Output PLY (default RUN/fused.ply).
     #[arg(short, long)]
     pub out: Option<PathBuf>,
@@ -34,7 +39,22 @@ pub fn run(args: FuseArgs) -> Result<()> {
         views,
         masks,
         config,
+        merge,
     } = args;
+    if !merge.is_empty() {
+        let out = out.expect("clap requires -o with --merge");
+        let n = msder::io::merge_ply_parts(&merge, &out)?;
+        println!(
+            "merged {} parts: {n} points -> {}",
+            merge.len(),
+            out.display()
+        );
+        return Ok(());
+    }
+    let (scene, depths) = (
+        scene.expect("clap requires SCENE without --merge"),
+        depths.expect("clap requires --depths without --merge"),
+    );
     let cfg = PipelineConfig::load_or_default(config.as_deref())?;
     let loaded = Scene::load(&scene)?;
     let pairs = scene_pairs(&loaded, &depths, &cfg)?;

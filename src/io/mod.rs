@@ -7,7 +7,9 @@ pub mod preview;
 
 pub use colmap_array::{read_colmap_array, write_colmap_array};
 pub use pfm::{read_pfm, write_pfm, FloatImage};
-pub use ply::{read_ply, write_ply, write_ply_parts, PlyLayout, PlyStream, PointCloud};
+pub use ply::{
+    merge_ply_parts, read_ply, write_ply, write_ply_parts, PlyLayout, PlyStream, PointCloud,
+};
 
 use crate::error::{write_atomic, Error, Result};
 use std::path::Path;

@@ -694,6 +694,94 @@ impl Drop for PlyStream {
     }
 }
 
+/// Merges binary PLY parts that msder's fusion wrote with one layout (`msder fuse --views a..b` each) into one
+/// file, their records one after another in the order given: for parts of consecutive view ranges in view order,
+/// the same bytes as one unsplit fusion (whose records are written view by view).
+pub fn merge_ply_parts(parts: &[std::path::PathBuf], out: &Path) -> Result<usize> {
+    const MARK: &str = "comment written by msder";
+    let mut headers: Vec<(std::path::PathBuf, String, usize, usize)> = Vec::new();
+    let mut total = 0usize;
+    for p in parts {
+        let mut f = std::fs::File::open(p).map_err(|e| Error::io(p, e))?;
+        let mut head = vec![0u8; 4096];
+        let n = std::io::Read::read(&mut f, &mut head).map_err(|e| Error::io(p, e))?;
+        let text = String::from_utf8_lossy(&head[..n]).to_string();
+        let end = text
+            .find("end_header\n")
+            .map(|i| i + "end_header\n".len())
+            .filter(|_| {
+                text.starts_with("ply\nformat binary_little_endian 1.0\n") && text.contains(MARK)
+            })
+            .ok_or_else(|| Error::format(p, "not a binary PLY part written by msder's fusion"))?;
+        let header = &text[..end];
+        let count: usize = header
+            .lines()
+            .find_map(|l| l.strip_prefix("element vertex "))
+            .and_then(|c| c.trim().parse().ok())
+            .ok_or_else(|| Error::format(p, "no vertex count in the header"))?;
+        let record: usize = header
+            .lines()
+            .filter_map(|l| l.strip_prefix("property "))
+            .map(|l| if l.starts_with("uchar ") { 1 } else { 4 })
+            .sum();
+        let len = std::fs::metadata(p).map_err(|e| Error::io(p, e))?.len() as usize;
+        if len != end + count * record {
+            return Err(Error::format(
+                p,
+                format!("{count} points of {record} bytes after the header, but the file has {} bytes after it (truncated?)", len.saturating_sub(end)),
+            ));
+        }
+        // The layout: the header without its count line.
+        let layout: Vec<&str> = header
+            .lines()
+            .filter(|l| !l.starts_with("element vertex ") && !l.starts_with(MARK))
+            .collect();
+        if let Some((first, first_layout, _, _)) = headers.first() {
+            if *first_layout != layout.join("\n") {
+                return Err(Error::format(
+                    p,
+                    format!("its properties differ from those of {}", first.display()),
+                ));
+            }
+        }
+        headers.push((p.clone(), layout.join("\n"), end, count));
+        total += count;
+    }
+    let Some((first, _, first_end, _)) = headers.first() else {
+        return Err(Error::Other("no PLY parts to merge".into()));
+    };
+    // The first part's header with the total count, padded to the same width as the writer pads it.
+    let text = {
+        let mut f = std::fs::File::open(first).map_err(|e| Error::io(first, e))?;
+        let mut head = vec![0u8; *first_end];
+        std::io::Read::read_exact(&mut f, &mut head).map_err(|e| Error::io(first, e))?;
+        String::from_utf8_lossy(&head).to_string()
+    };
+    let count = total.to_string();
+    let pad = " ".repeat(usize::MAX.to_string().len().saturating_sub(count.len()));
+    let mut header = String::new();
+    for line in text.lines() {
+        if line.starts_with(MARK) {
+            header += &format!("{MARK}{pad}\n");
+        } else if line.starts_with("element vertex ") {
+            header += &format!("element vertex {count}\n");
+        } else {
+            header += line;
+            header += "\n";
+        }
+    }
+    crate::error::write_atomic(out, |w| {
+        std::io::Write::write_all(w, header.as_bytes())?;
+        for (p, _, end, _) in &headers {
+            let mut f = std::fs::File::open(p)?;
+            std::io::Seek::seek(&mut f, std::io::SeekFrom::Start(*end as u64))?;
+            std::io::copy(&mut f, w)?;
+        }
+        Ok(())
+    })?;
+    Ok(total)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
