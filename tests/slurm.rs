@@ -303,3 +303,51 @@ fn split_fusion_merged_is_unsplit_fusion_byte_for_byte() {
         "{err}"
     );
 }
+
+#[test]
+fn several_scenes_share_one_array_and_fuse_each() {
+    if !slurm_up() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let scenes = d.path().join("scenes");
+    let mut expected = Vec::new();
+    for (k, name) in ["a", "b"].iter().enumerate() {
+        let dir = d.path().join(format!("tmp-{name}"));
+        let root = scene(&dir, 4, 90 + k as u64);
+        let dest = scenes.join(name);
+        std::fs::create_dir_all(&scenes).unwrap();
+        std::fs::rename(&root, &dest).unwrap();
+        expected.push(single_process(
+            &dest,
+            &d.path().join(format!("single-{name}")),
+        ));
+    }
+    let out = d.path().join("cluster");
+    common::run_ok(
+        msder()
+            .arg("reconstruct")
+            .arg("--scenes")
+            .arg(&scenes)
+            .arg("-o")
+            .arg(&out)
+            .args(["--slurm", "--tasks", "3", "--wait", "--quiet"]),
+    );
+    let j = jobs(&out.join("a"));
+    assert_eq!(
+        j["fusion_jobs"].as_array().unwrap().len(),
+        2,
+        "one fusion job per scene"
+    );
+    assert_eq!(
+        j["tasks"].as_array().unwrap().len(),
+        3,
+        "one array over both scenes' 8 views"
+    );
+    for (name, bytes) in ["a", "b"].iter().zip(&expected) {
+        assert!(
+            std::fs::read(out.join(name).join("fused.ply")).unwrap() == *bytes,
+            "scene {name}"
+        );
+    }
+}
