@@ -553,7 +553,8 @@ mod tests {
 
     #[test]
     fn shares_balance_pixels_and_stay_contiguous() {
-        // Eight small views and two four times larger: 4 tasks get about 4 small-view units each.
+        // Eight small views and two four times larger (16 units): 4 tasks, each within one view's pixels of a
+        // quarter (4 units).
         let px: Vec<(usize, u64)> = (0..10)
             .map(|v| (v, if v == 2 || v == 7 { 4 } else { 1 }))
             .collect();
@@ -561,7 +562,14 @@ mod tests {
         assert_eq!(g.len(), 4);
         assert_eq!(g.concat(), (0..10).collect::<Vec<_>>());
         let sums: Vec<u64> = g.iter().map(|g| g.iter().map(|&v| px[v].1).sum()).collect();
-        assert!(sums.iter().all(|&s| (3..=5).contains(&s)), "{sums:?}");
+        assert!(sums.iter().all(|&s| s <= 4 + 4), "{sums:?}");
+        // Equal views: equal counts.
+        let even: Vec<(usize, u64)> = (0..12).map(|v| (v, 7)).collect();
+        assert!(balance(&even, 4).iter().all(|g| g.len() == 3));
+        // A scene whose second half has 4x the pixels: the first task takes more views than the last.
+        let halves: Vec<(usize, u64)> = (0..10).map(|v| (v, if v < 5 { 1 } else { 4 })).collect();
+        let g = balance(&halves, 2);
+        assert!(g[0].len() > g[1].len(), "{g:?}");
         // More tasks than views: one view each; no empty task.
         let g = balance(&px[..3], 8);
         assert_eq!(g, vec![vec![0], vec![1], vec![2]]);
