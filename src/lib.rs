@@ -14,6 +14,7 @@ pub mod depthmap;
 pub mod error;
 pub mod fusion;
 pub mod io;
+pub mod lock;
 pub mod mvs;
 pub mod nn;
 pub mod pipeline;

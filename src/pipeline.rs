@@ -178,6 +178,22 @@ pub fn reconstruct(
 ) -> Result<RunReport> {
     let mut stages = Vec::new();
     let mut warnings = Vec::new();
+    // One writer per output folder, except shards that share it by design (see `lock`).
+    check_writable(&opts.out)?;
+    let shard = opts.views.is_some() || opts.stage == Stage::Depth;
+    let _lock = crate::lock::lock_folder(
+        &opts.out,
+        if shard {
+            crate::lock::Access::Shared
+        } else {
+            crate::lock::Access::Exclusive
+        },
+        &format!(
+            "msder reconstruct {} -o {}",
+            opts.scene.display(),
+            opts.out.display()
+        ),
+    )?;
     // Plain photos are calibrated first (COLMAP's SfM into OUT/sfm), then the dense pipeline reads its workspace.
     let (scene_root, sfm) = match crate::sfm::plain_photos_dir(&opts.scene) {
         Some(photos) => {

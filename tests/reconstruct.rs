@@ -156,13 +156,35 @@ fn killed_run_resumes_to_the_same_cloud() {
         }
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
+    // While it runs, a second run on its folder is refused (a --views shard too), naming the one that holds it.
+    for views in [None, Some("0..2")] {
+        let mut second = msder();
+        second
+            .arg("reconstruct")
+            .arg(&root)
+            .arg("-o")
+            .arg(&part)
+            .arg("--quiet");
+        if let Some(v) = views {
+            second.args(["--views", v]);
+        }
+        let o = second.output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "a second run must be refused");
+        assert!(
+            err.contains("being written by another msder run")
+                && err.contains(&format!("pid {}", child.id())),
+            "{err}"
+        );
+    }
     child.kill().unwrap();
     child.wait().unwrap();
     assert!(
         !part.join("fused.ply").exists(),
         "the run finished before it was killed"
     );
-    // No temporary or half-written files are mistaken for outputs; rerun finishes the job.
+    // No temporary or half-written files are mistaken for outputs, and the killed run's lock is gone with it:
+    // rerun finishes the job.
     common::run_ok(
         msder()
             .arg("reconstruct")

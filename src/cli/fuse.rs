@@ -56,6 +56,20 @@ pub fn run(args: FuseArgs) -> Result<()> {
         depths.expect("clap requires --depths without --merge"),
     );
     let cfg = PipelineConfig::load_or_default(config.as_deref())?;
+    // Fusion reads the views' maps: no run may be writing them meanwhile (parts of a split fusion share the folder).
+    let _lock = msder::lock::lock_folder(
+        &depths,
+        if views.is_some() {
+            msder::lock::Access::Shared
+        } else {
+            msder::lock::Access::Exclusive
+        },
+        &format!(
+            "msder fuse {} --depths {}",
+            scene.display(),
+            depths.display()
+        ),
+    )?;
     let loaded = Scene::load(&scene)?;
     let pairs = scene_pairs(&loaded, &depths, &cfg)?;
     let range: Vec<usize> = parse_views(views.as_deref(), loaded.len())?.collect();

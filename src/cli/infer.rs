@@ -88,6 +88,15 @@ pub fn run(args: InferArgs) -> Result<()> {
         }
     };
     let range = parse_views(views.as_deref(), loaded.len())?;
+    let _lock = msder::lock::lock_folder(
+        &out,
+        if views.is_some() {
+            msder::lock::Access::Shared
+        } else {
+            msder::lock::Access::Exclusive
+        },
+        &format!("msder infer {} -o {}", scene.display(), out.display()),
+    )?;
     let device = candle_core::Device::Cpu;
     let net = weights.network(&device)?;
     let bar = progress_bar(range.len() as u64, "infer");
