@@ -31,6 +31,19 @@ pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {
     pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
+        use std::io::ErrorKind;
+        // A full disk (or a quota, or a file-size limit) says so in words, and that nothing finished is lost.
+        let source = match source.kind() {
+            ErrorKind::StorageFull | ErrorKind::QuotaExceeded | ErrorKind::FileTooLarge => std::io::Error::new(
+                source.kind(),
+                format!(
+                    "the disk is full (or a quota or file-size limit was reached: {source}) while writing this \
+                     file; it was not written, and the files finished before it are kept: free some space and \
+                     run the same command again"
+                ),
+            ),
+            _ => source,
+        };
         Error::Io {
             path: path.as_ref().to_path_buf(),
             source,
@@ -66,6 +79,49 @@ pub fn temp_sibling(path: &Path) -> Result<PathBuf> {
     )))
 }
 
+/// Temporary files being written by this process: removed by `remove_temporaries` when a signal ends the run.
+static TEMPORARIES: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+/// Marks `tmp` as being written (or, with `false`, as renamed or removed).
+pub fn track_temporary(tmp: &Path, live: bool) {
+    let mut t = TEMPORARIES.lock().unwrap_or_else(|e| e.into_inner());
+    if live {
+        t.push(tmp.to_path_buf());
+    } else if let Some(i) = t.iter().position(|p| p == tmp) {
+        t.swap_remove(i);
+    }
+}
+
+/// Removes every temporary file this process is writing (for the Ctrl-C / SIGTERM handler); returns how many.
+pub fn remove_temporaries() -> usize {
+    let t = TEMPORARIES.lock().unwrap_or_else(|e| e.into_inner());
+    t.iter().filter(|p| std::fs::remove_file(p).is_ok()).count()
+}
+
+/// Removes temporary files in `dir` left by runs that no longer exist (killed with -9, or a lost machine): such a
+/// file is `.NAME.tmpPID`, and its process is gone. They are never read; this only tidies. Returns how many.
+pub fn remove_stale_temporaries(dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for e in entries.filter_map(|e| e.ok()) {
+        let name = e.file_name().to_string_lossy().to_string();
+        let Some(pid) = name
+            .strip_prefix('.')
+            .and_then(|n| n.rsplit_once(".tmp"))
+            .and_then(|(_, pid)| pid.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        let alive = pid == std::process::id() || Path::new(&format!("/proc/{pid}")).exists();
+        if !alive && std::fs::remove_file(e.path()).is_ok() {
+            removed += 1;
+        }
+    }
+    removed
+}
+
 /// Writes a file atomically: the bytes go to a temporary sibling which is renamed over the target,
 /// so an interrupted run never leaves a half-written file behind.
 pub fn write_atomic(
@@ -79,6 +135,7 @@ pub fn write_atomic(
         }
     }
     let tmp = temp_sibling(path)?;
+    track_temporary(&tmp, true);
     let result = (|| {
         let file = std::fs::File::create(&tmp)?;
         let mut buf = std::io::BufWriter::new(file);
@@ -87,9 +144,9 @@ pub fn write_atomic(
         buf.into_inner().map_err(|e| e.into_error())?.sync_all()?;
         std::fs::rename(&tmp, path)
     })();
-    if let Err(e) = result {
+    if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
-        return Err(Error::io(path, e));
     }
-    Ok(())
+    track_temporary(&tmp, false);
+    result.map_err(|e| Error::io(path, e))
 }

@@ -15,6 +15,20 @@ fn main() {
         .format_timestamp(None)
         .format_target(false)
         .init();
+    // Ctrl-C and SIGTERM end a run cleanly: the temporary files being written are removed (finished outputs are
+    // whole, being renamed into place), and the same command resumes as after a kill -9.
+    let _ = ctrlc::set_handler(|| {
+        let n = msder::error::remove_temporaries();
+        eprintln!(
+            "interrupted: stopped{}; finished outputs are kept, run the same command again to resume",
+            if n > 0 {
+                format!(" and removed {n} unfinished file(s)")
+            } else {
+                String::new()
+            }
+        );
+        std::process::exit(130);
+    });
     if let Err(e) = cli::run() {
         eprintln!("error: {e}");
         std::process::exit(1);

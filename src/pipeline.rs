@@ -151,11 +151,12 @@ fn stamp_path(out: &Path, v: usize) -> PathBuf {
     out.join("depth").join(format!("{v:08}.stamp"))
 }
 
-/// Whether view `v` is already done with this stamp.
+/// Whether view `v` is already done with this stamp: the stamp matches and both maps are whole (a map cut short,
+/// or a stamp whose map is gone, means the view is redone).
 pub fn view_done(out: &Path, v: usize, stamp: &str) -> bool {
-    depth_path(out, v).is_file()
-        && confidence_path(out, v).is_file()
-        && std::fs::read_to_string(stamp_path(out, v)).is_ok_and(|s| s.trim() == stamp)
+    std::fs::read_to_string(stamp_path(out, v)).is_ok_and(|s| s.trim() == stamp)
+        && crate::io::pfm::is_whole_pfm(&depth_path(out, v))
+        && crate::io::pfm::is_whole_pfm(&confidence_path(out, v))
 }
 
 fn check_writable(dir: &Path) -> Result<()> {
@@ -194,6 +195,18 @@ pub fn reconstruct(
             opts.out.display()
         ),
     )?;
+    // Temporary files of runs that were killed are never read; tidy them away.
+    if !shard {
+        for sub in ["", "depth", "confidence", "depth_stage1", "previews"] {
+            let n = crate::error::remove_stale_temporaries(&opts.out.join(sub));
+            if n > 0 {
+                log::info!(
+                    "{}: removed {n} temporary file(s) of an interrupted run",
+                    opts.out.join(sub).display()
+                );
+            }
+        }
+    }
     // Plain photos are calibrated first (COLMAP's SfM into OUT/sfm), then the dense pipeline reads its workspace.
     let (scene_root, sfm) = match crate::sfm::plain_photos_dir(&opts.scene) {
         Some(photos) => {

@@ -224,6 +224,55 @@ fn read_pfm_from(
     })
 }
 
+/// Whether `path` is a whole PFM: its header reads and the file holds exactly the samples it announces. A map cut
+/// short by a crash (or a full disk) is not, so resuming redoes it instead of trusting it.
+pub fn is_whole_pfm(path: &Path) -> bool {
+    let Ok(mut file) = std::fs::File::open(path) else {
+        return false;
+    };
+    let Ok(len) = file.metadata().map(|m| m.len()) else {
+        return false;
+    };
+    let mut head = [0u8; 128];
+    let mut got = 0;
+    while got < head.len() {
+        match std::io::Read::read(&mut file, &mut head[got..]) {
+            Ok(0) => break,
+            Ok(k) => got += k,
+            Err(_) => return false,
+        }
+    }
+    // Four tokens (magic, width, height, scale), each ended by one white-space byte.
+    let (mut tokens, mut pos) = (Vec::new(), 0);
+    while tokens.len() < 4 && pos < got {
+        while pos < got && head[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        let start = pos;
+        while pos < got && !head[pos].is_ascii_whitespace() {
+            pos += 1;
+        }
+        if pos >= got {
+            return false;
+        }
+        tokens.push(String::from_utf8_lossy(&head[start..pos]).to_string());
+        pos += 1;
+    }
+    let channels = match tokens.first().map(String::as_str) {
+        Some("Pf") => 1u64,
+        Some("PF") => 3,
+        _ => return false,
+    };
+    let (Some(Ok(w)), Some(Ok(h))) = (
+        tokens.get(1).map(|t| t.parse::<u64>()),
+        tokens.get(2).map(|t| t.parse::<u64>()),
+    ) else {
+        return false;
+    };
+    tokens.len() == 4
+        && w.checked_mul(h).and_then(|n| n.checked_mul(4 * channels)) == Some(len - pos as u64)
+}
+
 /// Writes a little-endian PFM the way the MVSNet tools' `write_pfm` does.
 pub fn write_pfm(path: &Path, img: &FloatImage) -> Result<()> {
     let bytes = encode_pfm(img);

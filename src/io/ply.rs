@@ -534,7 +534,11 @@ impl PlyStream {
             }
         }
         let tmp = crate::error::temp_sibling(path)?;
-        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(path, e))?;
+        crate::error::track_temporary(&tmp, true);
+        let file = std::fs::File::create(&tmp).map_err(|e| {
+            crate::error::track_temporary(&tmp, false);
+            Error::io(path, e)
+        })?;
         #[cfg(target_os = "linux")]
         let direct = try_direct
             .then(|| {
@@ -677,10 +681,11 @@ impl PlyStream {
             drop(file);
             std::fs::rename(&self.tmp, &self.path)
         })();
-        if let Err(e) = result {
+        if result.is_err() {
             let _ = std::fs::remove_file(&self.tmp);
-            return Err(Error::io(&self.path, e));
         }
+        crate::error::track_temporary(&self.tmp, false);
+        result.map_err(|e| Error::io(&self.path, e))?;
         Ok(self.points)
     }
 }
@@ -690,6 +695,7 @@ impl Drop for PlyStream {
         if self.file.take().is_some() {
             self.direct = None;
             let _ = std::fs::remove_file(&self.tmp);
+            crate::error::track_temporary(&self.tmp, false);
         }
     }
 }

@@ -1,0 +1,212 @@
+//! Faults: a full disk (a file-size limit, which the kernel reports as EFBIG where a full disk is ENOSPC: the same
+//! path through our writers), leftovers of a crash (a truncated map, a stamp without its map, a temporary file of a
+//! killed run), and Ctrl-C / SIGTERM. Each asserts the message, that earlier output is untouched, and that the
+//! finished result is byte-identical to an uninterrupted run.
+
+mod common;
+
+use msder::synth::{write_scene, Preset, SynthOptions};
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn msder() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_msder"))
+}
+
+fn scene(dir: &Path, views: usize, size: (u32, u32), seed: u64) -> PathBuf {
+    let root = dir.join("scene");
+    let o = SynthOptions {
+        preset: Preset::Dtu,
+        views,
+        width: size.0,
+        height: size.1,
+        seed,
+        gt_spacing: 4.0,
+        lighting_jitter: 1.0,
+        ..Default::default()
+    };
+    write_scene(&o, &root).unwrap();
+    root
+}
+
+fn reconstruct(root: &Path, out: &Path) -> Command {
+    let mut c = msder();
+    c.arg("reconstruct")
+        .arg(root)
+        .arg("-o")
+        .arg(out)
+        .arg("--quiet");
+    c
+}
+
+/// Every file under `dir` (relative path, bytes).
+fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((
+                    p.strip_prefix(dir).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+fn temporaries(dir: &Path) -> Vec<PathBuf> {
+    snapshot(dir)
+        .into_iter()
+        .map(|(p, _)| p)
+        .filter(|p| p.file_name().unwrap().to_string_lossy().contains(".tmp"))
+        .collect()
+}
+
+#[test]
+fn a_full_disk_stops_with_a_clear_error_and_the_same_command_finishes_later() {
+    let d = tempfile::tempdir().unwrap();
+    let root = scene(d.path(), 5, (160, 128), 71);
+    let uninterrupted = d.path().join("uninterrupted");
+    common::run_ok(&mut reconstruct(&root, &uninterrupted));
+    let expected = std::fs::read(uninterrupted.join("fused.ply")).unwrap();
+    // A limit between the largest other file (a map, 82 KB) and the fused cloud (200 KB): the disk "fills up"
+    // while the cloud is written, after every view's maps.
+    let largest_other = snapshot(&uninterrupted)
+        .iter()
+        .filter(|(p, _)| p != Path::new("fused.ply"))
+        .map(|(_, b)| b.len())
+        .max()
+        .unwrap();
+    assert!(
+        largest_other < expected.len(),
+        "{largest_other} vs {}",
+        expected.len()
+    );
+    let limit = ((largest_other + expected.len()) / 2) as libc::rlim_t;
+    let out = d.path().join("run");
+    let mut limited = reconstruct(&root, &out);
+    // SAFETY: only async-signal-safe calls between fork and exec.
+    unsafe {
+        limited.pre_exec(move || {
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+            let rl = libc::rlimit {
+                rlim_cur: limit,
+                rlim_max: limit,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &rl) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    let o = limited.output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "the run must fail");
+    assert!(
+        err.contains("fused.ply") && err.contains("the disk is full"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!out.join("fused.ply").exists(), "no half-written cloud");
+    assert!(temporaries(&out).is_empty(), "{:?}", temporaries(&out));
+    // What was finished before is whole: every view's maps are kept, and the rerun infers none again.
+    let before = snapshot(&out.join("depth"));
+    common::run_ok(&mut reconstruct(&root, &out));
+    let report = common::read_json(&out.join("run.json"));
+    assert_eq!(
+        report["views_inferred"].as_array().unwrap().len(),
+        0,
+        "{report}"
+    );
+    assert_eq!(snapshot(&out.join("depth")), before);
+    assert!(std::fs::read(out.join("fused.ply")).unwrap() == expected);
+}
+
+#[test]
+fn leftovers_of_a_crash_are_detected_and_redone_never_used() {
+    let d = tempfile::tempdir().unwrap();
+    let root = scene(d.path(), 5, (160, 128), 72);
+    let out = d.path().join("run");
+    common::run_ok(&mut reconstruct(&root, &out));
+    let expected = std::fs::read(out.join("fused.ply")).unwrap();
+    // A depth map cut short, a stamp whose map is gone, a confidence map cut short, and a killed run's temporary.
+    let depth = |v: usize| out.join(format!("depth/{v:08}.pfm"));
+    let bytes = std::fs::read(depth(1)).unwrap();
+    std::fs::write(depth(1), &bytes[..bytes.len() - 100]).unwrap();
+    std::fs::remove_file(depth(3)).unwrap();
+    let conf = out.join("confidence/00000004.pfm");
+    let bytes = std::fs::read(&conf).unwrap();
+    std::fs::write(&conf, &bytes[..20]).unwrap();
+    // pid 4194304 is above Linux's largest pid: certainly no live process.
+    let stale = out.join("depth/.00000002.pfm.tmp4194304");
+    std::fs::write(&stale, b"half a map").unwrap();
+    common::run_ok(&mut reconstruct(&root, &out));
+    let report = common::read_json(&out.join("run.json"));
+    let inferred: Vec<u64> = report["views_inferred"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    assert_eq!(
+        inferred,
+        vec![1, 3, 4],
+        "exactly the damaged views are redone"
+    );
+    assert!(!stale.exists(), "the stale temporary is removed");
+    assert!(std::fs::read(out.join("fused.ply")).unwrap() == expected);
+}
+
+#[test]
+fn ctrl_c_and_sigterm_end_cleanly_and_resume_like_kill_9() {
+    let d = tempfile::tempdir().unwrap();
+    let root = scene(d.path(), 6, (320, 256), 73);
+    let expected = {
+        let out = d.path().join("uninterrupted");
+        common::run_ok(&mut reconstruct(&root, &out));
+        std::fs::read(out.join("fused.ply")).unwrap()
+    };
+    for (signal, name) in [(libc::SIGINT, "SIGINT"), (libc::SIGTERM, "SIGTERM")] {
+        let out = d.path().join(name);
+        let child = reconstruct(&root, &out)
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+        while !out.join("depth/00000001.stamp").is_file() && std::time::Instant::now() < deadline {
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        // SAFETY: a plain kill(2) of our own child.
+        assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0);
+        let o = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{name}: the run must stop");
+        assert!(err.contains("interrupted"), "{name}: {err}");
+        assert!(
+            !out.join("fused.ply").exists(),
+            "{name}: stopped before fusing"
+        );
+        assert!(
+            temporaries(&out).is_empty(),
+            "{name}: {:?}",
+            temporaries(&out)
+        );
+        common::run_ok(&mut reconstruct(&root, &out));
+        let report = common::read_json(&out.join("run.json"));
+        assert!(
+            !report["views_reused"].as_array().unwrap().is_empty(),
+            "{name}: finished views are kept"
+        );
+        assert!(
+            std::fs::read(out.join("fused.ply")).unwrap() == expected,
+            "{name}"
+        );
+    }
+}
