@@ -13,6 +13,7 @@ pub mod config;
 pub mod depthmap;
 pub mod error;
 pub mod fusion;
+pub mod fuzzing;
 pub mod io;
 pub mod lock;
 pub mod mvs;
