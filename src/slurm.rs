@@ -67,6 +67,17 @@ pub struct Submission {
     pub scripts: Vec<String>,
 }
 
+impl Submission {
+    /// The array's id (if any) and the fusion jobs' ids.
+    pub fn job_ids(&self) -> Vec<String> {
+        self.array_job
+            .iter()
+            .chain(&self.fusion_jobs)
+            .cloned()
+            .collect()
+    }
+}
+
 /// Splits the views with `pixels` (in order) into at most `tasks` contiguous groups of about equal pixel counts.
 pub fn balance(pixels: &[(usize, u64)], tasks: usize) -> Vec<Vec<usize>> {
     let tasks = tasks.clamp(1, pixels.len().max(1));
@@ -352,12 +363,7 @@ pub fn active_jobs(out: &Path) -> Result<Option<Submission>> {
     };
     let sub: Submission = serde_json::from_str(&text)
         .map_err(|e| Error::format(&path, format!("not a submission record: {e}")))?;
-    let ids: Vec<String> = sub
-        .array_job
-        .iter()
-        .chain(&sub.fusion_jobs)
-        .cloned()
-        .collect();
+    let ids = sub.job_ids();
     Ok((!queued(&ids)?.is_empty()).then_some(sub))
 }
 
@@ -441,12 +447,7 @@ pub fn wait(
             })
             .sum()
     };
-    let ids: Vec<String> = sub
-        .array_job
-        .iter()
-        .chain(&sub.fusion_jobs)
-        .cloned()
-        .collect();
+    let ids = sub.job_ids();
     let mut failures = 0;
     loop {
         progress(count_done(), total);

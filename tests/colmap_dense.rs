@@ -92,7 +92,7 @@ fn the_round_trip_keeps_depth_bit_for_bit_and_cameras_to_1e9() {
     }
     let stereo = x.ws.join("stereo");
     let synth = SynthScene::build(&x.opts).unwrap();
-    let scale = diagonal(&read_ply(&x.root.join("gt_points.ply")).unwrap().positions);
+    let scale = common::diagonal(&read_ply(&x.root.join("gt_points.ply")).unwrap().positions);
     for v in 0..ours.len() {
         let name = &ours.views[v].name;
         let ours_map = read_pfm(&x.run.join(format!("depth/{v:08}.pfm"))).unwrap();
@@ -230,7 +230,7 @@ fn colmap_fuses_and_meshes_msders_workspace() {
     // COLMAP reads our maps the right way round: a flipped or transposed map would put them off the surface.
     let synth = SynthScene::build(&x.opts).unwrap();
     let gt = read_ply(&x.root.join("gt_points.ply")).unwrap();
-    let scale = diagonal(&gt.positions);
+    let scale = common::diagonal(&gt.positions);
     let mut dist: Vec<f64> = cloud
         .positions
         .iter()
@@ -276,17 +276,6 @@ fn colmap_fuses_and_meshes_msders_workspace() {
     assert!(
         report.join("scores.json").is_file() || std::fs::read_dir(&report).unwrap().count() > 0
     );
-}
-
-fn diagonal(points: &[[f64; 3]]) -> f64 {
-    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for p in points {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    (0..3).map(|a| (hi[a] - lo[a]).powi(2)).sum::<f64>().sqrt()
 }
 
 fn fuse_err(ws: &Path) -> String {

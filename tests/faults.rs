@@ -5,29 +5,12 @@
 
 mod common;
 
-use msder::synth::{write_scene, Preset, SynthOptions};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn msder() -> Command {
     Command::new(env!("CARGO_BIN_EXE_msder"))
-}
-
-fn scene(dir: &Path, views: usize, size: (u32, u32), seed: u64) -> PathBuf {
-    let root = dir.join("scene");
-    let o = SynthOptions {
-        preset: Preset::Dtu,
-        views,
-        width: size.0,
-        height: size.1,
-        seed,
-        gt_spacing: 4.0,
-        lighting_jitter: 1.0,
-        ..Default::default()
-    };
-    write_scene(&o, &root).unwrap();
-    root
 }
 
 fn reconstruct(root: &Path, out: &Path) -> Command {
@@ -72,7 +55,7 @@ fn temporaries(dir: &Path) -> Vec<PathBuf> {
 #[test]
 fn a_full_disk_stops_with_a_clear_error_and_the_same_command_finishes_later() {
     let d = tempfile::tempdir().unwrap();
-    let root = scene(d.path(), 5, (160, 128), 71);
+    let root = common::dtu_scene(d.path(), 5, (160, 128), 71, 4.0);
     let uninterrupted = d.path().join("uninterrupted");
     common::run_ok(&mut reconstruct(&root, &uninterrupted));
     let expected = std::fs::read(uninterrupted.join("fused.ply")).unwrap();
@@ -132,7 +115,7 @@ fn a_full_disk_stops_with_a_clear_error_and_the_same_command_finishes_later() {
 #[test]
 fn leftovers_of_a_crash_are_detected_and_redone_never_used() {
     let d = tempfile::tempdir().unwrap();
-    let root = scene(d.path(), 5, (160, 128), 72);
+    let root = common::dtu_scene(d.path(), 5, (160, 128), 72, 4.0);
     let out = d.path().join("run");
     common::run_ok(&mut reconstruct(&root, &out));
     let expected = std::fs::read(out.join("fused.ply")).unwrap();
@@ -167,7 +150,7 @@ fn leftovers_of_a_crash_are_detected_and_redone_never_used() {
 #[test]
 fn ctrl_c_and_sigterm_end_cleanly_and_resume_like_kill_9() {
     let d = tempfile::tempdir().unwrap();
-    let root = scene(d.path(), 6, (320, 256), 73);
+    let root = common::dtu_scene(d.path(), 6, (320, 256), 73, 4.0);
     let expected = {
         let out = d.path().join("uninterrupted");
         common::run_ok(&mut reconstruct(&root, &out));

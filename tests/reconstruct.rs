@@ -5,7 +5,7 @@ mod common;
 
 use msder::io::read_ply;
 use msder::score::dtu;
-use msder::synth::{write_scene, Preset, SynthOptions};
+use msder::synth::Preset;
 use std::path::Path;
 use std::process::Command;
 
@@ -13,26 +13,10 @@ fn msder() -> Command {
     Command::new(env!("CARGO_BIN_EXE_msder"))
 }
 
-fn small_scene(dir: &Path, views: usize, size: (u32, u32), seed: u64) -> std::path::PathBuf {
-    let root = dir.join("scene");
-    let o = SynthOptions {
-        preset: Preset::Dtu,
-        views,
-        width: size.0,
-        height: size.1,
-        seed,
-        gt_spacing: 1.0,
-        lighting_jitter: 1.0,
-        ..Default::default()
-    };
-    write_scene(&o, &root).unwrap();
-    root
-}
-
 #[test]
 fn reconstruct_and_score_a_generated_scene() {
     let d = tempfile::tempdir().unwrap();
-    let root = small_scene(d.path(), 6, (320, 256), 41);
+    let root = common::dtu_scene(d.path(), 6, (320, 256), 41, 1.0);
     let run = d.path().join("run");
     common::run_ok(
         msder()
@@ -126,7 +110,7 @@ fn reconstruct_and_score_a_generated_scene() {
 #[test]
 fn killed_run_resumes_to_the_same_cloud() {
     let d = tempfile::tempdir().unwrap();
-    let root = small_scene(d.path(), 6, (160, 128), 42);
+    let root = common::dtu_scene(d.path(), 6, (160, 128), 42, 1.0);
     let full = d.path().join("full");
     common::run_ok(
         msder()
@@ -215,7 +199,7 @@ fn bad_input_is_a_one_line_error() {
     let err = String::from_utf8_lossy(&st.stderr);
     assert!(!st.status.success() && err.contains("neither"), "{err}");
     // Images missing for some cams.
-    let root = small_scene(d.path(), 3, (96, 64), 43);
+    let root = common::dtu_scene(d.path(), 3, (96, 64), 43, 1.0);
     std::fs::remove_file(root.join("images/00000002.png")).unwrap();
     let st = msder()
         .arg("reconstruct")
@@ -227,7 +211,7 @@ fn bad_input_is_a_one_line_error() {
     let err = String::from_utf8_lossy(&st.stderr);
     assert!(!st.status.success() && err.contains("00000002"), "{err}");
     // A model file of another architecture.
-    let root = small_scene(&d.path().join("b"), 3, (96, 64), 44);
+    let root = common::dtu_scene(&d.path().join("b"), 3, (96, 64), 44, 1.0);
     let other = d.path().join("other.safetensors");
     let arch = msder::mvs::Architecture {
         stage1_planes: 16,

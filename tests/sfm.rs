@@ -95,7 +95,7 @@ fn temple_photos_alone_are_calibrated_by_colmap_and_reconstructed() {
         .collect();
     std::fs::write(&m, rows.join("\n")).unwrap();
     let gt = msder::io::read_ply(&calibrated.join("fused.ply")).unwrap();
-    let tau = 0.005 * diagonal(&gt.positions);
+    let tau = 0.005 * common::diagonal(&gt.positions);
     let score = d.path().join("score");
     common::run_ok(
         msder()
@@ -116,17 +116,6 @@ fn temple_photos_alone_are_calibrated_by_colmap_and_reconstructed() {
         s["precision"], s["recall"], s["fscore"]
     );
     assert!(s["fscore"].as_f64().unwrap() > 0.5, "{s}");
-}
-
-fn diagonal(points: &[[f64; 3]]) -> f64 {
-    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for p in points {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    (0..3).map(|a| (hi[a] - lo[a]).powi(2)).sum::<f64>().sqrt()
 }
 
 fn reconstruct_err(scene: &Path, out: &Path, colmap: Option<&str>) -> String {

@@ -5,7 +5,6 @@
 
 mod common;
 
-use msder::synth::{write_scene, Preset, SynthOptions};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -41,22 +40,6 @@ fn slurm_up() -> bool {
         eprintln!("skipped: no Slurm answers (start one with `bash scripts/slurm-local.sh start`)");
     }
     up
-}
-
-fn scene(dir: &Path, views: usize, seed: u64) -> PathBuf {
-    let root = dir.join("scene");
-    let o = SynthOptions {
-        preset: Preset::Dtu,
-        views,
-        width: 160,
-        height: 128,
-        seed,
-        gt_spacing: 4.0,
-        lighting_jitter: 1.0,
-        ..Default::default()
-    };
-    write_scene(&o, &root).unwrap();
-    root
 }
 
 fn single_process(root: &Path, out: &Path) -> Vec<u8> {
@@ -122,7 +105,7 @@ fn a_four_task_array_fuses_the_same_bytes_as_one_process() {
         return;
     }
     let d = tempfile::tempdir().unwrap();
-    let root = scene(d.path(), 12, 81);
+    let root = common::dtu_scene(d.path(), 12, (160, 128), 81, 4.0);
     let expected = single_process(&root, &d.path().join("single"));
     let out = d.path().join("cluster");
     // --dry-run writes the scripts and submits nothing.
@@ -170,7 +153,7 @@ fn a_cancelled_task_is_redone_alone_and_the_result_is_the_same() {
         return;
     }
     let d = tempfile::tempdir().unwrap();
-    let root = scene(d.path(), 8, 82);
+    let root = common::dtu_scene(d.path(), 8, (160, 128), 82, 4.0);
     let expected = single_process(&root, &d.path().join("single"));
     let out = d.path().join("cluster");
     common::run_ok(&mut slurm_cmd(&root, &out, 4, false));
@@ -231,7 +214,7 @@ fn a_failing_task_names_its_view_and_file_and_fusion_does_not_run() {
         return;
     }
     let d = tempfile::tempdir().unwrap();
-    let root = scene(d.path(), 8, 83);
+    let root = common::dtu_scene(d.path(), 8, (160, 128), 83, 4.0);
     // Cut short: its header (and size) still reads, so the scene loads and the task fails on decoding it.
     let bad = root.join("images/00000005.png");
     let bytes = std::fs::read(&bad).unwrap();
@@ -256,7 +239,7 @@ fn a_failing_task_names_its_view_and_file_and_fusion_does_not_run() {
 #[test]
 fn split_fusion_merged_is_unsplit_fusion_byte_for_byte() {
     let d = tempfile::tempdir().unwrap();
-    let root = scene(d.path(), 6, 84);
+    let root = common::dtu_scene(d.path(), 6, (160, 128), 84, 4.0);
     let run = d.path().join("run");
     let unsplit = single_process(&root, &run);
     let mut parts = Vec::new();
@@ -314,7 +297,7 @@ fn several_scenes_share_one_array_and_fuse_each() {
     let mut expected = Vec::new();
     for (k, name) in ["a", "b"].iter().enumerate() {
         let dir = d.path().join(format!("tmp-{name}"));
-        let root = scene(&dir, 4, 90 + k as u64);
+        let root = common::dtu_scene(&dir, 4, (160, 128), 90 + k as u64, 4.0);
         let dest = scenes.join(name);
         std::fs::create_dir_all(&scenes).unwrap();
         std::fs::rename(&root, &dest).unwrap();

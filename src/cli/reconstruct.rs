@@ -298,7 +298,7 @@ fn run_slurm(
                     "{}: jobs {} of an earlier submission are still queued or running: follow them with --wait, \
                      or cancel them with scancel",
                     r.out.display(),
-                    active.array_job.iter().chain(&active.fusion_jobs).cloned().collect::<Vec<_>>().join(", ")
+                    active.job_ids().join(", ")
                 )));
             }
             submission = Some(active);
@@ -331,7 +331,7 @@ fn run_slurm(
                     s.array_job.as_deref().unwrap_or("(none: every view has depth)"),
                     s.tasks.len(),
                     s.fusion_jobs.join(", "),
-                    s.array_job.iter().chain(&s.fusion_jobs).cloned().collect::<Vec<_>>().join(","),
+                    s.job_ids().join(","),
                     msder::slurm::slurm_dir(&runs[0].out).join("logs").display()
                 );
                 submission = Some(s);

@@ -56,3 +56,38 @@ pub fn run_ok(cmd: &mut std::process::Command) -> std::process::Output {
 pub fn read_json(path: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).expect("the file exists")).expect("JSON")
 }
+
+/// A DTU-like generated scene of `views` views at `size` in `dir/scene`, its GT samples `gt_spacing` apart.
+pub fn dtu_scene(
+    dir: &std::path::Path,
+    views: usize,
+    size: (u32, u32),
+    seed: u64,
+    gt_spacing: f64,
+) -> PathBuf {
+    let root = dir.join("scene");
+    let o = SynthOptions {
+        preset: Preset::Dtu,
+        views,
+        width: size.0,
+        height: size.1,
+        seed,
+        gt_spacing,
+        lighting_jitter: 1.0,
+        ..Default::default()
+    };
+    write_scene(&o, &root).expect("synth");
+    root
+}
+
+/// The diagonal of the points' bounding box (a scene's size).
+pub fn diagonal(points: &[[f64; 3]]) -> f64 {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (0..3).map(|a| (hi[a] - lo[a]).powi(2)).sum::<f64>().sqrt()
+}
