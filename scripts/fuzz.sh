@@ -63,7 +63,7 @@ fuzz_one() {
     mkdir -p "fuzz/out/$t"
     (cd fuzz && cargo afl build --release 2>&1 | tail -1)
     # -m: a memory limit in MB (an allocation blow-up is a crash); -t: a hang is an input that runs over 2 s.
-    MSDER_FUZZ_TARGET="$t" AFL_NO_UI=1 AFL_SKIP_CPUFREQ=1 AFL_I_DONT_CARE_ABOUT_MISSING_CRASHES=1 \
+    MSDER_FUZZ_TARGET="$t" AFL_AUTORESUME=1 AFL_NO_UI=1 AFL_SKIP_CPUFREQ=1 AFL_I_DONT_CARE_ABOUT_MISSING_CRASHES=1 \
         cargo afl fuzz -i "fuzz/corpus/$t" -o "fuzz/out/$t" -m 2048 -t 2000 -V "$secs" \
         fuzz/target/release/msder-fuzz > "fuzz/out/$t.log" 2>&1 || true
     local stats="fuzz/out/$t/default/fuzzer_stats"

@@ -254,13 +254,16 @@ pub fn parse_pairs(path: &Path, text: &str, num_views: Option<usize>) -> Result<
         })
     };
     let n = int(next("the view count")?, "view count")?;
-    let mut out = Vec::with_capacity(n);
+    // Counts come from the file: what is reserved for them is bounded by what its text can hold (each entry takes
+    // at least two tokens, "a b"); a count larger than that fails below where the file ends.
+    let most = text.len() / 4 + 1;
+    let mut out = Vec::with_capacity(n.min(most));
     for _ in 0..n {
         let tok = next("a reference view id")?;
         let line = tok.0;
         let reference = int(tok, "reference view id")?;
         let m = int(next("a source count")?, "source count")?;
-        let mut sources = Vec::with_capacity(m);
+        let mut sources = Vec::with_capacity(m.min(most));
         for _ in 0..m {
             let id = int(next("a source view id")?, "source view id")?;
             let (l, t) = next("a score")?;
