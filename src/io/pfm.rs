@@ -179,10 +179,14 @@ fn read_pfm_from(
         .and_then(|x| x.checked_mul(channels))
         .ok_or("PFM size overflows")?;
     let available = len.saturating_sub(header_bytes);
-    if available < n as u64 * 4 {
+    // Checked: a header of 2^31 x 2^31 wrapped `n * 4` to a small number and then asked for all of it.
+    if (n as u64)
+        .checked_mul(4)
+        .is_none_or(|need| available < need)
+    {
         return Err(format!(
             "truncated PFM: {width}x{height}x{channels} needs {} bytes of data, found {available}",
-            n * 4
+            n as u128 * 4
         )
         .into());
     }
@@ -319,6 +323,14 @@ mod tests {
         let img = parse_pfm(&bytes).unwrap();
         assert_eq!(img.channels, 3);
         assert_eq!(img.data, vec![1.0, 2.0, 3.0]);
+    }
+
+    #[test]
+    fn a_header_whose_size_overflows_is_refused_before_allocating() {
+        // Found by fuzzing: 2^31 x 2^31 samples made `n * 4` wrap (and abort where overflow checks are on).
+        let err = parse_pfm(b"Pf\n2147483648 2147483648\n-1\n\0\0\0\0").unwrap_err();
+        assert!(err.contains("truncated PFM"), "{err}");
+        assert!(!is_whole_pfm(std::path::Path::new("/nonexistent.pfm")));
     }
 
     #[test]

@@ -45,8 +45,18 @@ fn as_f64(data: &NumericData) -> Vec<f64> {
 
 fn open(path: &Path) -> Result<MatFile> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    MatFile::parse(std::io::BufReader::new(file))
-        .map_err(|e| Error::format(path, format!("not a readable MATLAB v5 file: {e}")))
+    // matfile 0.5 multiplies a matrix's dimensions unchecked (parse.rs:617): fuzzing found files whose product
+    // overflows, a panic where overflow checks are on. Any panic inside the parser is this file's fault: an error.
+    let parsed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        MatFile::parse(std::io::BufReader::new(file))
+    }));
+    match parsed {
+        Ok(r) => r.map_err(|e| Error::format(path, format!("not a readable MATLAB v5 file: {e}"))),
+        Err(_) => Err(Error::format(
+            path,
+            "not a readable MATLAB v5 file: its matrix dimensions are out of range",
+        )),
+    }
 }
 
 fn variable(mat: &MatFile, path: &Path, name: &str) -> Result<(Vec<usize>, Vec<f64>)> {
