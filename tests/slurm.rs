@@ -153,10 +153,11 @@ fn a_cancelled_task_is_redone_alone_and_the_result_is_the_same() {
         return;
     }
     let d = tempfile::tempdir().unwrap();
-    let root = common::dtu_scene(d.path(), 8, (160, 128), 82, 4.0);
+    // Four views of 320x256 per task (about 3 s of work), so that a task cancelled as it starts is cancelled mid-run.
+    let root = common::dtu_scene(d.path(), 12, (320, 256), 82, 4.0);
     let expected = single_process(&root, &d.path().join("single"));
     let out = d.path().join("cluster");
-    common::run_ok(&mut slurm_cmd(&root, &out, 4, false));
+    common::run_ok(&mut slurm_cmd(&root, &out, 3, false));
     let j = jobs(&out);
     let array = j["array_job"].as_str().unwrap().to_string();
     let fusion = j["fusion_jobs"][0].as_str().unwrap().to_string();
