@@ -210,7 +210,6 @@ pub fn reconstruct(
     // Plain photos are calibrated first (COLMAP's SfM into OUT/sfm), then the dense pipeline reads its workspace.
     let (scene_root, sfm) = match crate::sfm::plain_photos_dir(&opts.scene) {
         Some(photos) => {
-            check_writable(&opts.out)?;
             let t = Instant::now();
             let r =
                 crate::sfm::calibrate(&photos, &opts.out.join("sfm"), &opts.config.sfm, progress)?;
@@ -228,7 +227,6 @@ pub fn reconstruct(
     };
     let t = Instant::now();
     let scene = Scene::load(&scene_root)?;
-    check_writable(&opts.out)?;
     let (weights, model_fp, model_name) = opts.model.load()?;
     let model_path = match &opts.model {
         ModelSource::File(p) => p.clone(),

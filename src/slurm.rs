@@ -233,8 +233,7 @@ pub fn submit(
         .iter()
         .map(|g| {
             let mut shares = Vec::new();
-            for (i, r) in runs.iter().enumerate() {
-                let _ = r;
+            for i in 0..runs.len() {
                 let views: Vec<usize> = g
                     .iter()
                     .map(|&k| keys[k])
