@@ -44,19 +44,117 @@ fn as_f64(data: &NumericData) -> Vec<f64> {
 }
 
 fn open(path: &Path) -> Result<MatFile> {
-    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    // matfile 0.5 multiplies a matrix's dimensions unchecked (parse.rs:617): fuzzing found files whose product
-    // overflows, a panic where overflow checks are on. Any panic inside the parser is this file's fault: an error.
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    check_matrix_dimensions(&bytes)
+        .map_err(|why| Error::format(path, format!("not a readable MATLAB v5 file: {why}")))?;
+    // matfile 0.5 multiplies a matrix's dimensions unchecked (parse.rs:617); the check above refuses those files
+    // first. Any other panic inside the parser is this file's fault too: an error, not a crash.
     let parsed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        MatFile::parse(std::io::BufReader::new(file))
+        MatFile::parse(bytes.as_slice())
     }));
     match parsed {
         Ok(r) => r.map_err(|e| Error::format(path, format!("not a readable MATLAB v5 file: {e}"))),
         Err(_) => Err(Error::format(
             path,
-            "not a readable MATLAB v5 file: its matrix dimensions are out of range",
+            "not a readable MATLAB v5 file: its parser failed on it",
         )),
     }
+}
+
+/// Walks a MATLAB v5 file's top-level data elements (inflating the start of compressed ones) and checks each
+/// matrix's dimensions before matfile sees them: each one non-negative, their product within i32 (matfile
+/// multiplies them as i32) and no larger than the bytes the matrix element holds (every stored value takes at
+/// least one byte). Written by hand: matfile has no such check, and no other crate reads this format.
+fn check_matrix_dimensions(bytes: &[u8]) -> std::result::Result<(), String> {
+    const HEADER: usize = 128;
+    if bytes.len() < HEADER {
+        return Err(format!("{} bytes, shorter than the 128-byte header", bytes.len()));
+    }
+    let little = match &bytes[126..128] {
+        b"IM" => true,
+        b"MI" => false,
+        _ => return Err("the header has no endian indicator ('IM' or 'MI')".into()),
+    };
+    let u32_at = |b: &[u8], at: usize| -> Option<u32> {
+        let w: [u8; 4] = b.get(at..at.checked_add(4)?)?.try_into().ok()?;
+        Some(if little { u32::from_le_bytes(w) } else { u32::from_be_bytes(w) })
+    };
+    let mut at = HEADER;
+    while at + 8 <= bytes.len() {
+        let (kind, size) = (u32_at(bytes, at).unwrap_or(0), u32_at(bytes, at + 4).unwrap_or(0));
+        let body_at = at + 8;
+        let body_end = body_at
+            .checked_add(size as usize)
+            .filter(|&e| e <= bytes.len())
+            .ok_or_else(|| {
+                format!("a data element at byte {at} claims {size} bytes, past the file's end")
+            })?;
+        const MI_MATRIX: u32 = 14;
+        const MI_COMPRESSED: u32 = 15;
+        match kind {
+            MI_MATRIX => check_matrix(&bytes[body_at..body_end], size as u64, &u32_at)?,
+            MI_COMPRESSED => {
+                // The inner element's tag, flags and dimensions come first: a bounded prefix holds them.
+                use std::io::Read;
+                let mut inner = Vec::new();
+                let _ = flate2::read::ZlibDecoder::new(&bytes[body_at..body_end])
+                    .take(64 * 1024)
+                    .read_to_end(&mut inner);
+                if u32_at(&inner, 0) == Some(MI_MATRIX) {
+                    let claimed = u32_at(&inner, 4).unwrap_or(0) as u64;
+                    check_matrix(inner.get(8..).unwrap_or(&[]), claimed, &u32_at)?;
+                }
+            }
+            _ => {}
+        }
+        // Uncompressed elements are padded to 8 bytes; compressed ones are not.
+        at = if kind == MI_COMPRESSED {
+            body_end
+        } else {
+            body_end.next_multiple_of(8)
+        };
+    }
+    Ok(())
+}
+
+/// One miMATRIX body (or its start): array flags, then the dimensions sub-element.
+fn check_matrix(
+    body: &[u8],
+    claimed_bytes: u64,
+    u32_at: &dyn Fn(&[u8], usize) -> Option<u32>,
+) -> std::result::Result<(), String> {
+    // Array flags: an 8-byte tag and 8 bytes; the class is the low byte of the first word.
+    let class = u32_at(body, 8).unwrap_or(0) & 0xff;
+    const SPARSE_CLASS: u32 = 5;
+    let Some(tag) = u32_at(body, 16) else {
+        return Ok(()); // too short to hold dimensions: matfile refuses it
+    };
+    // A small element packs its size in the tag's upper half; dimensions are i32s.
+    let (dims_at, dims_bytes) = if tag >> 16 != 0 {
+        (20, (tag >> 16) as usize)
+    } else {
+        (24, u32_at(body, 20).unwrap_or(0) as usize)
+    };
+    let count = dims_bytes / 4;
+    let mut product: i32 = 1;
+    for k in 0..count {
+        let Some(d) = u32_at(body, dims_at + 4 * k) else {
+            break; // a truncated dimensions array: matfile refuses it
+        };
+        let d = d as i32;
+        if d < 0 {
+            return Err(format!("a matrix dimension is negative ({d})"));
+        }
+        product = product
+            .checked_mul(d)
+            .ok_or_else(|| format!("a matrix's dimensions multiply past 2^31 (dimension {d})"))?;
+    }
+    if class != SPARSE_CLASS && product as u64 > claimed_bytes {
+        return Err(format!(
+            "a matrix claims {product} values in {claimed_bytes} bytes"
+        ));
+    }
+    Ok(())
 }
 
 fn variable(mat: &MatFile, path: &Path, name: &str) -> Result<(Vec<usize>, Vec<f64>)> {
@@ -107,4 +205,68 @@ pub fn read_plane(path: &Path) -> Result<[f64; 4]> {
         ));
     }
     Ok([p[0], p[1], p[2], p[3]])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A little-endian file holding one uncompressed double matrix with `dims` and `values`.
+    fn mat_file(dims: &[i32], values: &[f64]) -> Vec<u8> {
+        let mut b = vec![b' '; 128];
+        b[124..126].copy_from_slice(&0x0100u16.to_le_bytes());
+        b[126..128].copy_from_slice(b"IM");
+        let mut body = Vec::new();
+        let push_u32 = |v: &mut Vec<u8>, x: u32| v.extend_from_slice(&x.to_le_bytes());
+        push_u32(&mut body, 6); // miUINT32 array flags
+        push_u32(&mut body, 8);
+        push_u32(&mut body, 6); // mxDOUBLE_CLASS
+        push_u32(&mut body, 0);
+        push_u32(&mut body, 5); // miINT32 dimensions
+        push_u32(&mut body, 4 * dims.len() as u32);
+        for &d in dims {
+            body.extend_from_slice(&d.to_le_bytes());
+        }
+        while body.len() % 8 != 0 {
+            body.push(0);
+        }
+        push_u32(&mut body, 1); // miINT8 name "P"
+        push_u32(&mut body, 1);
+        body.extend_from_slice(b"P\0\0\0\0\0\0\0");
+        push_u32(&mut body, 9); // miDOUBLE values
+        push_u32(&mut body, 8 * values.len() as u32);
+        for v in values {
+            body.extend_from_slice(&v.to_le_bytes());
+        }
+        push_u32(&mut b, 14);
+        push_u32(&mut b, body.len() as u32);
+        b.extend_from_slice(&body);
+        b
+    }
+
+    #[test]
+    fn a_plane_file_reads_and_bad_dimensions_are_refused_before_parsing() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("Plane1.mat");
+        std::fs::write(&p, mat_file(&[4, 1], &[0.0, 0.0, 1.0, -1.0])).unwrap();
+        assert_eq!(read_plane(&p).unwrap(), [0.0, 0.0, 1.0, -1.0]);
+        assert!(check_matrix_dimensions(&mat_file(&[4, 1], &[0.0; 4])).is_ok());
+        // Dimensions whose product overflows i32 (what matfile would multiply unchecked).
+        let overflow = mat_file(&[65536, 65536, 4], &[0.0; 4]);
+        let e = check_matrix_dimensions(&overflow).unwrap_err();
+        assert!(e.contains("2^31"), "{e}");
+        std::fs::write(&p, &overflow).unwrap();
+        let e = read_plane(&p).unwrap_err().to_string();
+        assert!(e.contains("Plane1.mat") && e.contains("2^31"), "{e}");
+        // More values claimed than the element has bytes for, and a negative dimension.
+        let e = check_matrix_dimensions(&mat_file(&[1000, 1000], &[0.0; 4])).unwrap_err();
+        assert!(e.contains("claims 1000000 values"), "{e}");
+        let e = check_matrix_dimensions(&mat_file(&[-1, 4], &[0.0; 4])).unwrap_err();
+        assert!(e.contains("negative"), "{e}");
+        // An element whose size runs past the end of the file.
+        let mut cut = mat_file(&[4, 1], &[0.0; 4]);
+        cut.truncate(cut.len() - 8);
+        let e = check_matrix_dimensions(&cut).unwrap_err();
+        assert!(e.contains("past the file's end"), "{e}");
+    }
 }
