@@ -95,7 +95,9 @@ pub fn track_temporary(tmp: &Path, live: bool) {
 /// Removes every temporary file this process is writing (for the Ctrl-C / SIGTERM handler); returns how many.
 pub fn remove_temporaries() -> usize {
     let t = TEMPORARIES.lock().unwrap_or_else(|e| e.into_inner());
-    t.iter().filter(|p| std::fs::remove_file(p).is_ok()).count()
+    t.iter()
+        .filter(|p| std::fs::remove_file(p).is_ok() || std::fs::remove_dir_all(p).is_ok())
+        .count()
 }
 
 /// Removes temporary files in `dir` left by runs that no longer exist (killed with -9, or a lost machine): such a
@@ -115,11 +117,82 @@ pub fn remove_stale_temporaries(dir: &Path) -> usize {
             continue;
         };
         let alive = pid == std::process::id() || Path::new(&format!("/proc/{pid}")).exists();
-        if !alive && std::fs::remove_file(e.path()).is_ok() {
+        let gone =
+            || std::fs::remove_file(e.path()).is_ok() || std::fs::remove_dir_all(e.path()).is_ok();
+        if !alive && gone() {
             removed += 1;
         }
     }
     removed
+}
+
+/// Several files written as one: each is written (atomically) into a hidden staging folder inside the output
+/// folder, and `commit` renames them all into place only when every one is whole. A run that fails half-way (a
+/// full disk) or is interrupted leaves the earlier files of the output folder as they were, not a mix of old and new.
+pub struct StagedFiles {
+    dir: PathBuf,
+    staging: PathBuf,
+}
+
+impl StagedFiles {
+    pub fn new(dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        remove_stale_temporaries(dir);
+        let staging = dir.join(format!(".staging.tmp{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&staging);
+        std::fs::create_dir(&staging).map_err(|e| Error::io(&staging, e))?;
+        track_temporary(&staging, true);
+        Ok(StagedFiles {
+            dir: dir.to_path_buf(),
+            staging,
+        })
+    }
+
+    /// Where to write file `name` (it lands at `dir/name` on commit).
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.staging.join(name)
+    }
+
+    /// The staging folder itself, for writers that take a folder.
+    pub fn staging_dir(&self) -> &Path {
+        &self.staging
+    }
+
+    /// An error from writing into the staging folder, naming the file the user asked for instead.
+    pub fn named_as_target<T>(&self, r: Result<T>) -> Result<T> {
+        r.map_err(|e| match e {
+            Error::Io { path, source } => match path.strip_prefix(&self.staging) {
+                Ok(rel) => Error::Io {
+                    path: self.dir.join(rel),
+                    source,
+                },
+                Err(_) => Error::Io { path, source },
+            },
+            other => other,
+        })
+    }
+
+    /// Renames every staged file into the output folder (renames need no space), then removes the staging folder.
+    pub fn commit(self) -> Result<()> {
+        let entries = std::fs::read_dir(&self.staging).map_err(|e| Error::io(&self.staging, e))?;
+        let mut names: Vec<_> = entries
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name())
+            .collect();
+        names.sort();
+        for name in names {
+            let to = self.dir.join(&name);
+            std::fs::rename(self.staging.join(&name), &to).map_err(|e| Error::io(&to, e))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for StagedFiles {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.staging);
+        track_temporary(&self.staging, false);
+    }
 }
 
 /// Writes a file atomically: the bytes go to a temporary sibling which is renamed over the target,

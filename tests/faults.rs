@@ -52,6 +52,48 @@ fn temporaries(dir: &Path) -> Vec<PathBuf> {
         .collect()
 }
 
+/// Runs `cmd` as if its disk were full past `bytes` per file: RLIMIT_FSIZE makes a write past it fail with EFBIG
+/// (SIGXFSZ ignored), which our writers treat like ENOSPC.
+fn limit_file_size(cmd: &mut Command, bytes: usize) {
+    let limit = bytes as libc::rlim_t;
+    // SAFETY: only async-signal-safe calls between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+            let rl = libc::rlimit {
+                rlim_cur: limit,
+                rlim_max: limit,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &rl) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+}
+
+/// The limited command fails, without a panic, saying the disk is full and naming `file`.
+fn assert_disk_full(cmd: &mut Command, file: &str) -> String {
+    let o = cmd.output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "the run must fail: {err}");
+    assert!(
+        err.contains(file) && err.contains("the disk is full"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    err.into_owned()
+}
+
+/// A file whose bytes are those of the JSON `path` without its run-dependent timing fields.
+fn json_without_times(path: &Path) -> serde_json::Value {
+    let mut v = common::read_json(path);
+    for key in ["seconds", "timings", "started", "finished"] {
+        v.as_object_mut().unwrap().remove(key);
+    }
+    v
+}
+
 #[test]
 fn a_full_disk_stops_with_a_clear_error_and_the_same_command_finishes_later() {
     let d = tempfile::tempdir().unwrap();
@@ -72,31 +114,11 @@ fn a_full_disk_stops_with_a_clear_error_and_the_same_command_finishes_later() {
         "{largest_other} vs {}",
         expected.len()
     );
-    let limit = ((largest_other + expected.len()) / 2) as libc::rlim_t;
+    let limit = (largest_other + expected.len()) / 2;
     let out = d.path().join("run");
     let mut limited = reconstruct(&root, &out);
-    // SAFETY: only async-signal-safe calls between fork and exec.
-    unsafe {
-        limited.pre_exec(move || {
-            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
-            let rl = libc::rlimit {
-                rlim_cur: limit,
-                rlim_max: limit,
-            };
-            if libc::setrlimit(libc::RLIMIT_FSIZE, &rl) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            Ok(())
-        });
-    }
-    let o = limited.output().unwrap();
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success(), "the run must fail");
-    assert!(
-        err.contains("fused.ply") && err.contains("the disk is full"),
-        "{err}"
-    );
-    assert!(!err.contains("panicked"), "{err}");
+    limit_file_size(&mut limited, limit);
+    assert_disk_full(&mut limited, "fused.ply");
     assert!(!out.join("fused.ply").exists(), "no half-written cloud");
     assert!(temporaries(&out).is_empty(), "{:?}", temporaries(&out));
     // What was finished before is whole: every view's maps are kept, and the rerun infers none again.
@@ -191,5 +213,137 @@ fn ctrl_c_and_sigterm_end_cleanly_and_resume_like_kill_9() {
             std::fs::read(out.join("fused.ply")).unwrap() == expected,
             "{name}"
         );
+    }
+}
+
+#[test]
+fn a_full_disk_stops_infer_fuse_and_score_keeping_earlier_output() {
+    let d = tempfile::tempdir().unwrap();
+    let root = common::dtu_scene(d.path(), 4, (160, 128), 74, 4.0);
+    let infer = |out: &Path, views: Option<&str>| {
+        let mut c = msder();
+        c.arg("infer").arg(&root).arg("-o").arg(out);
+        if let Some(v) = views {
+            c.args(["--views", v]);
+        }
+        c
+    };
+    let maps = |out: &Path| {
+        let mut s = snapshot(&out.join("depth"));
+        s.extend(snapshot(&out.join("confidence")));
+        s
+    };
+    let full = d.path().join("uninterrupted");
+    common::run_ok(&mut infer(&full, None));
+
+    // infer (which recomputes every view it is given): views 0 and 1 were inferred earlier; the disk fills at the
+    // first map it writes (a map is 82 KB). Every map there afterwards is whole: the earlier ones kept, none cut.
+    let run = d.path().join("run");
+    common::run_ok(&mut infer(&run, Some("0..2")));
+    let earlier = maps(&run);
+    let mut limited = infer(&run, None);
+    limit_file_size(&mut limited, 40_000);
+    assert_disk_full(&mut limited, ".pfm");
+    assert!(temporaries(&run).is_empty(), "{:?}", temporaries(&run));
+    let (after, whole) = (maps(&run), maps(&full));
+    for (p, _) in &earlier {
+        assert!(after.iter().any(|(q, _)| q == p), "{p:?} lost");
+    }
+    for (p, b) in &after {
+        assert!(
+            whole.iter().any(|(q, c)| q == p && c == b),
+            "{p:?} is not whole"
+        );
+    }
+    common::run_ok(&mut infer(&run, None));
+    assert!(
+        maps(&run) == maps(&full),
+        "the finished maps equal an uninterrupted run's"
+    );
+
+    // fuse: an earlier cloud at the output path (of two views) stays whole when the new one does not fit.
+    let fuse = |out: &Path, views: Option<&str>| {
+        let mut c = msder();
+        c.arg("fuse")
+            .arg(&root)
+            .arg("--depths")
+            .arg(&run)
+            .arg("-o")
+            .arg(out);
+        if let Some(v) = views {
+            c.args(["--views", v]);
+        }
+        c
+    };
+    let expected_cloud = d.path().join("expected.ply");
+    common::run_ok(&mut fuse(&expected_cloud, None));
+    let expected_cloud = std::fs::read(&expected_cloud).unwrap();
+    let cloud = d.path().join("clouds/fused.ply");
+    common::run_ok(&mut fuse(&cloud, Some("0..1")));
+    let earlier_cloud = std::fs::read(&cloud).unwrap();
+    assert!(earlier_cloud != expected_cloud && earlier_cloud.len() < expected_cloud.len());
+    let mut limited = fuse(&cloud, None);
+    limit_file_size(
+        &mut limited,
+        (earlier_cloud.len() + expected_cloud.len()) / 2,
+    );
+    assert_disk_full(&mut limited, "fused.ply");
+    assert!(
+        std::fs::read(&cloud).unwrap() == earlier_cloud,
+        "the earlier cloud is untouched"
+    );
+    assert!(temporaries(&d.path().join("clouds")).is_empty());
+    common::run_ok(&mut fuse(&cloud, None));
+    assert!(std::fs::read(&cloud).unwrap() == expected_cloud);
+
+    // score: an earlier score of the two-view cloud stays whole, every file of it, when the new one does not fit.
+    let gt = root.join("gt_points.ply");
+    let score = |pred: &Path, out: &Path| {
+        let mut c = msder();
+        c.args(["score", "dtu", "--pred"])
+            .arg(pred)
+            .arg("--gt")
+            .arg(&gt)
+            .arg("-o")
+            .arg(out);
+        c
+    };
+    let uninterrupted_score = d.path().join("score_uninterrupted");
+    common::run_ok(&mut score(
+        &d.path().join("expected.ply"),
+        &uninterrupted_score,
+    ));
+    let scores = d.path().join("score");
+    let two_views = d.path().join("two_views.ply");
+    std::fs::write(&two_views, &earlier_cloud).unwrap();
+    common::run_ok(&mut score(&two_views, &scores));
+    let earlier_score = snapshot(&scores);
+    let largest = snapshot(&uninterrupted_score)
+        .iter()
+        .map(|(_, b)| b.len())
+        .max()
+        .unwrap();
+    let mut limited = score(&cloud, &scores);
+    limit_file_size(&mut limited, largest / 2);
+    let err = assert_disk_full(&mut limited, "_errors.ply");
+    assert!(
+        err.contains(&format!("{}/", scores.display())) && !err.contains(".staging"),
+        "names the file the user asked for: {err}"
+    );
+    assert!(
+        snapshot(&scores) == earlier_score,
+        "the earlier scores are untouched, all of them"
+    );
+    common::run_ok(&mut score(&cloud, &scores));
+    for (p, b) in snapshot(&uninterrupted_score) {
+        if p == Path::new("scores.json") {
+            let mut expected = json_without_times(&uninterrupted_score.join(&p));
+            let mut got = json_without_times(&scores.join(&p));
+            expected.as_object_mut().unwrap().remove("pred");
+            got.as_object_mut().unwrap().remove("pred");
+            assert_eq!(got, expected);
+        } else {
+            assert!(std::fs::read(scores.join(&p)).unwrap() == b, "{p:?}");
+        }
     }
 }

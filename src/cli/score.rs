@@ -141,8 +141,13 @@ pub fn run(kind: ScoreKind) -> Result<()> {
                     "no predicted point lies inside the mask/box: accuracy is undefined (NaN)"
                 );
             }
-            std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
-            report::write_dtu_clouds(&out, &d, 10.0, max_dist)?;
+            let staged = msder::error::StagedFiles::new(&out)?;
+            staged.named_as_target(report::write_dtu_clouds(
+                staged.staging_dir(),
+                &d,
+                10.0,
+                max_dist,
+            ))?;
             let s = &d.scores;
             let mut json = serde_json::to_value(s).map_err(|e| Error::Other(e.to_string()))?;
             json["benchmark"] = "dtu".into();
@@ -151,7 +156,8 @@ pub fn run(kind: ScoreKind) -> Result<()> {
             json["pred"] = pred.display().to_string().into();
             json["gt"] = gt_path.display().to_string().into();
             json["seconds"] = start.elapsed().as_secs_f64().into();
-            msder::io::write_json(&out.join("scores.json"), &json)?;
+            staged.named_as_target(msder::io::write_json(&staged.path("scores.json"), &json))?;
+            staged.commit()?;
             println!("DTU: accuracy {:.4} (median {:.4}), completeness {:.4} (median {:.4}), overall {:.4}", s.accuracy, s.accuracy_median, s.completeness, s.completeness_median, s.overall);
             println!(
                 "  prediction {} points -> {} after downsampling, {} in the box, {} in the mask ({} under {max_dist}); GT {} points, {} above the plane ({} under {max_dist})",
@@ -194,25 +200,26 @@ pub fn run(kind: ScoreKind) -> Result<()> {
             log::debug!("read in {:.2} s", start.elapsed().as_secs_f64());
             let d = tnt::score(&aligned, &g.positions, tau, crop.as_ref(), !no_downsample);
             log::debug!("scored at {:.2} s", start.elapsed().as_secs_f64());
-            std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
-            report::write_tnt_clouds(&out, &d)?;
+            let staged = msder::error::StagedFiles::new(&out)?;
+            staged.named_as_target(report::write_tnt_clouds(staged.staging_dir(), &d))?;
             let s = &d.scores;
-            report::write_plot(
-                &out.join("curves.png"),
+            staged.named_as_target(report::write_plot(
+                &staged.path("curves.png"),
                 &report::curve_plot(
                     &s.curve_thresholds,
                     &s.precision_curve,
                     &s.recall_curve,
                     tau,
                 ),
-            )?;
+            ))?;
             let mut json = serde_json::to_value(s).map_err(|e| Error::Other(e.to_string()))?;
             json["benchmark"] = "tnt".into();
             json["parameters"] = serde_json::json!({"tau": tau, "downsample": !no_downsample, "icp": icp, "crop": crop.is_some(), "trans": trans.as_ref().map(|t| t.display().to_string())});
             json["alignment"] = serde_json::to_value(m.transpose().as_slice())
                 .map_err(|e| Error::Other(e.to_string()))?;
             json["seconds"] = start.elapsed().as_secs_f64().into();
-            msder::io::write_json(&out.join("scores.json"), &json)?;
+            staged.named_as_target(msder::io::write_json(&staged.path("scores.json"), &json))?;
+            staged.commit()?;
             println!(
                 "T&T at tau {tau}: precision {:.4}, recall {:.4}, F-score {:.4}",
                 s.precision, s.recall, s.fscore

@@ -68,7 +68,10 @@ fn open(path: &Path) -> Result<MatFile> {
 fn check_matrix_dimensions(bytes: &[u8]) -> std::result::Result<(), String> {
     const HEADER: usize = 128;
     if bytes.len() < HEADER {
-        return Err(format!("{} bytes, shorter than the 128-byte header", bytes.len()));
+        return Err(format!(
+            "{} bytes, shorter than the 128-byte header",
+            bytes.len()
+        ));
     }
     let little = match &bytes[126..128] {
         b"IM" => true,
@@ -77,11 +80,18 @@ fn check_matrix_dimensions(bytes: &[u8]) -> std::result::Result<(), String> {
     };
     let u32_at = |b: &[u8], at: usize| -> Option<u32> {
         let w: [u8; 4] = b.get(at..at.checked_add(4)?)?.try_into().ok()?;
-        Some(if little { u32::from_le_bytes(w) } else { u32::from_be_bytes(w) })
+        Some(if little {
+            u32::from_le_bytes(w)
+        } else {
+            u32::from_be_bytes(w)
+        })
     };
     let mut at = HEADER;
     while at + 8 <= bytes.len() {
-        let (kind, size) = (u32_at(bytes, at).unwrap_or(0), u32_at(bytes, at + 4).unwrap_or(0));
+        let (kind, size) = (
+            u32_at(bytes, at).unwrap_or(0),
+            u32_at(bytes, at + 4).unwrap_or(0),
+        );
         let body_at = at + 8;
         let body_end = body_at
             .checked_add(size as usize)
