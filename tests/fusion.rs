@@ -292,3 +292,126 @@ fn bad_input_and_empty_results() {
         std::fs::read(&streamed).unwrap()
     );
 }
+
+/// A dark ring whose black backdrop got a depth that every view agrees on (what the aggregation does on
+/// textureless black: here the exact depth of a floor plane z = -5 that is not in the scene), the objects their
+/// exact depth. The texture filter drops the backdrop and keeps the objects; off by default.
+#[test]
+fn the_texture_filter_drops_a_carried_in_backdrop_and_keeps_the_objects() {
+    let (dir, root, opts) = common::generated_scene(Preset::DarkRing, 12, 34);
+    let scene = Scene::load(&root).unwrap();
+    let synth = SynthScene::build(&opts).unwrap();
+    let run = dir.path().join("run");
+    write_run(&root, &run, scene.len(), None);
+    let mut backdrop_pixels = 0;
+    for v in 0..scene.len() {
+        let p = run.join(format!("depth/{v:08}.pfm"));
+        let mut d = read_pfm(&p).unwrap();
+        let cam = &scene.views[v].camera;
+        let (c, axis) = (cam.center(), cam.axis());
+        for y in 0..d.height {
+            for x in 0..d.width {
+                let i = y * d.width + x;
+                let ray = cam.ray_world(x as f64, y as f64);
+                let t = (-5.0 - c.z) / ray.z;
+                if d.data[i] <= 0.0 && t > 0.0 {
+                    d.data[i] = (t * ray.dot(&axis)) as f32;
+                    backdrop_pixels += 1;
+                }
+            }
+        }
+        write_pfm(&p, &d).unwrap();
+    }
+    assert!(backdrop_pixels > 10_000, "{backdrop_pixels}");
+    let pairs = select_views(&scene, &SelectConfig::default())
+        .unwrap()
+        .pairs;
+    let shares = |cfg: &FusionConfig| {
+        let cloud = fuse(&scene, &pairs, &run, cfg, None, &|| {})
+            .unwrap()
+            .cloud();
+        let off = cloud
+            .positions
+            .iter()
+            .filter(|p| synth.surface_distance(&nalgebra::Vector3::new(p[0], p[1], p[2])) > 1.0)
+            .count();
+        (off, cloud.len() - off)
+    };
+    assert_eq!(
+        FusionConfig::default().texture_multiple,
+        0.0,
+        "off by default"
+    );
+    let (off_before, on_before) = shares(&FusionConfig::default());
+    let (off_after, on_after) = shares(&FusionConfig {
+        texture_multiple: 2.0,
+        ..Default::default()
+    });
+    println!(
+        "off-surface points {off_before} -> {off_after}, on the objects {on_before} -> {on_after}"
+    );
+    assert!(
+        off_before as f64 > 0.2 * (off_before + on_before) as f64,
+        "the backdrop passes the geometric check"
+    );
+    assert!(
+        off_after * 10 < off_before,
+        "the texture filter drops the backdrop"
+    );
+    assert!(
+        on_after as f64 > 0.95 * on_before as f64,
+        "and keeps the objects"
+    );
+}
+
+/// The colour check (off by default): on the true images, exact depth keeps nearly every point; where every
+/// view's image is one flat grey, 30 levels from every other view's, no source agrees and nothing is kept.
+#[test]
+fn the_colour_check_counts_only_sources_that_agree_in_colour() {
+    let (dir, root, _) = common::generated_scene(Preset::Ring, 8, 35);
+    let scene = Scene::load(&root).unwrap();
+    let run = dir.path().join("run");
+    write_run(&root, &run, scene.len(), None);
+    let pairs = select_views(&scene, &SelectConfig::default())
+        .unwrap()
+        .pairs;
+    let colour = FusionConfig {
+        colour_tolerance: 20.0,
+        colour_ratio: 0.0,
+        ..Default::default()
+    };
+    let count = |scene: &Scene, cfg: &FusionConfig| {
+        fuse(scene, &pairs, &run, cfg, None, &|| {})
+            .unwrap()
+            .cloud()
+            .len()
+    };
+    let plain = count(&scene, &FusionConfig::default());
+    let checked = count(&scene, &colour);
+    // Flat images in a copy of the scene (same cameras).
+    let noisy_root = dir.path().join("noisy");
+    for sub in ["cams", "images"] {
+        std::fs::create_dir_all(noisy_root.join(sub)).unwrap();
+        for e in std::fs::read_dir(root.join(sub)).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), noisy_root.join(sub).join(e.file_name())).unwrap();
+        }
+    }
+    for v in 0..scene.len() {
+        let cam = &scene.views[v].camera;
+        let grey = 30 * v as u8;
+        let img = image::RgbImage::from_pixel(cam.width, cam.height, image::Rgb([grey; 3]));
+        img.save(noisy_root.join(format!("images/{v:08}.png")))
+            .unwrap();
+    }
+    let noisy = Scene::load(&noisy_root).unwrap();
+    let noisy_plain = count(&noisy, &FusionConfig::default());
+    let noisy_checked = count(&noisy, &colour);
+    println!("points: true images {plain} -> {checked} with the check; flat images {noisy_plain} -> {noisy_checked}");
+    assert_eq!(
+        noisy_plain, plain,
+        "without the check colours do not matter"
+    );
+    assert!(checked as f64 > 0.9 * plain as f64);
+    assert_eq!(noisy_checked, 0);
+}

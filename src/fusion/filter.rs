@@ -405,6 +405,8 @@ struct ViewCheck<'a> {
     levels: Vec<(f32, f32, usize)>,
     /// 1 / (2 n) for the colour means of n views.
     half_inverse: Vec<f64>,
+    /// The reference image's texture weight per pixel (`texture::texture_weight`), when the filter uses it.
+    texture: Option<Vec<f32>>,
     avx2: bool,
 }
 
@@ -440,6 +442,7 @@ fn check_view_generic(
                 continue;
             }
             check.round_trips(tile, &scratch.active, &mut scratch.trips);
+            check.colour_agreement(tile, &scratch.active, &mut scratch.trips);
             if let [level] = check.levels[..] {
                 check.fuse_tile_fixed(tile, level, &mut scratch, &mut fused, &mut stats);
             } else {
@@ -548,6 +551,16 @@ impl<'a> ViewCheck<'a> {
             warps,
             levels,
             half_inverse: (0..=ns + 1).map(|n| 0.5 / n.max(1) as f64).collect(),
+            texture: (cfg.texture_multiple > 0.0).then(|| {
+                let (w, h) = (reference.depth.width, reference.depth.height);
+                super::texture::texture_weight(
+                    &super::texture::grey(&reference.image),
+                    w,
+                    h,
+                    cfg.texture_radius,
+                    cfg.texture_multiple,
+                )
+            }),
             avx2,
         }
     }
@@ -565,8 +578,10 @@ impl<'a> ViewCheck<'a> {
                 let mut ok = d > 0.0 && d.is_finite();
                 if ok {
                     stats.valid += 1;
-                    if let Some(c) = self.conf {
-                        ok = c.data[i] > self.cfg.conf_threshold;
+                    let c = self.conf.map_or(1.0, |c| c.data[i]);
+                    let t = self.texture.as_ref().map_or(1.0, |t| t[i]);
+                    if self.conf.is_some() || self.texture.is_some() {
+                        ok = c * t > self.cfg.conf_threshold;
                     }
                 }
                 if ok {
@@ -626,6 +641,35 @@ impl<'a> ViewCheck<'a> {
                         rgb: [&mut tr[seg.clone()], &mut tg[seg.clone()], &mut tb[seg]],
                     },
                 );
+            }
+        }
+    }
+
+    /// Photometric agreement (`FusionConfig::colour_tolerance`): a source whose colour at the projected pixel
+    /// differs too much from the reference pixel's gets a failed round trip.
+    #[inline(always)]
+    fn colour_agreement(&self, tile: Tile, active: &[bool], trips: &mut TileTrips) {
+        let (tol, ratio) = (self.cfg.colour_tolerance, self.cfg.colour_ratio);
+        if tol <= 0.0 && ratio <= 0.0 {
+            return;
+        }
+        let w = self.reference.depth.width;
+        let rgb = self.reference.image.as_raw();
+        let grey = |r: u8, g: u8, b: u8| (r as f32 + g as f32 + b as f32) * (1.0 / 3.0);
+        for k in 0..self.sources.len() {
+            for ty in 0..tile.th {
+                for tx in 0..tile.tw {
+                    let (t, i) = tile.index(tx, ty, w);
+                    if !active[t] {
+                        continue;
+                    }
+                    let j = k * TILE + t;
+                    let a = grey(rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]);
+                    let b = grey(trips.rgb[0][j], trips.rgb[1][j], trips.rgb[2][j]);
+                    if (a - b).abs() > tol + ratio * a.max(b) {
+                        trips.pix2[j] = f32::INFINITY;
+                    }
+                }
             }
         }
     }

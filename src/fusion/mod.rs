@@ -5,6 +5,7 @@
 
 pub mod filter;
 pub mod normals;
+pub mod texture;
 
 use crate::camera::Camera;
 use crate::depthmap::{confidence_path, read_depth_map};
@@ -39,6 +40,16 @@ pub struct FusionConfig {
     pub voxel_size: f64,
     /// Depth maps (with their images) kept in memory at once.
     pub cache_views: usize,
+    /// Photometric agreement: a geometrically consistent source counts only where its colour at the projected
+    /// pixel is within colour_tolerance + colour_ratio x the brighter of the two grey levels (0-255) of the
+    /// reference pixel's. A black backdrop pixel fattened onto a bright object's depth fails it in every source
+    /// that sees the object there. Both 0 = off.
+    pub colour_tolerance: f32,
+    pub colour_ratio: f32,
+    /// Texture (`texture::texture_weight`): the photometric filter compares confidence times the reference
+    /// image's texture weight, 1 - exp(-(s / (texture_multiple x noise / 3))^2), with conf_threshold; 0 = off.
+    pub texture_multiple: f32,
+    pub texture_radius: usize,
 }
 
 impl Default for FusionConfig {
@@ -52,6 +63,10 @@ impl Default for FusionConfig {
             num_sources: 10,
             voxel_size: 0.0,
             cache_views: 64,
+            colour_tolerance: 0.0,
+            colour_ratio: 0.0,
+            texture_multiple: 0.0,
+            texture_radius: 4,
         }
     }
 }
@@ -66,6 +81,14 @@ impl FusionConfig {
         }
         if self.voxel_size < 0.0 {
             return Err("fusion.voxel_size must be >= 0".into());
+        }
+        if !(self.colour_tolerance >= 0.0 && self.colour_ratio >= 0.0) {
+            return Err("fusion.colour_tolerance and fusion.colour_ratio must be >= 0".into());
+        }
+        if !(self.texture_multiple >= 0.0 && self.texture_multiple.is_finite())
+            || self.texture_radius > 64
+        {
+            return Err("fusion: need texture_multiple >= 0 and texture_radius <= 64".into());
         }
         Ok(())
     }

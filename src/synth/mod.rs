@@ -33,6 +33,12 @@ pub enum Preset {
     Ring,
     /// A rectified pair (same intrinsics and rotation, baseline along the image x axis).
     Stereo,
+    /// A circle of cameras around objects in front of a black, textureless backdrop with no table, and sensor
+    /// noise in every image: like Middlebury's temple and dino rings, where a textureless background can pass
+    /// fusion. Every point off the objects is off every surface.
+    #[value(name = "dark-ring")]
+    #[serde(rename = "dark-ring")]
+    DarkRing,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -95,6 +101,9 @@ pub struct Rendered {
 }
 
 const BACKGROUND: [f64; 3] = [0.05, 0.05, 0.06];
+/// The dark ring's backdrop (4 grey levels) and its sensor noise (standard deviation, grey levels).
+const DARK_BACKDROP: [f64; 3] = [0.016, 0.016, 0.016];
+const DARK_NOISE: f64 = 1.0;
 const TARGET: [f64; 3] = [0.0, 0.0, 30.0];
 
 fn random_colour(rng: &mut impl Rng) -> [f64; 3] {
@@ -138,7 +147,7 @@ impl SynthScene {
         let mut objects = Vec::new();
         // The tabletop: noise texture with a weakly textured region.
         let s = seed32(&mut rng);
-        objects.push(Object {
+        let table = Object {
             shape: Shape::Box {
                 center: V3::new(0.0, 0.0, -10.0),
                 half: V3::new(220.0, 220.0, 10.0),
@@ -146,7 +155,11 @@ impl SynthScene {
             },
             texture: Texture::noise(s, 12.0, random_colour(&mut rng), random_colour(&mut rng)),
             is_table: true,
-        });
+        };
+        // The dark ring has no table: the objects stand in front of the black backdrop.
+        if options.preset != Preset::DarkRing {
+            objects.push(table);
+        }
         let n_objects = rng.random_range(4..=6);
         for k in 0..n_objects {
             let ang = rng.random_range(0.0..std::f64::consts::TAU);
@@ -275,7 +288,11 @@ impl SynthScene {
 
     fn shade(&self, view: usize, o: &V3, d: &V3) -> [f64; 3] {
         let Some((hit, i)) = self.trace(o, d) else {
-            return BACKGROUND;
+            return if self.options.preset == Preset::DarkRing {
+                DARK_BACKDROP
+            } else {
+                BACKGROUND
+            };
         };
         let p = o + d * hit.t;
         let mut n = hit.normal;
@@ -298,6 +315,12 @@ impl SynthScene {
         let rows: Vec<Row> = (0..h)
             .into_par_iter()
             .map(|y| {
+                // Sensor noise (dark ring only), from a stream per view and row: the same at any thread count.
+                let mut noise = (self.options.preset == Preset::DarkRing).then(|| {
+                    ChaCha8Rng::seed_from_u64(
+                        self.options.seed ^ 0x6e6f_6973_6500_0000 ^ ((i as u64) << 24) ^ y as u64,
+                    )
+                });
                 let mut rgb = Vec::with_capacity(w);
                 let mut depth = Vec::with_capacity(w);
                 let mut surf = Vec::with_capacity(w);
@@ -321,7 +344,17 @@ impl SynthScene {
                             c[k] += s[k] * 0.25;
                         }
                     }
-                    rgb.push(c.map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8));
+                    let noise = match noise.as_mut() {
+                        // Box-Muller: one Gaussian sample per pixel, the same in the three channels.
+                        Some(rng) => {
+                            let (u1, u2): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random());
+                            DARK_NOISE
+                                * (-2.0 * u1.ln()).sqrt()
+                                * (std::f64::consts::TAU * u2).cos()
+                        }
+                        None => 0.0,
+                    };
+                    rgb.push(c.map(|v| (v * 255.0 + noise).round().clamp(0.0, 255.0) as u8));
                 }
                 (rgb, depth, surf)
             })
@@ -464,7 +497,7 @@ fn make_cameras(o: &SynthOptions) -> Vec<Camera> {
             }
             cams
         }
-        Preset::Ring => (0..o.views)
+        Preset::Ring | Preset::DarkRing => (0..o.views)
             .map(|i| {
                 Camera::look_at(
                     at(360.0 * i as f64 / o.views as f64, 30.0, 520.0),
@@ -663,5 +696,46 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("missing"), "{e}");
+    }
+
+    #[test]
+    fn the_dark_ring_has_a_noisy_black_backdrop_and_no_table() {
+        let o = SynthOptions {
+            preset: Preset::DarkRing,
+            views: 4,
+            width: 96,
+            height: 80,
+            seed: 4,
+            gt_spacing: 8.0,
+            ..Default::default()
+        };
+        let scene = SynthScene::build(&o).unwrap();
+        assert!(scene.objects.iter().all(|obj| !obj.is_table));
+        let r = scene.render(1);
+        let backdrop: Vec<f64> = r
+            .surface
+            .iter()
+            .zip(r.rgb.pixels())
+            .filter(|(s, _)| **s == 0)
+            .map(|(_, p)| p[0] as f64)
+            // Not the supersampled edges of objects.
+            .filter(|&v| v < 20.0)
+            .collect();
+        assert!(backdrop.len() > 1000, "{} backdrop pixels", backdrop.len());
+        let n = backdrop.len() as f64;
+        let mean = backdrop.iter().sum::<f64>() / n;
+        let sd = (backdrop.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+        assert!(
+            (mean - 4.1).abs() < 0.3 && (sd - DARK_NOISE).abs() < 0.15,
+            "{mean} {sd}"
+        );
+        // Deterministic: the same pixels again, and other presets have no noise.
+        assert_eq!(scene.render(1).rgb, r.rgb);
+        let ring = SynthScene::build(&SynthOptions {
+            preset: Preset::Ring,
+            ..o.clone()
+        })
+        .unwrap();
+        assert!(ring.objects[0].is_table);
     }
 }

@@ -55,7 +55,7 @@ pub fn synthetic_sample_with(
     };
     let n_cams = match preset {
         Preset::Dtu => rng.random_range(8..=14),
-        Preset::Ring => rng.random_range(10..=18),
+        Preset::Ring | Preset::DarkRing => rng.random_range(10..=18),
         Preset::Stereo => 2,
     };
     // 2 to `views` views, the full count most of the time.

@@ -1,0 +1,175 @@
+//! Whether a pixel's depth could be measured at all: the reference image's local contrast against its noise level.
+//! On a textureless backdrop (black cloth, a saturated wall) every cost agrees and the aggregation carries one
+//! depth across it with a high, flat-cost confidence; what was never matched must not read as measured. Fusion's
+//! photometric filter (`fusion.texture_multiple`) compares the confidence times this weight with its threshold.
+
+use rayon::prelude::*;
+
+/// The image noise floor in grey levels: 8-bit quantisation alone is 1/sqrt(12) = 0.29; clean renders and
+/// heavily compressed photos estimate below it.
+pub const NOISE_FLOOR: f32 = 0.5;
+
+/// Grey levels (0-255, the mean of R, G, B) of an RGB image.
+pub fn grey(img: &image::RgbImage) -> Vec<f32> {
+    img.pixels()
+        .map(|p| (p[0] as f32 + p[1] as f32 + p[2] as f32) / 3.0)
+        .collect()
+}
+
+/// The standard deviation of the image noise: the Laplacian difference mask of Immerkær (1996, "Fast noise
+/// variance estimation") cancels smooth content and leaves 6 sigma of noise; the median of its absolute response
+/// (0.6745 of that deviation for Gaussian noise) rather than Immerkær's mean, so that texture and edges, up to
+/// half the image, do not count as noise. Zero for images under 3x3 (and where over half the image is flat).
+pub fn noise_sigma(grey: &[f32], w: usize, h: usize) -> f32 {
+    if w < 3 || h < 3 {
+        return 0.0;
+    }
+    let mut responses: Vec<f32> = (1..h - 1)
+        .into_par_iter()
+        .flat_map_iter(|y| {
+            let row = |dy: isize| &grey[(y as isize + dy) as usize * w..][..w];
+            let (a, b, c) = (row(-1), row(0), row(1));
+            (1..w - 1).map(move |x| {
+                (a[x - 1] - 2.0 * a[x] + a[x + 1] - 2.0 * (b[x - 1] - 2.0 * b[x] + b[x + 1])
+                    + c[x - 1]
+                    - 2.0 * c[x]
+                    + c[x + 1])
+                    .abs()
+            })
+        })
+        .collect();
+    let mid = responses.len() / 2;
+    let (_, median, _) = responses.select_nth_unstable_by(mid, f32::total_cmp);
+    *median / (0.6745 * 6.0)
+}
+
+/// Box means over (2 radius + 1)^2 windows clipped at the borders, and the same for the squares.
+fn box_moments(v: &[f32], w: usize, h: usize, radius: usize) -> (Vec<f64>, Vec<f64>) {
+    let stride = w + 1;
+    // Integral images (f64: exact enough for 255^2 over millions of pixels).
+    let mut s1 = vec![0f64; stride * (h + 1)];
+    let mut s2 = vec![0f64; stride * (h + 1)];
+    for y in 0..h {
+        let (mut r1, mut r2) = (0f64, 0f64);
+        for x in 0..w {
+            let a = v[y * w + x] as f64;
+            r1 += a;
+            r2 += a * a;
+            s1[(y + 1) * stride + x + 1] = s1[y * stride + x + 1] + r1;
+            s2[(y + 1) * stride + x + 1] = s2[y * stride + x + 1] + r2;
+        }
+    }
+    let mut m1 = vec![0f64; w * h];
+    let mut m2 = vec![0f64; w * h];
+    m1.par_chunks_mut(w)
+        .zip(m2.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(y, (r1, r2))| {
+            let (y0, y1) = (y.saturating_sub(radius), (y + radius + 1).min(h));
+            for x in 0..w {
+                let (x0, x1) = (x.saturating_sub(radius), (x + radius + 1).min(w));
+                let n = ((y1 - y0) * (x1 - x0)) as f64;
+                let rect = |s: &[f64]| {
+                    s[y1 * stride + x1] - s[y0 * stride + x1] - s[y1 * stride + x0]
+                        + s[y0 * stride + x0]
+                };
+                r1[x] = rect(&s1) / n;
+                r2[x] = rect(&s2) / n;
+            }
+        });
+    (m1, m2)
+}
+
+/// Per pixel: 1 - exp(-(s / (multiple * sigma / 3))^2). s is the standard deviation, over the
+/// (2 radius + 1)^2 window, of the grey image averaged over 3x3 (texture at the scale the costs match, where
+/// averaging has cut the noise to a third), sigma the image's noise level (at least `NOISE_FLOOR`). Near 0 where
+/// the window holds only noise, 0.63 at `multiple` noise deviations, above 0.98 at twice that. `multiple` <= 0
+/// turns it off (every weight 1).
+pub fn texture_weight(grey: &[f32], w: usize, h: usize, radius: usize, multiple: f32) -> Vec<f32> {
+    if multiple <= 0.0 || w == 0 || h == 0 {
+        return vec![1.0; w * h];
+    }
+    let sigma = noise_sigma(grey, w, h).max(NOISE_FLOOR) as f64 / 3.0;
+    let scale = 1.0 / (multiple as f64 * sigma).powi(2);
+    let smooth: Vec<f32> = box_moments(grey, w, h, 1)
+        .0
+        .iter()
+        .map(|&v| v as f32)
+        .collect();
+    let (m1, m2) = box_moments(&smooth, w, h, radius);
+    m1.iter()
+        .zip(&m2)
+        .map(|(&mean, &sq)| {
+            let var = (sq - mean * mean).max(0.0);
+            (1.0 - (-var * scale).exp()) as f32
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn noisy(
+        w: usize,
+        h: usize,
+        sigma: f64,
+        seed: u64,
+        base: impl Fn(usize, usize) -> f64,
+    ) -> Vec<f32> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..w * h)
+            .map(|i| {
+                // Box-Muller.
+                let (u1, u2): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random());
+                let n = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+                (base(i % w, i / w) + sigma * n) as f32
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_noise_estimate_finds_the_noise_and_ignores_smooth_content() {
+        let (w, h) = (200, 150);
+        for sigma in [1.0, 3.0, 8.0] {
+            // A smooth ramp plus noise: the estimate is the noise alone.
+            let g = noisy(w, h, sigma, 7, |x, y| {
+                40.0 + 0.5 * x as f64 + 0.3 * y as f64
+            });
+            let est = noise_sigma(&g, w, h) as f64;
+            assert!(
+                (est - sigma).abs() < 0.08 * sigma,
+                "sigma {sigma}: estimated {est}"
+            );
+        }
+        assert_eq!(noise_sigma(&[1.0; 4], 2, 2), 0.0);
+    }
+
+    #[test]
+    fn texture_weight_is_low_on_noise_and_high_on_texture() {
+        let (w, h) = (120, 80);
+        // Left half flat (noise only), right half a checkerboard of 4-pixel squares, 20 grey levels apart.
+        let g = noisy(w, h, 1.5, 3, |x, y| {
+            if x < w / 2 {
+                20.0
+            } else if (x / 4 + y / 4) % 2 == 0 {
+                100.0
+            } else {
+                120.0
+            }
+        });
+        let t = texture_weight(&g, w, h, 4, 2.0);
+        let at = |x: usize, y: usize| t[y * w + x];
+        for y in [10, 40, 70] {
+            assert!(at(20, y) < 0.5, "flat: {}", at(20, y));
+            assert!(at(100, y) > 0.99, "textured: {}", at(100, y));
+        }
+        // Off: all ones; odd sizes and a one-pixel image work.
+        assert!(texture_weight(&g, w, h, 4, 0.0).iter().all(|&v| v == 1.0));
+        assert_eq!(texture_weight(&[5.0], 1, 1, 4, 2.0), vec![0.0]);
+        let odd = texture_weight(&g[..7 * 13], 7, 13, 4, 2.0);
+        assert_eq!(odd.len(), 91);
+        assert!(odd.iter().all(|v| v.is_finite() && (0.0..=1.0).contains(v)));
+    }
+}
