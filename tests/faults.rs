@@ -347,3 +347,132 @@ fn a_full_disk_stops_infer_fuse_and_score_keeping_earlier_output() {
         }
     }
 }
+
+/// Sends `signal` to `cmd` about `after` into its run; retries earlier (to a tenth) when the command finished
+/// first. Returns the stderr of an interrupted run, or None when every try finished before the signal.
+fn interrupt(
+    mut cmd: impl FnMut() -> Command,
+    signal: i32,
+    after: std::time::Duration,
+) -> Option<String> {
+    let mut wait = after;
+    for _ in 0..4 {
+        let child = cmd()
+            .stderr(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(wait);
+        // SAFETY: a plain kill(2) of our own child (it may have exited: then ESRCH, or a zombie that ignores it).
+        unsafe { libc::kill(child.id() as i32, signal) };
+        let o = child.wait_with_output().unwrap();
+        if o.status.code() == Some(130) {
+            return Some(String::from_utf8_lossy(&o.stderr).into_owned());
+        }
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        wait /= 2;
+    }
+    None
+}
+
+#[test]
+fn a_signal_during_fusion_or_scoring_ends_cleanly_and_the_rerun_is_identical() {
+    let d = tempfile::tempdir().unwrap();
+    let root = common::dtu_scene(d.path(), 8, (640, 512), 75, 1.0);
+    let run = d.path().join("run");
+    // The maps: exact depth (fusion's work does not depend on where they came from), confidence 1.
+    for v in 0..8 {
+        let gt = msder::io::read_pfm(&root.join(format!("gt_depth/{v:08}.pfm"))).unwrap();
+        let ones = msder::io::FloatImage::from_vec(gt.width, gt.height, vec![1.0; gt.data.len()]);
+        msder::io::write_pfm(&run.join(format!("depth/{v:08}.pfm")), &gt).unwrap();
+        msder::io::write_pfm(&run.join(format!("confidence/{v:08}.pfm")), &ones).unwrap();
+    }
+    let out = d.path().join("out");
+    let fuse = || {
+        let mut c = msder();
+        c.arg("fuse")
+            .arg(&root)
+            .arg("--depths")
+            .arg(&run)
+            .arg("-o")
+            .arg(out.join("fused.ply"));
+        c
+    };
+    let score = || {
+        let mut c = msder();
+        c.args(["score", "dtu", "--pred"])
+            .arg(out.join("fused.ply"))
+            .arg("--gt")
+            .arg(root.join("gt_points.ply"))
+            .arg("-o")
+            .arg(out.join("score"));
+        c
+    };
+    let timed = |mut c: Command| {
+        let start = std::time::Instant::now();
+        common::run_ok(&mut c);
+        start.elapsed()
+    };
+    let fuse_time = timed(fuse());
+    let expected_cloud = std::fs::read(out.join("fused.ply")).unwrap();
+    let score_time = timed(score());
+    let expected_score: Vec<_> = snapshot(&out.join("score"))
+        .into_iter()
+        .filter(|(p, _)| p != Path::new("scores.json"))
+        .collect();
+    std::fs::remove_dir_all(&out).unwrap();
+    for (signal, name) in [(libc::SIGINT, "SIGINT"), (libc::SIGTERM, "SIGTERM")] {
+        // Fusion: nothing at the output path, no temporary; the rerun writes the same cloud.
+        if let Some(err) = interrupt(fuse, signal, fuse_time / 2) {
+            assert!(err.contains("interrupted"), "{name}: {err}");
+            assert!(
+                !out.join("fused.ply").exists(),
+                "{name}: no cloud from a stopped fusion"
+            );
+            assert!(
+                !out.is_dir() || temporaries(&out).is_empty(),
+                "{name}: {:?}",
+                temporaries(&out)
+            );
+        } else {
+            eprintln!("{name}: fusion finished before every signal ({fuse_time:?} uninterrupted)");
+        }
+        common::run_ok(&mut fuse());
+        assert!(
+            std::fs::read(out.join("fused.ply")).unwrap() == expected_cloud,
+            "{name}"
+        );
+        // Scoring: an earlier score stays as it was, and no staging folder is left.
+        let before = out
+            .join("score")
+            .is_dir()
+            .then(|| snapshot(&out.join("score")));
+        if let Some(err) = interrupt(score, signal, score_time / 2) {
+            assert!(err.contains("interrupted"), "{name}: {err}");
+            if let Some(before) = before {
+                assert!(
+                    snapshot(&out.join("score")) == before,
+                    "{name}: the earlier score is untouched"
+                );
+            }
+            let left: Vec<_> = std::fs::read_dir(&out.join("score"))
+                .map(|r| r.filter_map(|e| e.ok()).map(|e| e.file_name()).collect())
+                .unwrap_or_default();
+            assert!(
+                left.iter().all(|n| !n.to_string_lossy().contains(".tmp")),
+                "{name}: {left:?}"
+            );
+        } else {
+            eprintln!(
+                "{name}: scoring finished before every signal ({score_time:?} uninterrupted)"
+            );
+        }
+        common::run_ok(&mut score());
+        let got: Vec<_> = snapshot(&out.join("score"))
+            .into_iter()
+            .filter(|(p, _)| p != Path::new("scores.json"))
+            .collect();
+        assert!(got == expected_score, "{name}");
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+}
