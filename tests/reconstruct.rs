@@ -161,6 +161,19 @@ fn killed_run_resumes_to_the_same_cloud() {
             "{err}"
         );
     }
+    // And so is a fusion of the folder it is writing.
+    let o = msder()
+        .arg("fuse")
+        .arg(&root)
+        .arg("--depths")
+        .arg(&part)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("being written by another msder run"),
+        "{err}"
+    );
     child.kill().unwrap();
     child.wait().unwrap();
     assert!(
