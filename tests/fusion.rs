@@ -294,27 +294,43 @@ fn bad_input_and_empty_results() {
 }
 
 /// A dark ring whose black backdrop got a depth that every view agrees on (what the aggregation does on
-/// textureless black: here the exact depth of a floor plane z = -5 that is not in the scene), the objects their
-/// exact depth. The texture filter drops the backdrop and keeps the objects; off by default.
+/// textureless black: here the exact depth of a floor plane z = -5 that is not in the scene), and whose objects'
+/// depth spreads 2 pixels over the backdrop at their silhouettes (the halo every view repeats), the objects their
+/// exact depth. The texture filter drops the backdrop, the halo filter some of the halo, and both keep the
+/// objects; both are off by default.
 #[test]
-fn the_texture_filter_drops_a_carried_in_backdrop_and_keeps_the_objects() {
+fn the_texture_and_halo_filters_drop_a_carried_in_backdrop_and_keep_the_objects() {
     let (dir, root, opts) = common::generated_scene(Preset::DarkRing, 12, 34);
     let scene = Scene::load(&root).unwrap();
     let synth = SynthScene::build(&opts).unwrap();
     let run = dir.path().join("run");
     write_run(&root, &run, scene.len(), None);
-    let mut backdrop_pixels = 0;
+    let (mut backdrop_pixels, mut halo_pixels) = (0, 0);
     for v in 0..scene.len() {
         let p = run.join(format!("depth/{v:08}.pfm"));
         let mut d = read_pfm(&p).unwrap();
         let cam = &scene.views[v].camera;
         let (c, axis) = (cam.center(), cam.axis());
-        for y in 0..d.height {
-            for x in 0..d.width {
-                let i = y * d.width + x;
+        let (w, h) = (d.width, d.height);
+        let objects = d.data.clone();
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if objects[i] > 0.0 {
+                    continue;
+                }
+                // The nearest object depth within 2 pixels, else the floor plane.
+                let near = (y.saturating_sub(2)..(y + 3).min(h))
+                    .flat_map(|yy| (x.saturating_sub(2)..(x + 3).min(w)).map(move |xx| yy * w + xx))
+                    .map(|j| objects[j])
+                    .filter(|&o| o > 0.0)
+                    .fold(f32::INFINITY, f32::min);
                 let ray = cam.ray_world(x as f64, y as f64);
                 let t = (-5.0 - c.z) / ray.z;
-                if d.data[i] <= 0.0 && t > 0.0 {
+                if near.is_finite() {
+                    d.data[i] = near;
+                    halo_pixels += 1;
+                } else if t > 0.0 {
                     d.data[i] = (t * ray.dot(&axis)) as f32;
                     backdrop_pixels += 1;
                 }
@@ -322,7 +338,10 @@ fn the_texture_filter_drops_a_carried_in_backdrop_and_keeps_the_objects() {
         }
         write_pfm(&p, &d).unwrap();
     }
-    assert!(backdrop_pixels > 10_000, "{backdrop_pixels}");
+    assert!(
+        backdrop_pixels > 10_000 && halo_pixels > 1_000,
+        "{backdrop_pixels} {halo_pixels}"
+    );
     let pairs = select_views(&scene, &SelectConfig::default())
         .unwrap()
         .pairs;
@@ -337,30 +356,38 @@ fn the_texture_filter_drops_a_carried_in_backdrop_and_keeps_the_objects() {
             .count();
         (off, cloud.len() - off)
     };
-    assert_eq!(
-        FusionConfig::default().texture_multiple,
-        0.0,
+    let defaults = FusionConfig::default();
+    assert!(
+        defaults.texture_multiple == 0.0 && defaults.halo_radius == 0,
         "off by default"
     );
-    let (off_before, on_before) = shares(&FusionConfig::default());
-    let (off_after, on_after) = shares(&FusionConfig {
+    let (off_before, on_before) = shares(&defaults);
+    let texture = FusionConfig {
         texture_multiple: 2.0,
         ..Default::default()
+    };
+    let (off_texture, on_texture) = shares(&texture);
+    let (off_both, on_both) = shares(&FusionConfig {
+        halo_radius: 3,
+        ..texture
     });
     println!(
-        "off-surface points {off_before} -> {off_after}, on the objects {on_before} -> {on_after}"
+        "off-surface points {off_before} -> {off_texture} (texture) -> {off_both} (and halo); on the objects \
+         {on_before} -> {on_texture} -> {on_both}"
     );
     assert!(
         off_before as f64 > 0.2 * (off_before + on_before) as f64,
         "the backdrop passes the geometric check"
     );
     assert!(
-        off_after * 10 < off_before,
+        off_texture * 5 < off_before,
         "the texture filter drops the backdrop"
     );
+    // Only part of the halo goes: where it touches the floor (at the objects' feet) floor and halo are one surface.
+    assert!(off_both * 10 < off_texture * 9, "the halo filter drops halo");
     assert!(
-        on_after as f64 > 0.95 * on_before as f64,
-        "and keeps the objects"
+        on_both as f64 > 0.95 * on_before as f64,
+        "and both keep the objects"
     );
 }
 

@@ -407,6 +407,8 @@ struct ViewCheck<'a> {
     half_inverse: Vec<f64>,
     /// The reference image's texture weight per pixel (`texture::texture_weight`), when the filter uses it.
     texture: Option<Vec<f32>>,
+    /// Pixels on the wrong side of a depth edge (`texture::wrong_side_of_edge`), when the filter uses it.
+    halo: Option<Vec<bool>>,
     avx2: bool,
 }
 
@@ -543,6 +545,26 @@ impl<'a> ViewCheck<'a> {
         let avx2 = std::arch::is_x86_feature_detected!("avx2");
         #[cfg(not(target_arch = "x86_64"))]
         let avx2 = false;
+        let (w, h) = (reference.depth.width, reference.depth.height);
+        let texture = (cfg.texture_multiple > 0.0).then(|| {
+            super::texture::texture_weight(
+                &super::texture::grey(&reference.image),
+                w,
+                h,
+                cfg.texture_radius,
+                cfg.texture_multiple,
+            )
+        });
+        let halo = (cfg.halo_radius > 0).then(|| {
+            super::texture::wrong_side_of_edge(
+                &reference.depth.data,
+                reference.image.as_raw(),
+                texture.as_deref(),
+                (w, h),
+                cfg.halo_radius,
+                cfg.halo_depth_ratio,
+            )
+        });
         ViewCheck {
             reference,
             conf,
@@ -551,16 +573,8 @@ impl<'a> ViewCheck<'a> {
             warps,
             levels,
             half_inverse: (0..=ns + 1).map(|n| 0.5 / n.max(1) as f64).collect(),
-            texture: (cfg.texture_multiple > 0.0).then(|| {
-                let (w, h) = (reference.depth.width, reference.depth.height);
-                super::texture::texture_weight(
-                    &super::texture::grey(&reference.image),
-                    w,
-                    h,
-                    cfg.texture_radius,
-                    cfg.texture_multiple,
-                )
-            }),
+            texture,
+            halo,
             avx2,
         }
     }
@@ -583,6 +597,7 @@ impl<'a> ViewCheck<'a> {
                     if self.conf.is_some() || self.texture.is_some() {
                         ok = c * t > self.cfg.conf_threshold;
                     }
+                    ok &= !self.halo.as_ref().is_some_and(|h| h[i]);
                 }
                 if ok {
                     stats.photometric += 1;

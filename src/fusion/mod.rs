@@ -50,6 +50,11 @@ pub struct FusionConfig {
     /// image's texture weight, 1 - exp(-(s / (texture_multiple x noise / 3))^2), with conf_threshold; 0 = off.
     pub texture_multiple: f32,
     pub texture_radius: usize,
+    /// Silhouette halos (`texture::wrong_side_of_edge`): in a (2 halo_radius + 1)^2 window, a pixel whose colour is
+    /// nearer the pixels on other surfaces (depth more than halo_depth_ratio away) than those on its own is
+    /// dropped; 0 = off.
+    pub halo_radius: usize,
+    pub halo_depth_ratio: f32,
 }
 
 impl Default for FusionConfig {
@@ -67,6 +72,8 @@ impl Default for FusionConfig {
             colour_ratio: 0.0,
             texture_multiple: 0.0,
             texture_radius: 4,
+            halo_radius: 0,
+            halo_depth_ratio: 0.02,
         }
     }
 }
@@ -89,6 +96,9 @@ impl FusionConfig {
             || self.texture_radius > 64
         {
             return Err("fusion: need texture_multiple >= 0 and texture_radius <= 64".into());
+        }
+        if self.halo_radius > 64 || !(self.halo_depth_ratio > 0.0) {
+            return Err("fusion: need halo_radius <= 64 and halo_depth_ratio > 0".into());
         }
         Ok(())
     }

@@ -106,6 +106,73 @@ pub fn texture_weight(grey: &[f32], w: usize, h: usize, radius: usize, multiple:
         .collect()
 }
 
+/// Pixels that took the depth of a surface their colour does not belong to: at a depth edge, a pixel whose colour
+/// is much nearer (half the distance) the mean colour of the window's pixels on other surfaces than that of the
+/// pixels on its own surface. "Other" is a depth more than `rel` away, none (0 or not finite), or, with
+/// `texture`, a texture weight under 0.5 (a backdrop whose carried-in depth matches the object's). These are the
+/// halo a foreground object's depth spreads over the backdrop at its silhouette, which every view repeats and the
+/// geometric check cannot see. A pixel with no neighbour on its own surface is one too.
+pub fn wrong_side_of_edge(
+    depth: &[f32],
+    rgb: &[u8],
+    texture: Option<&[f32]>,
+    (w, h): (usize, usize),
+    radius: usize,
+    rel: f32,
+) -> Vec<bool> {
+    let mut out = vec![false; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let (y0, y1) = (y.saturating_sub(radius), (y + radius + 1).min(h));
+        for (x, o) in row.iter_mut().enumerate() {
+            let i = y * w + x;
+            let d = depth[i];
+            if !(d > 0.0 && d.is_finite()) {
+                continue;
+            }
+            let (x0, x1) = (x.saturating_sub(radius), (x + radius + 1).min(w));
+            let (mut same, mut other) = ([0f32; 3], [0f32; 3]);
+            let (mut n_same, mut n_other) = (0u32, 0u32);
+            for yy in y0..y1 {
+                for xx in x0..x1 {
+                    let j = yy * w + xx;
+                    if j == i {
+                        continue;
+                    }
+                    let dj = depth[j];
+                    let on_same = dj > 0.0
+                        && dj.is_finite()
+                        && (dj - d).abs() <= rel * d
+                        && texture.is_none_or(|t| t[j] >= 0.5);
+                    let (sum, n) = if on_same {
+                        (&mut same, &mut n_same)
+                    } else {
+                        (&mut other, &mut n_other)
+                    };
+                    for c in 0..3 {
+                        sum[c] += rgb[3 * j + c] as f32;
+                    }
+                    *n += 1;
+                }
+            }
+            if n_other == 0 {
+                continue;
+            }
+            // No neighbour on its own (textured) surface: a lone depth among other surfaces' pixels.
+            if n_same == 0 {
+                *o = true;
+                continue;
+            }
+            let dist = |sum: &[f32; 3], n: u32| {
+                (0..3)
+                    .map(|c| (rgb[3 * i + c] as f32 - sum[c] / n as f32).powi(2))
+                    .sum::<f32>()
+            };
+            *o = 4.0 * dist(&other, n_other) < dist(&same, n_same);
+        }
+    });
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -127,6 +194,30 @@ mod tests {
                 (base(i % w, i / w) + sigma * n) as f32
             })
             .collect()
+    }
+
+    #[test]
+    fn a_halo_at_a_silhouette_is_on_the_wrong_side_of_the_edge() {
+        // A bright square (depth 100) on a black backdrop (depth 200); its depth spreads 2 pixels over the backdrop.
+        let (w, h) = (40, 30);
+        let inside = |x: usize, y: usize| (10..30).contains(&x) && (8..22).contains(&y);
+        let fat = |x: usize, y: usize| (8..32).contains(&x) && (6..24).contains(&y);
+        let depth: Vec<f32> = (0..w * h)
+            .map(|i| if fat(i % w, i / w) { 100.0 } else { 200.0 })
+            .collect();
+        let rgb: Vec<u8> = (0..w * h)
+            .flat_map(|i| {
+                let v = if inside(i % w, i / w) { 200 } else { 5 };
+                [v, v, v]
+            })
+            .collect();
+        let wrong = wrong_side_of_edge(&depth, &rgb, None, (w, h), 3, 0.02);
+        for y in 0..h {
+            for x in 0..w {
+                let halo = fat(x, y) && !inside(x, y);
+                assert_eq!(wrong[y * w + x], halo, "({x}, {y})");
+            }
+        }
     }
 
     #[test]
