@@ -56,9 +56,9 @@ fn reconstruct_and_score_a_generated_scene() {
         s.completeness,
         s.overall
     );
-    // Measured with the shipped model (run 7, models/README.md): 11,497 points, accuracy 0.855 mm, completeness
-    // 8.933 mm (the previous one, run 3: 14,450 points, 0.857 / 9.049 mm: more points, worse on both scores); a
-    // worse model or a broken stage fails this.
+    // Measured with the shipped model (run 7, models/README.md) and stage2_interval_ratio 0.075: 51,061 points,
+    // accuracy 0.705 mm, completeness 6.195 mm (at 0.25: 47,105 points, 0.702 / 6.190 mm); a worse model or a
+    // broken stage fails this.
     assert!(fused.len() > 10_300, "{} points", fused.len());
     assert!(
         s.accuracy < 0.95 && s.completeness < 10.0,

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 pub struct DepthConfig {
     /// The architecture a model file must have (`[depth.architecture]`).
     pub architecture: Architecture,
-    /// Stage-2 plane interval as a fraction of stage 1's.
+    /// Stage-2 plane interval as a fraction of stage 1's (see pipeline.toml for how 0.075 was chosen).
     pub stage2_interval_ratio: f64,
     /// Gauss-Newton steps after stage 2 (0 turns the refinement off).
     pub gn_steps: usize,
@@ -50,7 +50,7 @@ impl Default for DepthConfig {
     fn default() -> Self {
         DepthConfig {
             architecture: Architecture::default(),
-            stage2_interval_ratio: 0.25,
+            stage2_interval_ratio: 0.075,
             gn_steps: 1,
             gn_max_step_intervals: 4.0,
             gn_eps: 1e-6,
