@@ -384,7 +384,10 @@ fn the_texture_and_halo_filters_drop_a_carried_in_backdrop_and_keep_the_objects(
         "the texture filter drops the backdrop"
     );
     // Only part of the halo goes: where it touches the floor (at the objects' feet) floor and halo are one surface.
-    assert!(off_both * 10 < off_texture * 9, "the halo filter drops halo");
+    assert!(
+        off_both * 10 < off_texture * 9,
+        "the halo filter drops halo"
+    );
     assert!(
         on_both as f64 > 0.95 * on_before as f64,
         "and both keep the objects"

@@ -236,6 +236,7 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
     let header = vertex_parser
         .read_header(&mut reader)
         .map_err(|e| bad(e.into()))?;
+    check_element_counts(path, &header)?;
     let mut cloud = PointCloud::default();
     let mut have = (false, false, false);
     for (name, def) in header.elements.iter() {
@@ -342,6 +343,47 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
     }
     cloud.validate().map_err(|m| Error::format(path, m))?;
     Ok(cloud)
+}
+
+/// Refuses element counts the file cannot hold before anything is read for them: each record takes at least its
+/// scalars' and list counts' bytes (binary) or two characters per property (ASCII), and at least one byte. ply-rs-bw
+/// caps what it reserves, but it would still loop over an element of no properties claiming 9 billion records
+/// (found by fuzzing: an allocation blow-up).
+fn check_element_counts(path: &Path, header: &ply_rs_bw::ply::Header) -> Result<()> {
+    use ply_rs_bw::ply::{Encoding, ScalarType};
+    let size = |t: &ScalarType| match t {
+        ScalarType::Char | ScalarType::UChar => 1,
+        ScalarType::Short | ScalarType::UShort => 2,
+        ScalarType::Int | ScalarType::UInt | ScalarType::Float => 4,
+        ScalarType::Double => 8,
+    };
+    let file_bytes = std::fs::metadata(path)
+        .map_err(|e| Error::io(path, e))?
+        .len();
+    for (name, def) in header.elements.iter() {
+        let record: u64 = match header.encoding {
+            Encoding::Ascii => 2 * def.properties.len() as u64,
+            _ => def
+                .properties
+                .iter()
+                .map(|(_, p)| match &p.data_type {
+                    PropertyType::Scalar(t) => size(t),
+                    PropertyType::List(count, _) => size(count),
+                })
+                .sum(),
+        }
+        .max(1);
+        if (def.count as u64).saturating_mul(record) > file_bytes {
+            return Err(Error::format(
+                path,
+                format!(
+                    "element '{name}' claims {} records of at least {record} bytes each, more than the file's {file_bytes} bytes",
+                    def.count
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Writes a binary little-endian PLY (atomically). The records are streamed straight from the cloud: ply-rs-bw's

@@ -61,10 +61,12 @@ fn open(path: &Path) -> Result<MatFile> {
     }
 }
 
-/// Walks a MATLAB v5 file's top-level data elements (inflating the start of compressed ones) and checks each
-/// matrix's dimensions before matfile sees them: each one non-negative, their product within i32 (matfile
-/// multiplies them as i32) and no larger than the bytes the matrix element holds (every stored value takes at
-/// least one byte). Written by hand: matfile has no such check, and no other crate reads this format.
+/// Walks a MATLAB v5 file's data elements before matfile sees them (inflating compressed ones, descending into
+/// matrices, cells and structs) and checks every element's size against the bytes around it, and each matrix's
+/// dimensions: non-negative, their product within i32 (matfile multiplies them as i32) and no larger than the bytes
+/// the matrix element holds (every stored value takes at least one byte). matfile 0.5 trusts both: fuzzing found
+/// files where it overflowed (the dimension product, and rounding a size near 4 GB up to 8 bytes). Written by hand:
+/// no other crate reads this format.
 fn check_matrix_dimensions(bytes: &[u8]) -> std::result::Result<(), String> {
     const HEADER: usize = 128;
     if bytes.len() < HEADER {
@@ -78,93 +80,109 @@ fn check_matrix_dimensions(bytes: &[u8]) -> std::result::Result<(), String> {
         b"MI" => false,
         _ => return Err("the header has no endian indicator ('IM' or 'MI')".into()),
     };
-    let u32_at = |b: &[u8], at: usize| -> Option<u32> {
+    MatWalk { little }.elements(&bytes[HEADER..], true, 0)
+}
+
+const MI_MATRIX: u32 = 14;
+const MI_COMPRESSED: u32 = 15;
+
+struct MatWalk {
+    little: bool,
+}
+
+impl MatWalk {
+    fn u32_at(&self, b: &[u8], at: usize) -> Option<u32> {
         let w: [u8; 4] = b.get(at..at.checked_add(4)?)?.try_into().ok()?;
-        Some(if little {
+        Some(if self.little {
             u32::from_le_bytes(w)
         } else {
             u32::from_be_bytes(w)
         })
-    };
-    let mut at = HEADER;
-    while at + 8 <= bytes.len() {
-        let (kind, size) = (
-            u32_at(bytes, at).unwrap_or(0),
-            u32_at(bytes, at + 4).unwrap_or(0),
-        );
-        let body_at = at + 8;
-        let body_end = body_at
-            .checked_add(size as usize)
-            .filter(|&e| e <= bytes.len())
-            .ok_or_else(|| {
-                format!("a data element at byte {at} claims {size} bytes, past the file's end")
-            })?;
-        const MI_MATRIX: u32 = 14;
-        const MI_COMPRESSED: u32 = 15;
-        match kind {
-            MI_MATRIX => check_matrix(&bytes[body_at..body_end], size as u64, &u32_at)?,
-            MI_COMPRESSED => {
-                // The inner element's tag, flags and dimensions come first: a bounded prefix holds them.
-                use std::io::Read;
-                let mut inner = Vec::new();
-                let _ = flate2::read::ZlibDecoder::new(&bytes[body_at..body_end])
-                    .take(64 * 1024)
-                    .read_to_end(&mut inner);
-                if u32_at(&inner, 0) == Some(MI_MATRIX) {
-                    let claimed = u32_at(&inner, 4).unwrap_or(0) as u64;
-                    check_matrix(inner.get(8..).unwrap_or(&[]), claimed, &u32_at)?;
-                }
-            }
-            _ => {}
-        }
-        // Uncompressed elements are padded to 8 bytes; compressed ones are not.
-        at = if kind == MI_COMPRESSED {
-            body_end
-        } else {
-            body_end.next_multiple_of(8)
-        };
     }
-    Ok(())
-}
 
-/// One miMATRIX body (or its start): array flags, then the dimensions sub-element.
-fn check_matrix(
-    body: &[u8],
-    claimed_bytes: u64,
-    u32_at: &dyn Fn(&[u8], usize) -> Option<u32>,
-) -> std::result::Result<(), String> {
-    // Array flags: an 8-byte tag and 8 bytes; the class is the low byte of the first word.
-    let class = u32_at(body, 8).unwrap_or(0) & 0xff;
-    const SPARSE_CLASS: u32 = 5;
-    let Some(tag) = u32_at(body, 16) else {
-        return Ok(()); // too short to hold dimensions: matfile refuses it
-    };
-    // A small element packs its size in the tag's upper half; dimensions are i32s.
-    let (dims_at, dims_bytes) = if tag >> 16 != 0 {
-        (20, (tag >> 16) as usize)
-    } else {
-        (24, u32_at(body, 20).unwrap_or(0) as usize)
-    };
-    let count = dims_bytes / 4;
-    let mut product: i32 = 1;
-    for k in 0..count {
-        let Some(d) = u32_at(body, dims_at + 4 * k) else {
-            break; // a truncated dimensions array: matfile refuses it
-        };
-        let d = d as i32;
-        if d < 0 {
-            return Err(format!("a matrix dimension is negative ({d})"));
+    /// The data elements filling `b` (trailing bytes too short for a tag are left to matfile).
+    fn elements(&self, b: &[u8], top: bool, depth: usize) -> std::result::Result<(), String> {
+        if depth > 16 {
+            return Err("matrices nested more than 16 deep".into());
         }
-        product = product
-            .checked_mul(d)
-            .ok_or_else(|| format!("a matrix's dimensions multiply past 2^31 (dimension {d})"))?;
+        let mut at = 0;
+        while at + 8 <= b.len() {
+            let word = self.u32_at(b, at).unwrap_or(0);
+            if word >> 16 != 0 {
+                // A small element: type and size in one word, at most 4 bytes of data in the next.
+                if word >> 16 > 4 {
+                    return Err(format!("a small data element claims {} bytes", word >> 16));
+                }
+                at += 8;
+                continue;
+            }
+            let size = self.u32_at(b, at + 4).unwrap_or(0) as usize;
+            let body = &b[at + 8..];
+            if size > body.len() {
+                return Err(format!(
+                    "a data element claims {size} bytes where {} remain",
+                    body.len()
+                ));
+            }
+            let body = &body[..size];
+            match word {
+                MI_MATRIX => self.matrix(body, depth)?,
+                MI_COMPRESSED if top => {
+                    use std::io::Read;
+                    let mut inner = Vec::new();
+                    flate2::read::ZlibDecoder::new(body)
+                        .read_to_end(&mut inner)
+                        .map_err(|e| format!("a compressed element does not inflate: {e}"))?;
+                    self.elements(&inner, false, depth + 1)?;
+                }
+                MI_COMPRESSED => return Err("a compressed element inside another".into()),
+                _ => {}
+            }
+            // Uncompressed elements are padded to 8 bytes; compressed ones are not.
+            at += 8 + if word == MI_COMPRESSED {
+                size
+            } else {
+                size.next_multiple_of(8)
+            };
+        }
+        Ok(())
     }
-    if class != SPARSE_CLASS && product as u64 > claimed_bytes {
-        return Err(format!(
-            "a matrix claims {product} values in {claimed_bytes} bytes"
-        ));
+
+    /// One miMATRIX body: array flags, dimensions, name, then its data (or, for cells and structs, matrices).
+    fn matrix(&self, body: &[u8], depth: usize) -> std::result::Result<(), String> {
+        // Array flags: an 8-byte tag and 8 bytes; the class is the low byte of the first word.
+        let class = self.u32_at(body, 8).unwrap_or(0) & 0xff;
+        const SPARSE_CLASS: u32 = 5;
+        if let Some(tag) = self.u32_at(body, 16) {
+            // A small element packs its size in the tag's upper half; dimensions are i32s.
+            let (dims_at, dims_bytes) = if tag >> 16 != 0 {
+                (20, (tag >> 16) as usize)
+            } else {
+                (24, self.u32_at(body, 20).unwrap_or(0) as usize)
+            };
+            let mut product: i32 = 1;
+            for k in 0..dims_bytes / 4 {
+                let Some(d) = self.u32_at(body, dims_at + 4 * k) else {
+                    break; // a truncated dimensions array: the size check below or matfile refuses it
+                };
+                let d = d as i32;
+                if d < 0 {
+                    return Err(format!("a matrix dimension is negative ({d})"));
+                }
+                product = product.checked_mul(d).ok_or_else(|| {
+                    format!("a matrix's dimensions multiply past 2^31 (dimension {d})")
+                })?;
+            }
+            if class != SPARSE_CLASS && product as u64 > body.len() as u64 {
+                return Err(format!(
+                    "a matrix claims {product} values in {} bytes",
+                    body.len()
+                ));
+            }
+        }
+        // Its sub-elements, each within the matrix.
+        self.elements(body, false, depth + 1)
     }
-    Ok(())
 }
 
 fn variable(mat: &MatFile, path: &Path, name: &str) -> Result<(Vec<usize>, Vec<f64>)> {
@@ -277,6 +295,12 @@ mod tests {
         let mut cut = mat_file(&[4, 1], &[0.0; 4]);
         cut.truncate(cut.len() - 8);
         let e = check_matrix_dimensions(&cut).unwrap_err();
-        assert!(e.contains("past the file's end"), "{e}");
+        assert!(e.contains("claims 88 bytes where 80 remain"), "{e}");
+        // A sub-element (the name) claiming nearly 4 GB, which matfile would round up to 8 bytes and overflow.
+        let mut huge = mat_file(&[4, 1], &[0.0; 4]);
+        let name_size = 128 + 8 + 16 + 16 + 4;
+        huge[name_size..name_size + 4].copy_from_slice(&0xffff_fffau32.to_le_bytes());
+        let e = check_matrix_dimensions(&huge).unwrap_err();
+        assert!(e.contains("claims 4294967290 bytes"), "{e}");
     }
 }
