@@ -56,9 +56,9 @@ fn reconstruct_and_score_a_generated_scene() {
         s.completeness,
         s.overall
     );
-    // Measured with the shipped model (run 7, models/README.md) and stage2_interval_ratio 0.075: 51,061 points,
-    // accuracy 0.705 mm, completeness 6.195 mm (at 0.25: 47,105 points, 0.702 / 6.190 mm); a worse model or a
-    // broken stage fails this.
+    // Measured with the shipped model (run 7, models/README.md), stage2_interval_ratio 0.075 and
+    // gn_max_step_intervals 1: 54,685 points, accuracy 0.650 mm, completeness 6.179 mm (at 0.25 and 4: 47,105
+    // points, 0.702 / 6.190 mm); a worse model or a broken stage fails this.
     assert!(fused.len() > 10_300, "{} points", fused.len());
     assert!(
         s.accuracy < 0.95 && s.completeness < 10.0,

@@ -52,7 +52,7 @@ impl Default for DepthConfig {
             architecture: Architecture::default(),
             stage2_interval_ratio: 0.075,
             gn_steps: 1,
-            gn_max_step_intervals: 4.0,
+            gn_max_step_intervals: 1.0,
             gn_eps: 1e-6,
             num_views: 5,
             inverse_depth: false,
