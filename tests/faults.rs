@@ -23,6 +23,18 @@ fn reconstruct(root: &Path, out: &Path) -> Command {
     c
 }
 
+/// `msder fuse ROOT --depths RUN -o OUT`.
+fn fuse_command(root: &Path, run: &Path, out: &Path) -> Command {
+    let mut c = msder();
+    c.arg("fuse")
+        .arg(root)
+        .arg("--depths")
+        .arg(run)
+        .arg("-o")
+        .arg(out);
+    c
+}
+
 /// Every file under `dir` (relative path, bytes).
 fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     let mut out = Vec::new();
@@ -263,13 +275,7 @@ fn a_full_disk_stops_infer_fuse_and_score_keeping_earlier_output() {
 
     // fuse: an earlier cloud at the output path (of two views) stays whole when the new one does not fit.
     let fuse = |out: &Path, views: Option<&str>| {
-        let mut c = msder();
-        c.arg("fuse")
-            .arg(&root)
-            .arg("--depths")
-            .arg(&run)
-            .arg("-o")
-            .arg(out);
+        let mut c = fuse_command(&root, &run, out);
         if let Some(v) = views {
             c.args(["--views", v]);
         }
@@ -388,16 +394,7 @@ fn a_signal_during_fusion_or_scoring_ends_cleanly_and_the_rerun_is_identical() {
         msder::io::write_pfm(&run.join(format!("confidence/{v:08}.pfm")), &ones).unwrap();
     }
     let out = d.path().join("out");
-    let fuse = || {
-        let mut c = msder();
-        c.arg("fuse")
-            .arg(&root)
-            .arg("--depths")
-            .arg(&run)
-            .arg("-o")
-            .arg(out.join("fused.ply"));
-        c
-    };
+    let fuse = || fuse_command(&root, &run, &out.join("fused.ply"));
     let score = || {
         let mut c = msder();
         c.args(["score", "dtu", "--pred"])

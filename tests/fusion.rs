@@ -57,15 +57,45 @@ fn write_run(
     outliers
 }
 
-#[test]
-fn fusing_ground_truth_keeps_the_surface_accurately() {
-    let (dir, root, opts) = common::generated_scene(Preset::Dtu, 8, 31);
+/// A generated scene with its exact depth written as a run folder (`write_run`), loaded, and its view pairs.
+struct GtRun {
+    dir: tempfile::TempDir,
+    root: std::path::PathBuf,
+    opts: msder::synth::SynthOptions,
+    scene: Scene,
+    run: std::path::PathBuf,
+    pairs: Vec<msder::scene::ViewPairs>,
+}
+
+fn gt_run(preset: Preset, views: usize, seed: u64) -> GtRun {
+    let (dir, root, opts) = common::generated_scene(preset, views, seed);
     let scene = Scene::load(&root).unwrap();
     let run = dir.path().join("run");
     write_run(&root, &run, scene.len(), None);
     let pairs = select_views(&scene, &SelectConfig::default())
         .unwrap()
         .pairs;
+    GtRun {
+        dir,
+        root,
+        opts,
+        scene,
+        run,
+        pairs,
+    }
+}
+
+#[test]
+fn fusing_ground_truth_keeps_the_surface_accurately() {
+    let GtRun {
+        dir,
+        root,
+        opts,
+        scene,
+        run,
+        pairs,
+        ..
+    } = gt_run(Preset::Dtu, 8, 31);
     let fused = fuse(&scene, &pairs, &run, &FusionConfig::default(), None, &|| {}).unwrap();
     let cloud = &fused.cloud();
     assert!(cloud.len() > 50_000, "{} points", cloud.len());
@@ -222,13 +252,14 @@ fn geometric_filter_removes_outliers_and_keeps_inliers() {
 
 #[test]
 fn bad_input_and_empty_results() {
-    let (dir, root, _) = common::generated_scene(Preset::Ring, 5, 33);
-    let scene = Scene::load(&root).unwrap();
-    let run = dir.path().join("run");
-    write_run(&root, &run, scene.len(), None);
-    let pairs = select_views(&scene, &SelectConfig::default())
-        .unwrap()
-        .pairs;
+    let GtRun {
+        dir,
+        root,
+        scene,
+        run,
+        pairs,
+        ..
+    } = gt_run(Preset::Ring, 5, 33);
     // Missing map.
     std::fs::remove_file(run.join("depth/00000003.pfm")).unwrap();
     let e = fuse(&scene, &pairs, &run, &FusionConfig::default(), None, &|| {})
@@ -300,11 +331,16 @@ fn bad_input_and_empty_results() {
 /// objects; both are off by default.
 #[test]
 fn the_texture_and_halo_filters_drop_a_carried_in_backdrop_and_keep_the_objects() {
-    let (dir, root, opts) = common::generated_scene(Preset::DarkRing, 12, 34);
-    let scene = Scene::load(&root).unwrap();
+    // The folder lives as long as `_dir`.
+    let GtRun {
+        dir: _dir,
+        opts,
+        scene,
+        run,
+        pairs,
+        ..
+    } = gt_run(Preset::DarkRing, 12, 34);
     let synth = SynthScene::build(&opts).unwrap();
-    let run = dir.path().join("run");
-    write_run(&root, &run, scene.len(), None);
     let (mut backdrop_pixels, mut halo_pixels) = (0, 0);
     for v in 0..scene.len() {
         let p = run.join(format!("depth/{v:08}.pfm"));
@@ -342,9 +378,6 @@ fn the_texture_and_halo_filters_drop_a_carried_in_backdrop_and_keep_the_objects(
         backdrop_pixels > 10_000 && halo_pixels > 1_000,
         "{backdrop_pixels} {halo_pixels}"
     );
-    let pairs = select_views(&scene, &SelectConfig::default())
-        .unwrap()
-        .pairs;
     let shares = |cfg: &FusionConfig| {
         let cloud = fuse(&scene, &pairs, &run, cfg, None, &|| {})
             .unwrap()
@@ -398,13 +431,14 @@ fn the_texture_and_halo_filters_drop_a_carried_in_backdrop_and_keep_the_objects(
 /// view's image is one flat grey, 30 levels from every other view's, no source agrees and nothing is kept.
 #[test]
 fn the_colour_check_counts_only_sources_that_agree_in_colour() {
-    let (dir, root, _) = common::generated_scene(Preset::Ring, 8, 35);
-    let scene = Scene::load(&root).unwrap();
-    let run = dir.path().join("run");
-    write_run(&root, &run, scene.len(), None);
-    let pairs = select_views(&scene, &SelectConfig::default())
-        .unwrap()
-        .pairs;
+    let GtRun {
+        dir,
+        root,
+        scene,
+        run,
+        pairs,
+        ..
+    } = gt_run(Preset::Ring, 8, 35);
     let colour = FusionConfig {
         colour_tolerance: 20.0,
         colour_ratio: 0.0,
