@@ -452,7 +452,7 @@ fn a_signal_during_fusion_or_scoring_ends_cleanly_and_the_rerun_is_identical() {
                     "{name}: the earlier score is untouched"
                 );
             }
-            let left: Vec<_> = std::fs::read_dir(&out.join("score"))
+            let left: Vec<_> = std::fs::read_dir(out.join("score"))
                 .map(|r| r.filter_map(|e| e.ok()).map(|e| e.file_name()).collect())
                 .unwrap_or_default();
             assert!(
