@@ -347,7 +347,7 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
 
 /// Refuses element counts the file cannot hold before anything is read for them: each record takes at least its
 /// scalars' and list counts' bytes (binary) or two characters per property (ASCII), and at least one byte. ply-rs-bw
-/// caps what it reserves, but it would still loop over an element of no properties claiming 9 billion records
+/// caps what it reserves, but it would still loop over an element of no properties claiming 89 billion records
 /// (found by fuzzing: an allocation blow-up).
 fn check_element_counts(path: &Path, header: &ply_rs_bw::ply::Header) -> Result<()> {
     use ply_rs_bw::ply::{Encoding, ScalarType};
