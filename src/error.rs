@@ -126,6 +126,9 @@ pub fn remove_stale_temporaries(dir: &Path) -> usize {
     removed
 }
 
+/// Held while staged files are renamed into place; the signal handler takes it before it ends the process.
+pub static COMMITTING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Several files written as one: each is written (atomically) into a hidden staging folder inside the output
 /// folder, and `commit` renames them all into place only when every one is whole. A run that fails half-way (a
 /// full disk) or is interrupted leaves the earlier files of the output folder as they were, not a mix of old and new.
@@ -173,7 +176,9 @@ impl StagedFiles {
     }
 
     /// Renames every staged file into the output folder (renames need no space), then removes the staging folder.
+    /// A Ctrl-C / SIGTERM waits for the renames to finish (`COMMITTING`), so they land all or none.
     pub fn commit(self) -> Result<()> {
+        let _whole = COMMITTING.lock().unwrap_or_else(|e| e.into_inner());
         let entries = std::fs::read_dir(&self.staging).map_err(|e| Error::io(&self.staging, e))?;
         let mut names: Vec<_> = entries
             .filter_map(|e| e.ok())

@@ -18,6 +18,10 @@ fn main() {
     // Ctrl-C and SIGTERM end a run cleanly: the temporary files being written are removed (finished outputs are
     // whole, being renamed into place), and the same command resumes as after a kill -9.
     let _ = ctrlc::set_handler(|| {
+        // Not in the middle of renaming a staged output into place (held until the process ends).
+        let _whole = msder::error::COMMITTING
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         let n = msder::error::remove_temporaries();
         eprintln!(
             "interrupted: stopped{}; finished outputs are kept, run the same command again to resume",

@@ -419,12 +419,14 @@ fn a_signal_during_fusion_or_scoring_ends_cleanly_and_the_rerun_is_identical() {
         .collect();
     std::fs::remove_dir_all(&out).unwrap();
     for (signal, name) in [(libc::SIGINT, "SIGINT"), (libc::SIGTERM, "SIGTERM")] {
-        // Fusion: nothing at the output path, no temporary; the rerun writes the same cloud.
+        // Fusion: no temporary, and no cloud unless it is whole (the signal may land after its rename); the rerun
+        // writes the same cloud.
         if let Some(err) = interrupt(fuse, signal, fuse_time / 2) {
             assert!(err.contains("interrupted"), "{name}: {err}");
             assert!(
-                !out.join("fused.ply").exists(),
-                "{name}: no cloud from a stopped fusion"
+                !out.join("fused.ply").exists()
+                    || std::fs::read(out.join("fused.ply")).unwrap() == expected_cloud,
+                "{name}: a stopped fusion leaves no cloud or a whole one"
             );
             assert!(
                 !out.is_dir() || temporaries(&out).is_empty(),
@@ -439,19 +441,23 @@ fn a_signal_during_fusion_or_scoring_ends_cleanly_and_the_rerun_is_identical() {
             std::fs::read(out.join("fused.ply")).unwrap() == expected_cloud,
             "{name}"
         );
-        // Scoring: an earlier score stays as it was, and no staging folder is left.
-        let before = out
-            .join("score")
-            .is_dir()
-            .then(|| snapshot(&out.join("score")));
+        // Scoring: an earlier score of the same cloud stays whole (its files all old, or, where the signal landed
+        // after the commit, all new: the same clouds, and a scores.json that parses), and no staging folder is left.
+        common::run_ok(&mut score());
+        let clouds = |dir: &Path| -> Vec<_> {
+            snapshot(dir)
+                .into_iter()
+                .filter(|(p, _)| p != Path::new("scores.json"))
+                .collect()
+        };
+        let before = clouds(&out.join("score"));
         if let Some(err) = interrupt(score, signal, score_time / 2) {
             assert!(err.contains("interrupted"), "{name}: {err}");
-            if let Some(before) = before {
-                assert!(
-                    snapshot(&out.join("score")) == before,
-                    "{name}: the earlier score is untouched"
-                );
-            }
+            assert!(
+                clouds(&out.join("score")) == before,
+                "{name}: the earlier score is whole"
+            );
+            common::read_json(&out.join("score/scores.json"));
             let left: Vec<_> = std::fs::read_dir(out.join("score"))
                 .map(|r| r.filter_map(|e| e.ok()).map(|e| e.file_name()).collect())
                 .unwrap_or_default();
