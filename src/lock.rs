@@ -24,6 +24,17 @@ pub enum Access {
     Shared,
 }
 
+impl Access {
+    /// Shared for a shard (a `--views` part of a run), exclusive otherwise.
+    pub fn for_shard(shard: bool) -> Self {
+        if shard {
+            Access::Shared
+        } else {
+            Access::Exclusive
+        }
+    }
+}
+
 const NAME: &str = ".msder.lock";
 
 /// Takes the lock of `dir` (created if needed) for `what` (a short description of this run, shown to a refused one).

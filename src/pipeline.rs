@@ -184,11 +184,7 @@ pub fn reconstruct(
     let shard = opts.views.is_some() || opts.stage == Stage::Depth;
     let _lock = crate::lock::lock_folder(
         &opts.out,
-        if shard {
-            crate::lock::Access::Shared
-        } else {
-            crate::lock::Access::Exclusive
-        },
+        crate::lock::Access::for_shard(shard),
         &format!(
             "msder reconstruct {} -o {}",
             opts.scene.display(),

@@ -59,11 +59,7 @@ pub fn run(args: FuseArgs) -> Result<()> {
     // Fusion reads the views' maps: no run may be writing them meanwhile (parts of a split fusion share the folder).
     let _lock = msder::lock::lock_folder(
         &depths,
-        if views.is_some() {
-            msder::lock::Access::Shared
-        } else {
-            msder::lock::Access::Exclusive
-        },
+        msder::lock::Access::for_shard(views.is_some()),
         &format!(
             "msder fuse {} --depths {}",
             scene.display(),

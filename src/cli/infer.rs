@@ -90,11 +90,7 @@ pub fn run(args: InferArgs) -> Result<()> {
     let range = parse_views(views.as_deref(), loaded.len())?;
     let _lock = msder::lock::lock_folder(
         &out,
-        if views.is_some() {
-            msder::lock::Access::Shared
-        } else {
-            msder::lock::Access::Exclusive
-        },
+        msder::lock::Access::for_shard(views.is_some()),
         &format!("msder infer {} -o {}", scene.display(), out.display()),
     )?;
     let device = candle_core::Device::Cpu;

@@ -670,17 +670,20 @@ impl<'a> ViewCheck<'a> {
         }
         let w = self.reference.depth.width;
         let rgb = self.reference.image.as_raw();
-        let grey = |r: u8, g: u8, b: u8| (r as f32 + g as f32 + b as f32) * (1.0 / 3.0);
-        for k in 0..self.sources.len() {
-            for ty in 0..tile.th {
-                for tx in 0..tile.tw {
-                    let (t, i) = tile.index(tx, ty, w);
-                    if !active[t] {
-                        continue;
-                    }
+        for ty in 0..tile.th {
+            for tx in 0..tile.tw {
+                let (t, i) = tile.index(tx, ty, w);
+                if !active[t] {
+                    continue;
+                }
+                let a = super::texture::grey_level(rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]);
+                for k in 0..self.sources.len() {
                     let j = k * TILE + t;
-                    let a = grey(rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]);
-                    let b = grey(trips.rgb[0][j], trips.rgb[1][j], trips.rgb[2][j]);
+                    let b = super::texture::grey_level(
+                        trips.rgb[0][j],
+                        trips.rgb[1][j],
+                        trips.rgb[2][j],
+                    );
                     if (a - b).abs() > tol + ratio * a.max(b) {
                         trips.pix2[j] = f32::INFINITY;
                     }

@@ -9,11 +9,15 @@ use rayon::prelude::*;
 /// heavily compressed photos estimate below it.
 pub const NOISE_FLOOR: f32 = 0.5;
 
-/// Grey levels (0-255, the mean of R, G, B) of an RGB image.
+/// The grey level (0-255) of a colour: the mean of R, G and B.
+#[inline(always)]
+pub fn grey_level(r: u8, g: u8, b: u8) -> f32 {
+    (r as f32 + g as f32 + b as f32) / 3.0
+}
+
+/// Grey levels of an RGB image.
 pub fn grey(img: &image::RgbImage) -> Vec<f32> {
-    img.pixels()
-        .map(|p| (p[0] as f32 + p[1] as f32 + p[2] as f32) / 3.0)
-        .collect()
+    img.pixels().map(|p| grey_level(p[0], p[1], p[2])).collect()
 }
 
 /// The standard deviation of the image noise: the Laplacian difference mask of Immerkær (1996, "Fast noise

@@ -45,7 +45,7 @@ fn as_f64(data: &NumericData) -> Vec<f64> {
 
 fn open(path: &Path) -> Result<MatFile> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    check_matrix_dimensions(&bytes)
+    check_data_elements(&bytes)
         .map_err(|why| Error::format(path, format!("not a readable MATLAB v5 file: {why}")))?;
     // matfile 0.5 multiplies a matrix's dimensions unchecked (parse.rs:617); the check above refuses those files
     // first. Any other panic inside the parser is this file's fault too: an error, not a crash.
@@ -67,7 +67,7 @@ fn open(path: &Path) -> Result<MatFile> {
 /// the matrix element holds (every stored value takes at least one byte). matfile 0.5 trusts both: fuzzing found
 /// files where it overflowed (the dimension product, and rounding a size near 4 GB up to 8 bytes). Written by hand:
 /// no other crate reads this format.
-fn check_matrix_dimensions(bytes: &[u8]) -> std::result::Result<(), String> {
+fn check_data_elements(bytes: &[u8]) -> std::result::Result<(), String> {
     const HEADER: usize = 128;
     if bytes.len() < HEADER {
         return Err(format!(
@@ -278,29 +278,29 @@ mod tests {
         let p = dir.path().join("Plane1.mat");
         std::fs::write(&p, mat_file(&[4, 1], &[0.0, 0.0, 1.0, -1.0])).unwrap();
         assert_eq!(read_plane(&p).unwrap(), [0.0, 0.0, 1.0, -1.0]);
-        assert!(check_matrix_dimensions(&mat_file(&[4, 1], &[0.0; 4])).is_ok());
+        assert!(check_data_elements(&mat_file(&[4, 1], &[0.0; 4])).is_ok());
         // Dimensions whose product overflows i32 (what matfile would multiply unchecked).
         let overflow = mat_file(&[65536, 65536, 4], &[0.0; 4]);
-        let e = check_matrix_dimensions(&overflow).unwrap_err();
+        let e = check_data_elements(&overflow).unwrap_err();
         assert!(e.contains("2^31"), "{e}");
         std::fs::write(&p, &overflow).unwrap();
         let e = read_plane(&p).unwrap_err().to_string();
         assert!(e.contains("Plane1.mat") && e.contains("2^31"), "{e}");
         // More values claimed than the element has bytes for, and a negative dimension.
-        let e = check_matrix_dimensions(&mat_file(&[1000, 1000], &[0.0; 4])).unwrap_err();
+        let e = check_data_elements(&mat_file(&[1000, 1000], &[0.0; 4])).unwrap_err();
         assert!(e.contains("claims 1000000 values"), "{e}");
-        let e = check_matrix_dimensions(&mat_file(&[-1, 4], &[0.0; 4])).unwrap_err();
+        let e = check_data_elements(&mat_file(&[-1, 4], &[0.0; 4])).unwrap_err();
         assert!(e.contains("negative"), "{e}");
         // An element whose size runs past the end of the file.
         let mut cut = mat_file(&[4, 1], &[0.0; 4]);
         cut.truncate(cut.len() - 8);
-        let e = check_matrix_dimensions(&cut).unwrap_err();
+        let e = check_data_elements(&cut).unwrap_err();
         assert!(e.contains("claims 88 bytes where 80 remain"), "{e}");
         // A sub-element (the name) claiming nearly 4 GB, which matfile would round up to 8 bytes and overflow.
         let mut huge = mat_file(&[4, 1], &[0.0; 4]);
         let name_size = 128 + 8 + 16 + 16 + 4;
         huge[name_size..name_size + 4].copy_from_slice(&0xffff_fffau32.to_le_bytes());
-        let e = check_matrix_dimensions(&huge).unwrap_err();
+        let e = check_data_elements(&huge).unwrap_err();
         assert!(e.contains("claims 4294967290 bytes"), "{e}");
     }
 }
