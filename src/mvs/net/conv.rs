@@ -7,6 +7,7 @@
 //! `set_stock_conv(true)` (or `MSDER_STOCK_CONV=1`) switches the network back to candle's conv2d, for checking and
 //! for devices other than the CPU.
 
+use super::with_host_values;
 use candle_core::{CpuStorage, CustomOp2, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
@@ -653,6 +654,115 @@ impl Conv2d {
     }
 }
 
+/// A 3x3 kernel's taps folded for one output phase of a 2x nearest upsampling: output row 2i + a reads upsampled
+/// rows 2i + a - 1 ..= 2i + a + 1, which are low-resolution rows i - 1 + a and i + a only (phase 0: taps 0 | 1 + 2;
+/// phase 1: taps 0 + 1 | 2). Returns the two folded weights of `taps`.
+fn fold_taps(taps: [f32; 3], phase: usize) -> [f32; 2] {
+    if phase == 0 {
+        [taps[0], taps[1] + taps[2]]
+    } else {
+        [taps[0] + taps[1], taps[2]]
+    }
+}
+
+/// The 2x2 kernels (4 O, C, 2, 2) that compute a 3x3 conv of a 2x nearest-upsampled input at the low resolution:
+/// kernel set 2a + b (O kernels) gives the output pixels (2i + a, 2j + b).
+fn phase_weights(w: &[f32], o: usize, c: usize) -> Vec<f32> {
+    let mut out = vec![0f32; 4 * o * c * 4];
+    for (a, b) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+        for oc in 0..o {
+            for ci in 0..c {
+                let k = &w[(oc * c + ci) * 9..(oc * c + ci + 1) * 9];
+                // Fold the columns of each kernel row, then the rows.
+                let rows: Vec<[f32; 2]> = (0..3)
+                    .map(|ky| fold_taps([k[ky * 3], k[ky * 3 + 1], k[ky * 3 + 2]], b))
+                    .collect();
+                let dst = &mut out[(((2 * a + b) * o + oc) * c + ci) * 4..][..4];
+                for dx in 0..2 {
+                    let [r0, r1] = fold_taps([rows[0][dx], rows[1][dx], rows[2][dx]], a);
+                    dst[dx] = r0;
+                    dst[2 + dx] = r1;
+                }
+            }
+        }
+    }
+    out
+}
+
+impl Conv2d {
+    /// `relu(conv(upsample_nearest2d(x, 2h, 2w))) + skip` for a 3x3, stride-1 conv with a bias, where `skip` is
+    /// (B, O, 2h, 2w). At inference it never builds the upsampled input: each of the four output phases is a 2x2
+    /// conv of `x` itself (folded weights, `phase_weights`), all four in one gemm with 4 O outputs (4/9 of the
+    /// multiply-adds), and the bias, ReLU and skip are added as the phases are interleaved. The folded sums
+    /// reassociate the additions, so values differ from the plain ops by rounding only. Elsewhere (training, the
+    /// stock conv, other shapes) it runs the plain ops.
+    pub fn forward_upsampled_relu_add(&self, x: &Tensor, skip: &Tensor) -> Result<Tensor> {
+        let (b, c, hl, wl) = x.dims4()?;
+        let (sb, o, h, w) = skip.dims4()?;
+        let (wo, wc, k, _) = self.weight.dims4()?;
+        let fast = self.bias.is_some()
+            && k == 3
+            && self.stride == 1
+            && self.padding == 1
+            && (sb, wo, wc) == (b, o, c)
+            && (h, w) == (2 * hl, 2 * wl)
+            && !stock_conv()
+            && x.device().is_cpu()
+            && !x.track_op()
+            && !skip.track_op()
+            && !self.weight.track_op()
+            && !self.bias.as_ref().is_some_and(|b| b.track_op());
+        if !fast {
+            return self.forward_relu(&x.upsample_nearest2d(h, w)?)? + skip;
+        }
+        let bias = self
+            .bias
+            .as_ref()
+            .expect("checked above")
+            .to_vec1::<f32>()?;
+        let folded = with_host_values(&self.weight, |wv| phase_weights(wv, o, c))?;
+        let folded = Tensor::from_vec(folded, (4 * o, c, 2, 2), x.device())?;
+        let geometry = TiledConv {
+            k: 2,
+            stride: 1,
+            padding: 1,
+        };
+        count_flops(x, &folded, 1, 1)?;
+        // phases (B, 4 O, h + 1, w + 1): phase 2a + b's output (i, j) is at (i + a, j + b).
+        let phases = x.contiguous()?.apply_op2(&folded, geometry)?;
+        let (hp, wp) = (hl + 1, wl + 1);
+        let mut y = vec![0f32; b * o * h * w];
+        with_host_values(&phases, |ph| {
+            with_host_values(&skip.contiguous()?, |sk| {
+                y.par_chunks_mut(w)
+                    .zip(sk.par_chunks(w))
+                    .enumerate()
+                    .for_each(|(row, (dst, skip_row))| {
+                        let (plane, oy) = (row / h, row % h);
+                        let (bi, oc) = (plane / o, plane % o);
+                        let (i, a) = (oy / 2, oy % 2);
+                        let phase_row = |pb: usize| {
+                            let p = (bi * 4 * o + (2 * a + pb) * o + oc) * hp + i + a;
+                            &ph[p * wp..(p + 1) * wp]
+                        };
+                        let (even, odd) = (&phase_row(0)[..wl], &phase_row(1)[1..]);
+                        let bo = bias[oc];
+                        for (j, (d, s)) in dst
+                            .chunks_exact_mut(2)
+                            .zip(skip_row.chunks_exact(2))
+                            .enumerate()
+                        {
+                            d[0] = (even[j] + bo).max(0.0) + s[0];
+                            d[1] = (odd[j] + bo).max(0.0) + s[1];
+                        }
+                    });
+                Ok::<(), candle_core::Error>(())
+            })?
+        })??;
+        Tensor::from_vec(y, (b, o, h, w), x.device())
+    }
+}
+
 impl Module for Conv2d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         count_flops(x, &self.weight, self.stride, self.padding)?;
@@ -741,6 +851,54 @@ mod tests {
                 bits(&conv.forward_relu(&x).unwrap()),
                 bits(&plain.relu().unwrap()),
                 "bias + relu, {b}x{c}x{h}x{w} k{k} s{stride}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_upsampled_conv_equals_upsampling_then_convolving() {
+        let dev = Device::Cpu;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // (batch, in, out, low-resolution height, width): one tile and several, odd low-resolution sizes, 1x1.
+        for (b, c, o, hl, wl) in [
+            (1, 16, 8, 4, 5),
+            (3, 16, 8, 64, 80),
+            (2, 5, 3, 33, 7),
+            (1, 2, 1, 1, 1),
+        ] {
+            let x = Tensor::from_vec(rand_vec(b * c * hl * wl, &mut rng), (b, c, hl, wl), &dev)
+                .unwrap();
+            let skip = Tensor::from_vec(
+                rand_vec(b * o * 4 * hl * wl, &mut rng),
+                (b, o, 2 * hl, 2 * wl),
+                &dev,
+            )
+            .unwrap();
+            let wt = Tensor::from_vec(rand_vec(o * c * 9, &mut rng), (o, c, 3, 3), &dev).unwrap();
+            let bias = Tensor::from_vec(rand_vec(o, &mut rng), o, &dev).unwrap();
+            let conv = Conv2d::new(wt, Some(bias), 1, 1);
+            let fast = conv.forward_upsampled_relu_add(&x, &skip).unwrap();
+            let plain = (conv
+                .stock
+                .forward(&x.upsample_nearest2d(2 * hl, 2 * wl).unwrap())
+                .unwrap()
+                .relu()
+                .unwrap()
+                + &skip)
+                .unwrap();
+            assert_eq!(fast.dims(), plain.dims());
+            let diff = (&fast - &plain)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            // Sums of up to 9 C products in another order: rounding only.
+            assert!(
+                diff < 2e-5 * c as f32,
+                "{b}x{c}x{hl}x{wl} -> {o}: differs by {diff}"
             );
         }
     }
