@@ -19,14 +19,17 @@ pub fn purge_freed_memory_at_once() {
     unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, 0) }
 }
 
-/// Inference allocates and frees the same multi-MB tensors plane chunk after plane chunk: with the default
-/// 10 ms purge delay mimalloc hands them back to the kernel between uses, and every reuse faults in fresh zeroed
-/// (huge) pages: `perf` put 12% of `bench infer` at 640x512 in the kernel's `clear_page_erms`. A delay longer
-/// than a chunk keeps them for the next one. Measured on dtu_scan65 (1600x1200, 5 views, one run each): never
-/// purging 19.7 s/view and 1.92 GB peak, 1000 ms 18.8 s and 1.68 GB, 200 ms 24.0 s and 1.66 GB, 10 ms 25.6 s and
-/// 1.60 GB. Fusion turns purging back on (`purge_freed_memory_at_once`).
+/// Inference allocates and frees the same multi-MB tensors plane chunk after plane chunk; freed memory must stay
+/// with the process for the next chunk, or every reuse faults in fresh zeroed (huge) pages. mimalloc v3 (which
+/// libmimalloc-sys 0.1.49 builds) keeps one purge deadline per arena, set by the first free after a purge and not
+/// moved by later ones, so with any finite delay it purges everything free at each deadline, memory freed a
+/// millisecond before included: with 1000 ms, `bench infer` at 640x512 x 3 views faulted in about 1 GB of huge pages
+/// in two views and `perf` put 45% of its samples in the kernel's `clear_page_erms` (this VM's page faults are
+/// slow). Inference therefore never purges: 540 page faults instead of ~23,000, 2.1-2.2 s per view instead of
+/// 2.4-3.1 (alternating runs), peak 386 MB instead of 328-345. Fusion turns purging back on
+/// (`purge_freed_memory_at_once`).
 pub fn keep_freed_memory() {
-    unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, 1000) }
+    unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
 }
 
 /// Turns transparent huge pages off for this process. mimalloc asks the kernel for huge pages
