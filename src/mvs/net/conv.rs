@@ -122,40 +122,57 @@ impl TiledConv {
             .into_par_iter()
             .for_each(|(bi, r0, r1)| {
                 let t = (r1 - r0) * wo;
-                with_scratch(ckk * t, 0, |cols, _| {
-                    self.build_cols(
+                if o == 1 && self.stride == 1 {
+                    // One output channel: a gemm with one column wastes most of its microkernel, so each output
+                    // row is accumulated directly, one shifted input row per tap.
+                    let rows = unsafe {
+                        std::slice::from_raw_parts_mut(yp.get().add(bi * hw + r0 * wo), t)
+                    };
+                    self.single_output_rows(
                         &x[bi * c * h * w..(bi + 1) * c * h * w],
-                        c,
-                        h,
-                        w,
-                        wo,
+                        wt,
+                        (c, h, w),
                         (r0, r1),
-                        cols,
+                        rows,
                     );
-                    // y[bi, o, r0*wo + i] (t x O) = cols^T (t x CKK) x W^T (CKK x O); tiles write disjoint pixels.
-                    unsafe {
-                        gemm::gemm(
-                            t,
-                            o,
-                            ckk,
-                            yp.get().add(bi * o * hw + r0 * wo),
-                            hw as isize,
-                            1,
-                            false,
-                            cols.as_ptr(),
-                            t as isize,
-                            1,
-                            wt.as_ptr(),
-                            ckk as isize,
-                            1,
-                            0.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::None,
+                } else {
+                    with_scratch(ckk * t, 0, |cols, _| {
+                        self.build_cols(
+                            &x[bi * c * h * w..(bi + 1) * c * h * w],
+                            c,
+                            h,
+                            w,
+                            wo,
+                            (r0, r1),
+                            cols,
                         );
-                    }
+                        // y[bi, o, r0*wo + i] (t x O) = cols^T (t x CKK) x W^T (CKK x O); tiles write disjoint pixels.
+                        unsafe {
+                            gemm::gemm(
+                                t,
+                                o,
+                                ckk,
+                                yp.get().add(bi * o * hw + r0 * wo),
+                                hw as isize,
+                                1,
+                                false,
+                                cols.as_ptr(),
+                                t as isize,
+                                1,
+                                wt.as_ptr(),
+                                ckk as isize,
+                                1,
+                                0.0,
+                                1.0,
+                                false,
+                                false,
+                                false,
+                                gemm::Parallelism::None,
+                            );
+                        }
+                    });
+                }
+                {
                     if let Some((bias, relu)) = epilogue {
                         // Bias (and ReLU) on the tile while it is in cache: the same `y + b` and `max(0)` as
                         // candle's broadcast_add and relu, without a pass over the whole output for each.
@@ -174,9 +191,77 @@ impl TiledConv {
                             }
                         }
                     }
-                })
+                }
             });
         y
+    }
+
+    /// Output rows `rows` of a one-channel, stride-1 convolution of one image `x` (C, H, W) with weight `wt`
+    /// (1, C, k, k), written to `out` (rows x Wo): per output row, each tap adds its weight times the shifted
+    /// input row (vectorised; the same additions in the same order with or without AVX2).
+    fn single_output_rows(
+        &self,
+        x: &[f32],
+        wt: &[f32],
+        (c, h, w): (usize, usize, usize),
+        rows: (usize, usize),
+        out: &mut [f32],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present (checked above).
+            return unsafe { self.single_output_rows_avx2(x, wt, (c, h, w), rows, out) };
+        }
+        self.single_output_rows_body(x, wt, (c, h, w), rows, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn single_output_rows_avx2(
+        &self,
+        x: &[f32],
+        wt: &[f32],
+        dims: (usize, usize, usize),
+        rows: (usize, usize),
+        out: &mut [f32],
+    ) {
+        self.single_output_rows_body(x, wt, dims, rows, out)
+    }
+
+    #[inline(always)]
+    fn single_output_rows_body(
+        &self,
+        x: &[f32],
+        wt: &[f32],
+        (c, h, w): (usize, usize, usize),
+        rows: (usize, usize),
+        out: &mut [f32],
+    ) {
+        let (k, p) = (self.k, self.padding as i64);
+        let wo = self.out_size(h, w).1;
+        for (oy, dst) in (rows.0..rows.1).zip(out.chunks_exact_mut(wo)) {
+            dst.fill(0.0);
+            for ci in 0..c {
+                for ky in 0..k {
+                    let iy = oy as i64 + ky as i64 - p;
+                    if iy < 0 || iy >= h as i64 {
+                        continue;
+                    }
+                    let src = &x[(ci * h + iy as usize) * w..(ci * h + iy as usize + 1) * w];
+                    for kx in 0..k {
+                        let (x0, x1) = self.valid_cols(kx, w, wo);
+                        if x1 <= x0 {
+                            continue;
+                        }
+                        let wv = wt[(ci * k + ky) * k + kx];
+                        let off = (x0 as i64 + kx as i64 - p) as usize;
+                        for (d, v) in dst[x0..x1].iter_mut().zip(&src[off..off + (x1 - x0)]) {
+                            *d += wv * v;
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// Output rows per tile: about TILE_COL_FLOATS / ckk pixels, and at least enough rows that tiles two apart never touch
@@ -806,6 +891,9 @@ mod tests {
         // The generic strided path (the network uses strides 1 and 2 only).
         (1, 2, 3, 10, 13, 3, 3),
         (1, 2, 3, 9, 700, 3, 1),
+        // One output channel (the direct path), 3x3 over several tiles and 1x1.
+        (2, 8, 1, 50, 90, 3, 1),
+        (1, 3, 1, 9, 7, 1, 1),
     ];
 
     #[test]
