@@ -219,13 +219,36 @@ pub fn variance_host(
     let mut out = vec![0f32; d * c * hw];
     let dst = SharedMut(out.as_mut_ptr());
     let args = (fr, fs_hwc, hyp, warps, (h, w));
-    (0..d * h).into_par_iter().for_each(|t| match c {
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::arch::is_x86_feature_detected!("avx2");
+    (0..d * h).into_par_iter().for_each(|t| {
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: this CPU has AVX2.
+            return unsafe { variance_row_any_avx2(c, args, t, dst) };
+        }
+        variance_row_any(c, args, t, dst)
+    });
+    out
+}
+
+/// `variance_row` for `c` channels, with per-pixel accumulators sized for the network's channel counts.
+#[inline(always)]
+fn variance_row_any(c: usize, args: VarianceArgs, t: usize, dst: SharedMut) {
+    match c {
         8 => variance_row::<8>(8, args, t, dst),
         16 => variance_row::<16>(16, args, t, dst),
         32 => variance_row::<32>(32, args, t, dst),
         _ => variance_row::<MAX_COST_CHANNELS>(c, args, t, dst),
-    });
-    out
+    }
+}
+
+/// `variance_row_any` compiled for AVX2: a pixel's 8 channels are one 256-bit vector. Rust never fuses a
+/// multiply and an add on its own, so the results are the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn variance_row_any_avx2(c: usize, args: VarianceArgs, t: usize, dst: SharedMut) {
+    variance_row_any(c, args, t, dst)
 }
 
 /// Feature channels the variance cost takes (`DepthConfig::validate` holds the architecture to it).
