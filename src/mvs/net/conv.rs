@@ -128,13 +128,8 @@ impl TiledConv {
                     let rows = unsafe {
                         std::slice::from_raw_parts_mut(yp.get().add(bi * hw + r0 * wo), t)
                     };
-                    self.single_output_rows(
-                        &x[bi * c * h * w..(bi + 1) * c * h * w],
-                        wt,
-                        (c, h, w),
-                        (r0, r1),
-                        rows,
-                    );
+                    let image = &x[bi * c * h * w..(bi + 1) * c * h * w];
+                    self.single_output_rows((image, wt, (c, h, w), (r0, r1)), rows);
                 } else {
                     with_scratch(ckk * t, 0, |cols, _| {
                         self.build_cols(
@@ -199,44 +194,23 @@ impl TiledConv {
     /// Output rows `rows` of a one-channel, stride-1 convolution of one image `x` (C, H, W) with weight `wt`
     /// (1, C, k, k), written to `out` (rows x Wo): per output row, each tap adds its weight times the shifted
     /// input row (vectorised; the same additions in the same order with or without AVX2).
-    fn single_output_rows(
-        &self,
-        x: &[f32],
-        wt: &[f32],
-        (c, h, w): (usize, usize, usize),
-        rows: (usize, usize),
-        out: &mut [f32],
-    ) {
+    fn single_output_rows(&self, args: SingleOutputArgs, out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: AVX2 is present (checked above).
-            return unsafe { self.single_output_rows_avx2(x, wt, (c, h, w), rows, out) };
+            return unsafe { self.single_output_rows_avx2(args, out) };
         }
-        self.single_output_rows_body(x, wt, (c, h, w), rows, out)
+        self.single_output_rows_body(args, out)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn single_output_rows_avx2(
-        &self,
-        x: &[f32],
-        wt: &[f32],
-        dims: (usize, usize, usize),
-        rows: (usize, usize),
-        out: &mut [f32],
-    ) {
-        self.single_output_rows_body(x, wt, dims, rows, out)
+    unsafe fn single_output_rows_avx2(&self, args: SingleOutputArgs, out: &mut [f32]) {
+        self.single_output_rows_body(args, out)
     }
 
     #[inline(always)]
-    fn single_output_rows_body(
-        &self,
-        x: &[f32],
-        wt: &[f32],
-        (c, h, w): (usize, usize, usize),
-        rows: (usize, usize),
-        out: &mut [f32],
-    ) {
+    fn single_output_rows_body(&self, (x, wt, (c, h, w), rows): SingleOutputArgs, out: &mut [f32]) {
         let (k, p) = (self.k, self.padding as i64);
         let wo = self.out_size(h, w).1;
         for (oy, dst) in (rows.0..rows.1).zip(out.chunks_exact_mut(wo)) {
@@ -436,6 +410,10 @@ impl TiledConv {
             .collect()
     }
 }
+
+/// `TiledConv::single_output_rows`'s input: one image (C, H, W), the weight (1, C, k, k), (C, H, W), and the
+/// output rows.
+type SingleOutputArgs<'a> = (&'a [f32], &'a [f32], (usize, usize, usize), (usize, usize));
 
 thread_local! {
     /// Per-thread column buffers, kept between calls: fresh ones per tile would be zeroed (memset) every time, and
@@ -873,6 +851,17 @@ mod tests {
     use candle_core::{Device, Var};
     use rand::{Rng, SeedableRng};
 
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     fn rand_vec(n: usize, rng: &mut impl Rng) -> Vec<f32> {
         (0..n).map(|_| rng.random_range(-1.0..1.0)).collect()
     }
@@ -975,14 +964,7 @@ mod tests {
                 + &skip)
                 .unwrap();
             assert_eq!(fast.dims(), plain.dims());
-            let diff = (&fast - &plain)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = max_abs_diff(&fast, &plain);
             // Sums of up to 9 C products in another order: rounding only.
             assert!(
                 diff < 2e-5 * c as f32,
@@ -1010,14 +992,7 @@ mod tests {
             assert_eq!(ours.dims(), stock.dims());
             let probe =
                 Tensor::from_vec(rand_vec(ours.elem_count(), &mut rng), ours.dims(), &dev).unwrap();
-            let diff = (&ours - &stock)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = max_abs_diff(&ours, &stock);
             assert!(diff < 1e-5, "forward differs by {diff}");
             let go = ours
                 .mul(&probe)
