@@ -179,10 +179,13 @@ fn bench_infer_counts_conv_arithmetic_in_proportion_to_pixels_and_views() {
     for part in ["features", "regularize_stage1", "regularize_stage2"] {
         let g = gflop(&small, part);
         assert!(g > 0.0, "{part}: {small}");
-        // Every conv's output is a fixed fraction of the image (sizes are multiples of 8).
+        // Every conv's output is a fixed fraction of the image (sizes are multiples of 8), except that the
+        // regularisers' folded upsampling conv computes a (h + 1) x (w + 1) grid at half resolution: at these
+        // tiny sizes (16x12 and 32x24 there) that border is 1% of the ratio.
         let r = gflop(&large, part) / g;
+        let tolerance = if part == "features" { 1e-9 } else { 0.06 };
         assert!(
-            (r - 4.0).abs() < 1e-9,
+            (r - 4.0).abs() < tolerance,
             "{part}: 4x the pixels gave {r}x the arithmetic"
         );
     }
