@@ -125,6 +125,7 @@ impl TiledConv {
                 if o == 1 && self.stride == 1 {
                     // One output channel: a gemm with one column wastes most of its microkernel, so each output
                     // row is accumulated directly, one shifted input row per tap.
+                    // SAFETY: tiles write disjoint rows of `y`.
                     let rows = unsafe {
                         std::slice::from_raw_parts_mut(yp.get().add(bi * hw + r0 * wo), t)
                     };
@@ -167,22 +168,20 @@ impl TiledConv {
                         }
                     });
                 }
-                {
-                    if let Some((bias, relu)) = epilogue {
-                        // Bias (and ReLU) on the tile while it is in cache: the same `y + b` and `max(0)` as
-                        // candle's broadcast_add and relu, without a pass over the whole output for each.
-                        for (oc, &bo) in bias.iter().enumerate() {
-                            let row = unsafe {
-                                std::slice::from_raw_parts_mut(
-                                    yp.get().add(bi * o * hw + oc * hw + r0 * wo),
-                                    t,
-                                )
-                            };
-                            for v in row.iter_mut() {
-                                *v += bo;
-                                if relu {
-                                    *v = v.max(0f32);
-                                }
+                if let Some((bias, relu)) = epilogue {
+                    // Bias (and ReLU) on the tile while it is in cache: the same `y + b` and `max(0)` as
+                    // candle's broadcast_add and relu, without a pass over the whole output for each.
+                    for (oc, &bo) in bias.iter().enumerate() {
+                        let row = unsafe {
+                            std::slice::from_raw_parts_mut(
+                                yp.get().add(bi * o * hw + oc * hw + r0 * wo),
+                                t,
+                            )
+                        };
+                        for v in row.iter_mut() {
+                            *v += bo;
+                            if relu {
+                                *v = v.max(0f32);
                             }
                         }
                     }
