@@ -378,7 +378,9 @@ impl MsderNet {
         };
         // The census parts are done: the codes (0.23 GB at 1600x1200 x 5 views) go before the learned cost.
         drop(codes);
-        crate::alloc::release_free_memory_now();
+        if !train {
+            crate::alloc::release_free_memory_now();
+        }
         let hyps2 = Tensor::from_vec(hyp2, (d2, hh, ww), dev)?;
         let (prob, depth) = self.stage(
             &self.reg2,
