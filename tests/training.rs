@@ -247,6 +247,10 @@ fn folder_data_in_both_layouts_trains() {
             validation_samples: 1,
             texture_dirs: vec![],
             photo_share: 0.5,
+            unlabeled: vec![],
+            unlabeled_share: 0.5,
+            pseudo: Default::default(),
+            pseudo_rounds: 1,
             command: "test".into(),
         };
         let (err, _) = train(&opts, &cfg, |_, _, _, _| {}).unwrap();
@@ -284,6 +288,10 @@ fn resume_continues_from_the_checkpoint() {
         validation_samples: 1,
         texture_dirs: vec![],
         photo_share: 0.5,
+        unlabeled: vec![],
+        unlabeled_share: 0.5,
+        pseudo: Default::default(),
+        pseudo_rounds: 1,
         command: "test".into(),
     };
     train(&opts, &tiny(), |_, _, _, _| {}).unwrap();

@@ -2,6 +2,7 @@
 
 use super::common::{parse_size, progress_bar};
 use msder::config::PipelineConfig;
+use msder::mvs::train::unlabeled::PseudoLabelConfig;
 use msder::mvs::train::{train, TrainOptions};
 use msder::Result;
 use std::path::PathBuf;
@@ -49,6 +50,23 @@ pub struct TrainArgs {
     pub validation_samples: usize,
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// A real scene without ground truth (MVSNet or COLMAP layout) to train on with pseudo-labels (repeatable):
+    /// the pipeline's own depth where at least --pseudo-min-agree sources agree geometrically, weighted by its
+    /// confidence.
+    #[arg(long)]
+    pub unlabeled: Vec<PathBuf>,
+    /// Share of the samples drawn from the --unlabeled scenes.
+    #[arg(long, default_value_t = 0.5)]
+    pub unlabeled_share: f64,
+    /// Self-training rounds: the pseudo-labels are made again with the current weights at the start of each.
+    #[arg(long, default_value_t = 1)]
+    pub pseudo_rounds: usize,
+    /// Longer image side the pseudo-labels are made at (the windows the samples are cut from).
+    #[arg(long, default_value_t = 640)]
+    pub pseudo_max_dim: u32,
+    /// Sources that must agree (round trip < 1 px and < 1% depth) for a pixel to keep its pseudo-label.
+    #[arg(long, default_value_t = 2)]
+    pub pseudo_min_agree: usize,
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {
@@ -68,6 +86,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
         config,
         texture_dirs,
         photo_share,
+        unlabeled,
+        unlabeled_share,
+        pseudo_rounds,
+        pseudo_max_dim,
+        pseudo_min_agree,
     } = args;
     let cfg = PipelineConfig::load_or_default(config.as_deref())?;
     let opts = TrainOptions {
@@ -86,6 +109,14 @@ pub fn run(args: TrainArgs) -> Result<()> {
         lr,
         checkpoint_every: checkpoint_every.max(1),
         validation_samples,
+        unlabeled,
+        unlabeled_share,
+        pseudo: PseudoLabelConfig {
+            max_dim: pseudo_max_dim,
+            min_agree: pseudo_min_agree.max(1),
+            ..Default::default()
+        },
+        pseudo_rounds: pseudo_rounds.max(1),
         command: std::env::args().collect::<Vec<_>>().join(" "),
     };
     let bar = progress_bar((epochs * steps_per_epoch) as u64, "train");

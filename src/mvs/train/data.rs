@@ -20,6 +20,8 @@ pub struct Sample {
     pub batch: ViewBatch,
     /// Reference ground-truth depth, H*W, 0 = unknown.
     pub gt: Vec<f32>,
+    /// Per-pixel loss weights (pseudo-labels: their confidence); None = 1 wherever `gt` is known.
+    pub weight: Option<Vec<f32>>,
 }
 
 /// Builds a sample from a generated scene: a random preset and reference view, its nearest views as sources.
@@ -134,6 +136,7 @@ pub fn synthetic_sample_with(
             depth_max: hi * rng.random_range(1.02..1.1),
         },
         gt,
+        weight: None,
     })
 }
 
@@ -331,6 +334,7 @@ impl FolderData {
                 depth_max: hi * 1.05,
             },
             gt,
+            weight: None,
         })
     }
 }

@@ -71,14 +71,24 @@ pub fn sample_loss(
     let hi = s.batch.depth_max as f32;
     let in_range = |d: f32| if d >= lo && d <= hi { 1f32 } else { 0f32 };
     let gt = Tensor::from_vec(s.gt.clone(), (hh, ww), &dev)?;
+    let ones = vec![1f32; s.gt.len()];
+    let weight = s.weight.as_deref().unwrap_or(&ones);
     let mask = Tensor::from_vec(
-        s.gt.iter().map(|&d| in_range(d)).collect::<Vec<_>>(),
+        s.gt.iter()
+            .zip(weight)
+            .map(|(&d, &w)| in_range(d) * w)
+            .collect::<Vec<_>>(),
         (hh, ww),
         &dev,
     )?;
     let gt_q = downsample_gt(&s.gt, hh, ww);
+    // The weights' quarter-resolution mean; 0 where a central pixel has a weight of 0 (as for the depth).
+    let weight_q = downsample_gt(weight, hh, ww);
     let mask_q = Tensor::from_vec(
-        gt_q.iter().map(|&d| in_range(d)).collect::<Vec<_>>(),
+        gt_q.iter()
+            .zip(&weight_q)
+            .map(|(&d, &w)| in_range(d) * w)
+            .collect::<Vec<_>>(),
         (hh / 4, ww / 4),
         &dev,
     )?;

@@ -8,6 +8,7 @@
 pub mod data;
 pub mod loss;
 pub mod optim;
+pub mod unlabeled;
 
 pub use data::{synthetic_sample, synthetic_sample_with, Sample};
 pub use loss::{sample_loss, LossWeights};
@@ -19,7 +20,8 @@ use crate::error::{Error, Result};
 use crate::synth::PhotoBank;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use rand::SeedableRng;
+use crate::scene::{Scene, ViewPairs};
+use rand::{Rng, SeedableRng};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -45,6 +47,14 @@ pub struct TrainOptions {
     pub texture_dirs: Vec<PathBuf>,
     /// Share of the surfaces that take a photo texture when `texture_dirs` is given.
     pub photo_share: f64,
+    /// Real scenes without ground truth, trained on with pseudo-labels (`unlabeled`).
+    pub unlabeled: Vec<PathBuf>,
+    /// Share of the samples drawn from them.
+    pub unlabeled_share: f64,
+    /// How their pseudo-labels are made.
+    pub pseudo: unlabeled::PseudoLabelConfig,
+    /// Self-training rounds: the pseudo-labels are made again with the current weights at the start of each.
+    pub pseudo_rounds: usize,
     /// The command line, recorded in the model's metadata.
     pub command: String,
 }
@@ -71,6 +81,13 @@ pub fn validate(net: &MsderNet, cfg: &DepthConfig, samples: &[Sample]) -> Result
         }
     }
     Ok((err / n.max(1) as f64, within as f64 / n.max(1) as f64))
+}
+
+/// The run folder of unlabeled scene `k`'s pseudo-labels in self-training round `round`.
+pub fn pseudo_dir(out: &Path, round: usize, k: usize) -> PathBuf {
+    out.with_extension("pseudo")
+        .join(format!("round{round}"))
+        .join(format!("scene{k}"))
 }
 
 fn checkpoint_path(out: &Path) -> PathBuf {
@@ -107,6 +124,18 @@ pub fn train(
         return Err(Error::Config(
             "--texture-dir textures generated scenes: it needs --data synthetic".into(),
         ));
+    }
+    // Checked before any work: a folder that cannot be trained on is named at once.
+    let unlabeled_scenes: Vec<(Scene, Vec<ViewPairs>)> = opts
+        .unlabeled
+        .iter()
+        .map(|d| unlabeled::open_unlabeled(d))
+        .collect::<Result<_>>()?;
+    if !(0.0..=1.0).contains(&opts.unlabeled_share) {
+        return Err(Error::Config(format!(
+            "--unlabeled-share {}: a share between 0 and 1",
+            opts.unlabeled_share
+        )));
     }
     let photos = PhotoBank::load_dirs(&opts.texture_dirs)?;
     if let Some(bank) = &photos {
@@ -245,12 +274,47 @@ pub fn train(
     let mut recent = Vec::new();
     let mut history: Vec<(f64, f64, f64)> = Vec::new();
     let mut last = (f64::NAN, f64::NAN);
+    let rounds = opts.pseudo_rounds.max(1);
+    let round_len = total.div_ceil(rounds).max(1);
+    let mut pseudo: Option<(usize, Vec<unlabeled::PseudoScene>)> = None;
+    let mut unlabeled_rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+        opts.seed ^ 0x0a1b_e1ed ^ (start_step as u64).wrapping_mul(0x9e37_79b9),
+    );
     let mut sample_seed = opts
         .seed
         .wrapping_mul(1_000_003)
         .wrapping_add(start_step as u64);
     for step in start_step..total {
         let lr = learning_rate(opts.lr, step, total);
+        if !unlabeled_scenes.is_empty() && pseudo.as_ref().map(|p| p.0) != Some(step / round_len) {
+            let round = step / round_len;
+            let w = Weights::from_varmap(&cfg.architecture, &vm, HashMap::new());
+            let current = w.network(&device)?;
+            let mut scenes = Vec::with_capacity(unlabeled_scenes.len());
+            for (k, (scene, pairs)) in unlabeled_scenes.iter().enumerate() {
+                let cache = pseudo_dir(&opts.out, round, k);
+                let started = std::time::Instant::now();
+                let ps = unlabeled::pseudo_label_scene(
+                    scene,
+                    pairs,
+                    &current,
+                    cfg,
+                    &opts.pseudo,
+                    &cache,
+                    |_, _| {},
+                )?;
+                let shares: Vec<f64> = ps.views.iter().map(|v| v.labelled_share()).collect();
+                log::info!(
+                    "round {round}: pseudo-labels of {} in {:.0} s, {:.1}% of the pixels labelled",
+                    scene.root.display(),
+                    started.elapsed().as_secs_f64(),
+                    100.0 * shares.iter().sum::<f64>() / shares.len().max(1) as f64
+                );
+                scenes.push(ps);
+            }
+            pseudo = Some((round, scenes));
+        }
+        let use_unlabeled = pseudo.is_some() && unlabeled_rng.random_bool(opts.unlabeled_share);
         let mut failures = 0;
         let sample = loop {
             sample_seed = sample_seed.wrapping_add(1);
@@ -261,8 +325,18 @@ pub fn train(
                     opts.data
                 )));
             }
-            let s = match &folder {
-                None => synthetic_sample_with(
+            let s = match (&folder, &pseudo) {
+                (_, Some((_, scenes))) if use_unlabeled => {
+                    let k = unlabeled_rng.random_range(0..scenes.len());
+                    scenes[k].sample(
+                        &mut unlabeled_rng,
+                        opts.width,
+                        opts.height,
+                        opts.views,
+                        &device,
+                    )
+                }
+                (None, _) => synthetic_sample_with(
                     sample_seed,
                     opts.width,
                     opts.height,
@@ -271,7 +345,7 @@ pub fn train(
                     opts.photo_share,
                     &device,
                 ),
-                Some(f) => f.sample(&mut data_rng, opts.width, opts.height, opts.views, &device),
+                (Some(f), _) => f.sample(&mut data_rng, opts.width, opts.height, opts.views, &device),
             };
             if let Ok(s) = s {
                 break s;

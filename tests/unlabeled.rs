@@ -1,0 +1,180 @@
+//! Semi-supervised training on scenes without ground truth (`msder train --unlabeled`): pseudo-labels keep only
+//! geometrically consistent pixels (checked against a generated scene's exact depth), training uses and caches them,
+//! and folders that cannot be trained on are named.
+
+mod common;
+
+use msder::mvs::train::unlabeled::{open_unlabeled, pseudo_label_scene, PseudoLabelConfig};
+use msder::mvs::DepthConfig;
+use msder::synth::Preset;
+
+fn shipped_net() -> msder::mvs::MsderNet {
+    let (w, _, _) = msder::pipeline::ModelSource::Shipped.load().unwrap();
+    w.network(&candle_core::Device::Cpu).unwrap()
+}
+
+/// Relative errors of `depth` against GT where both are known.
+fn relative_errors(depth: &[f32], gt: &[f32]) -> Vec<f64> {
+    let mut e: Vec<f64> = depth
+        .iter()
+        .zip(gt)
+        .filter(|(d, g)| **d > 0.0 && **g > 0.0)
+        .map(|(d, g)| ((*d - *g) / *g).abs() as f64)
+        .collect();
+    e.sort_by(f64::total_cmp);
+    e
+}
+
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * q) as usize]
+}
+
+#[test]
+fn pseudo_labels_keep_only_consistent_pixels() {
+    let (_d, root, _) = common::generated_scene(Preset::Dtu, 6, 17);
+    let (scene, pairs) = open_unlabeled(&root).unwrap();
+    let cache = _d.path().join("pseudo");
+    let pl = PseudoLabelConfig {
+        max_dim: 320,
+        ..Default::default()
+    };
+    let net = shipped_net();
+    let cfg = DepthConfig::default();
+    let ps = pseudo_label_scene(&scene, &pairs, &net, &cfg, &pl, &cache, |_, _| {}).unwrap();
+    assert_eq!(ps.views.len(), 6);
+    let (mut all, mut kept, mut labelled, mut pixels) = (Vec::new(), Vec::new(), 0usize, 0usize);
+    for (v, pv) in ps.views.iter().enumerate() {
+        let gt = msder::io::read_pfm(&root.join(format!("gt_depth/{v:08}.pfm"))).unwrap();
+        assert_eq!((gt.width, gt.height), (320, 256));
+        let map = msder::io::read_pfm(&msder::mvs::infer::run_paths(&cache, v).depth).unwrap();
+        all.extend(relative_errors(&map.data, &gt.data));
+        kept.extend(relative_errors(&pv.depth, &gt.data));
+        labelled += pv.depth.iter().filter(|&&d| d > 0.0).count();
+        pixels += gt.data.iter().filter(|&&g| g > 0.0).count();
+        // Weights are the confidence where a label is kept, 0 elsewhere.
+        for (d, w) in pv.depth.iter().zip(&pv.weight) {
+            assert!((*d > 0.0 || *w == 0.0) && (0.0..=1.0).contains(w));
+        }
+    }
+    all.sort_by(f64::total_cmp);
+    kept.sort_by(f64::total_cmp);
+    let share = labelled as f64 / pixels as f64;
+    let over = |e: &[f64]| e.iter().filter(|&&x| x > 0.01).count() as f64 / e.len() as f64;
+    println!(
+        "labelled {:.1}% of the GT pixels; median rel. error all {:.4}% kept {:.4}%; p90 all {:.3}% kept {:.3}%; \
+         > 1%: all {:.1}% kept {:.1}%",
+        100.0 * share,
+        100.0 * quantile(&all, 0.5),
+        100.0 * quantile(&kept, 0.5),
+        100.0 * quantile(&all, 0.9),
+        100.0 * quantile(&kept, 0.9),
+        100.0 * over(&all),
+        100.0 * over(&kept)
+    );
+    assert!(share > 0.2, "only {:.1}% labelled", 100.0 * share);
+    // The check removes the wrong pixels: few kept labels are off by more than 1%, far fewer than in the maps.
+    assert!(over(&kept) < 0.05, "{:.1}% of the kept labels off by > 1%", 100.0 * over(&kept));
+    assert!(over(&kept) < 0.5 * over(&all));
+    assert!(quantile(&kept, 0.9) < quantile(&all, 0.9));
+    // The maps were cached: a second call reads them back and gives the same labels.
+    let again = pseudo_label_scene(&scene, &pairs, &net, &cfg, &pl, &cache, |_, _| {}).unwrap();
+    assert!(again.views.iter().zip(&ps.views).all(|(a, b)| a.depth == b.depth));
+}
+
+#[test]
+fn unlabeled_folders_that_cannot_be_trained_on_are_named() {
+    let d = tempfile::tempdir().unwrap();
+    let empty = d.path().join("not-a-scene");
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = open_unlabeled(&empty).err().unwrap().to_string();
+    assert!(e.contains("not-a-scene"), "{e}");
+    // A scene whose pair.txt gives no view a source.
+    let (_s, root, _) = common::generated_scene(Preset::Dtu, 3, 3);
+    let mut text = String::from("3\n");
+    for v in 0..3 {
+        text += &format!("{v}\n0\n");
+    }
+    std::fs::write(root.join("pair.txt"), text).unwrap();
+    let e = open_unlabeled(&root).err().unwrap().to_string();
+    assert!(
+        e.contains(&root.display().to_string()) && e.contains("no view has a usable source"),
+        "{e}"
+    );
+    // Through the CLI: a clear error and a non-zero exit.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_msder"))
+        .args(["train", "--epochs", "1", "--steps-per-epoch", "1", "--out"])
+        .arg(d.path().join("m.safetensors"))
+        .arg("--unlabeled")
+        .arg(&empty)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("not-a-scene") && !err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn training_with_unlabeled_scenes_uses_their_pseudo_labels_and_resumes() {
+    use msder::mvs::train::{pseudo_dir, train, TrainOptions};
+    use msder::mvs::Weights;
+    let (d, root, _) = common::generated_scene(Preset::Dtu, 5, 23);
+    // No ground truth beside it: it is an unlabeled scene.
+    std::fs::remove_dir_all(root.join("gt_depth")).unwrap();
+    let out = d.path().join("m.safetensors");
+    let mut opts = TrainOptions {
+        data: "synthetic".into(),
+        out: out.clone(),
+        resume: None,
+        init: None,
+        epochs: 1,
+        steps_per_epoch: 2,
+        width: 128,
+        height: 96,
+        views: 3,
+        seed: 4,
+        lr: 1e-4,
+        checkpoint_every: 2,
+        validation_samples: 1,
+        texture_dirs: vec![],
+        photo_share: 0.5,
+        unlabeled: vec![root.clone()],
+        unlabeled_share: 1.0,
+        pseudo: PseudoLabelConfig {
+            max_dim: 160,
+            ..Default::default()
+        },
+        pseudo_rounds: 2,
+        command: "test".into(),
+    };
+    let cfg = DepthConfig::default();
+    opts.init = Some(d.path().join("shipped.safetensors"));
+    std::fs::write(opts.init.as_ref().unwrap(), msder::pipeline::SHIPPED_MODEL).unwrap();
+    let mut losses = Vec::new();
+    train(&opts, &cfg, |_, _, l, _| losses.push(l)).unwrap();
+    assert!(losses.iter().all(|l| l.is_finite()), "{losses:?}");
+    // Two rounds of one step each: each made its own labels (five views' maps and labels).
+    for round in 0..2 {
+        let dir = pseudo_dir(&out, round, 0);
+        for v in 0..5 {
+            assert!(dir.join(format!("pseudo/{v:08}.pfm")).is_file(), "round {round} view {v}");
+        }
+    }
+    // Resuming for one more step (round 1 of a 3-step, 2-round run) reuses round 1's maps.
+    let stamp = std::fs::metadata(pseudo_dir(&out, 1, 0).join("depth/00000000.pfm"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    opts.init = None;
+    opts.resume = Some(out.with_extension("ckpt.safetensors"));
+    opts.steps_per_epoch = 3;
+    let mut steps = Vec::new();
+    train(&opts, &cfg, |s, _, _, _| steps.push(s)).unwrap();
+    assert_eq!(steps, vec![3]);
+    let again = std::fs::metadata(pseudo_dir(&out, 1, 0).join("depth/00000000.pfm"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    assert_eq!(stamp, again, "the cached maps were reused");
+    let w = Weights::load(&out).unwrap();
+    assert!(w.metadata["msder.train.options"].contains("unlabeled"));
+}
