@@ -251,6 +251,7 @@ fn folder_data_in_both_layouts_trains() {
             unlabeled_share: 0.5,
             pseudo: Default::default(),
             pseudo_rounds: 1,
+            loss: Default::default(),
             command: "test".into(),
         };
         let (err, _) = train(&opts, &cfg, |_, _, _, _| {}).unwrap();
@@ -292,6 +293,7 @@ fn resume_continues_from_the_checkpoint() {
         unlabeled_share: 0.5,
         pseudo: Default::default(),
         pseudo_rounds: 1,
+        loss: Default::default(),
         command: "test".into(),
     };
     train(&opts, &tiny(), |_, _, _, _| {}).unwrap();

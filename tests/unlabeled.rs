@@ -73,12 +73,20 @@ fn pseudo_labels_keep_only_consistent_pixels() {
     );
     assert!(share > 0.2, "only {:.1}% labelled", 100.0 * share);
     // The check removes the wrong pixels: few kept labels are off by more than 1%, far fewer than in the maps.
-    assert!(over(&kept) < 0.05, "{:.1}% of the kept labels off by > 1%", 100.0 * over(&kept));
+    assert!(
+        over(&kept) < 0.05,
+        "{:.1}% of the kept labels off by > 1%",
+        100.0 * over(&kept)
+    );
     assert!(over(&kept) < 0.5 * over(&all));
     assert!(quantile(&kept, 0.9) < quantile(&all, 0.9));
     // The maps were cached: a second call reads them back and gives the same labels.
     let again = pseudo_label_scene(&scene, &pairs, &net, &cfg, &pl, &cache, |_, _| {}).unwrap();
-    assert!(again.views.iter().zip(&ps.views).all(|(a, b)| a.depth == b.depth));
+    assert!(again
+        .views
+        .iter()
+        .zip(&ps.views)
+        .all(|(a, b)| a.depth == b.depth));
 }
 
 #[test]
@@ -110,7 +118,10 @@ fn unlabeled_folders_that_cannot_be_trained_on_are_named() {
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("not-a-scene") && !err.contains("panicked"), "{err}");
+    assert!(
+        err.contains("not-a-scene") && !err.contains("panicked"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -144,6 +155,12 @@ fn training_with_unlabeled_scenes_uses_their_pseudo_labels_and_resumes() {
             ..Default::default()
         },
         pseudo_rounds: 2,
+        // Both unlabeled losses on, so that their gradients go through a training step.
+        loss: msder::mvs::train::LossWeights {
+            photometric: 1.0,
+            smoothness: 0.1,
+            ..Default::default()
+        },
         command: "test".into(),
     };
     let cfg = DepthConfig::default();
@@ -156,7 +173,10 @@ fn training_with_unlabeled_scenes_uses_their_pseudo_labels_and_resumes() {
     for round in 0..2 {
         let dir = pseudo_dir(&out, round, 0);
         for v in 0..5 {
-            assert!(dir.join(format!("pseudo/{v:08}.pfm")).is_file(), "round {round} view {v}");
+            assert!(
+                dir.join(format!("pseudo/{v:08}.pfm")).is_file(),
+                "round {round} view {v}"
+            );
         }
     }
     // Resuming for one more step (round 1 of a 3-step, 2-round run) reuses round 1's maps.
@@ -177,4 +197,157 @@ fn training_with_unlabeled_scenes_uses_their_pseudo_labels_and_resumes() {
     assert_eq!(stamp, again, "the cached maps were reused");
     let w = Weights::load(&out).unwrap();
     assert!(w.metadata["msder.train.options"].contains("unlabeled"));
+}
+
+/// A generated scene's reference and two sources as raw images, cameras and the reference's exact depth.
+fn photometric_setup(
+    seed: u64,
+) -> (
+    tempfile::TempDir,
+    candle_core::Tensor,
+    Vec<msder::camera::Camera>,
+    Vec<f32>,
+    (usize, usize),
+) {
+    let (d, root, _) = common::generated_scene(Preset::Dtu, 6, seed);
+    let (scene, pairs) = open_unlabeled(&root).unwrap();
+    let sources: Vec<usize> = pairs
+        .iter()
+        .find(|p| p.reference == 0)
+        .unwrap()
+        .sources
+        .iter()
+        .take(2)
+        .map(|s| s.0)
+        .collect();
+    let views: Vec<usize> = std::iter::once(0).chain(sources).collect();
+    let imgs: Vec<_> = views
+        .iter()
+        .map(|&v| scene.load_image(v).unwrap())
+        .collect();
+    let cams = views
+        .iter()
+        .map(|&v| scene.views[v].camera.clone())
+        .collect();
+    let raw = msder::mvs::train::photometric::raw_images(&imgs, &candle_core::Device::Cpu).unwrap();
+    let gt = msder::io::read_pfm(&root.join("gt_depth/00000000.pfm")).unwrap();
+    // Pixels without a surface keep the mean depth: they cost the same at every scale below.
+    let valid: Vec<f32> = gt.data.iter().copied().filter(|&g| g > 0.0).collect();
+    let mean = valid.iter().sum::<f32>() / valid.len() as f32;
+    let depth = gt
+        .data
+        .iter()
+        .map(|&g| if g > 0.0 { g } else { mean })
+        .collect();
+    (d, raw, cams, depth, (gt.width, gt.height))
+}
+
+#[test]
+fn the_photometric_loss_is_lowest_at_the_true_depth_and_grows_away_from_it() {
+    use candle_core::Tensor;
+    use msder::mvs::train::photometric::{photometric_loss, smoothness_loss};
+    let (_d, raw, cams, depth, (w, h)) = photometric_setup(31);
+    let dev = candle_core::Device::Cpu;
+    let loss_at = |scale: f32| {
+        let d: Vec<f32> = depth.iter().map(|&x| x * scale).collect();
+        let t = Tensor::from_vec(d, (h, w), &dev).unwrap();
+        let (l, seen) = photometric_loss(&raw, &cams, &t, 1).unwrap();
+        (l.to_scalar::<f32>().unwrap(), seen)
+    };
+    let scales = [0.96f32, 0.98, 0.99, 1.0, 1.01, 1.02, 1.04];
+    let losses: Vec<(f32, f64)> = scales.iter().map(|&s| loss_at(s)).collect();
+    println!("{:?}", scales.iter().zip(&losses).collect::<Vec<_>>());
+    let (at_truth, seen) = losses[3];
+    assert!(
+        seen > 0.5,
+        "the sources see {:.0}% of the reference",
+        100.0 * seen
+    );
+    for i in 0..3 {
+        assert!(
+            losses[i].0 > losses[i + 1].0,
+            "not growing below the truth: {losses:?}"
+        );
+    }
+    for i in 3..6 {
+        assert!(
+            losses[i + 1].0 > losses[i].0,
+            "not growing above the truth: {losses:?}"
+        );
+    }
+    assert!(
+        losses[0].0 > 1.5 * at_truth && losses[6].0 > 1.5 * at_truth,
+        "{losses:?}"
+    );
+    // Smoothness: a depth that is smooth where the image is has a lower cost than the same depth with noise.
+    let truth = Tensor::from_vec(depth.clone(), (h, w), &dev).unwrap();
+    let noisy: Vec<f32> = depth
+        .iter()
+        .enumerate()
+        .map(|(i, &x)| x * (1.0 + 0.01 * ((i * 7919 % 13) as f32 / 6.0 - 1.0)))
+        .collect();
+    let noisy = Tensor::from_vec(noisy, (h, w), &dev).unwrap();
+    let reference = raw.get(0).unwrap();
+    let s_truth = smoothness_loss(&reference, &truth)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let s_noisy = smoothness_loss(&reference, &noisy)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(s_noisy > 2.0 * s_truth, "{s_truth} vs {s_noisy}");
+}
+
+#[test]
+fn the_photometric_loss_gradient_matches_finite_differences() {
+    use candle_core::{Tensor, Var};
+    use msder::mvs::train::photometric::photometric_loss;
+    let (_d, raw, cams, depth, (w, h)) = photometric_setup(37);
+    let dev = candle_core::Device::Cpu;
+    // Off the truth, where the loss has a slope.
+    let start: Vec<f32> = depth.iter().map(|&x| x * 1.01).collect();
+    let var = Var::from_vec(start.clone(), (h, w), &dev).unwrap();
+    let (l, _) = photometric_loss(&raw, &cams, var.as_tensor(), 1).unwrap();
+    let grads = l.backward().unwrap();
+    let g: Vec<f32> = grads
+        .get(var.as_tensor())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    // A smooth direction (a ramp across the image): its directional derivative against central differences.
+    let dir: Vec<f32> = (0..h * w)
+        .map(|i| ((i % w) as f32 / w as f32) + 0.5)
+        .collect();
+    let analytic: f64 = g.iter().zip(&dir).map(|(a, b)| (*a * *b) as f64).sum();
+    let at = |eps: f32| {
+        let d: Vec<f32> = start
+            .iter()
+            .zip(&dir)
+            .map(|(x, v)| x + eps * v * x * 1e-2)
+            .collect();
+        let t = Tensor::from_vec(d, (h, w), &dev).unwrap();
+        photometric_loss(&raw, &cams, &t, 1)
+            .unwrap()
+            .0
+            .to_scalar::<f32>()
+            .unwrap() as f64
+    };
+    let eps = 0.05f32;
+    // The direction scaled by x * 1e-2 per unit of eps: undo it for the analytic side.
+    let analytic_scaled: f64 = g
+        .iter()
+        .zip(&dir)
+        .zip(&start)
+        .map(|((a, v), x)| (*a * *v * *x * 1e-2) as f64)
+        .sum();
+    let numeric = (at(eps) - at(-eps)) / (2.0 * eps as f64);
+    println!("analytic {analytic_scaled:.6e} numeric {numeric:.6e} (unscaled {analytic:.3e})");
+    assert!(numeric.abs() > 0.0);
+    assert!(
+        (analytic_scaled - numeric).abs() < 0.1 * numeric.abs(),
+        "analytic {analytic_scaled} vs numeric {numeric}"
+    );
 }

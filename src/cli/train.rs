@@ -3,7 +3,7 @@
 use super::common::{parse_size, progress_bar};
 use msder::config::PipelineConfig;
 use msder::mvs::train::unlabeled::PseudoLabelConfig;
-use msder::mvs::train::{train, TrainOptions};
+use msder::mvs::train::{train, LossWeights, TrainOptions};
 use msder::Result;
 use std::path::PathBuf;
 
@@ -67,6 +67,18 @@ pub struct TrainArgs {
     /// Sources that must agree (round trip < 1 px and < 1% depth) for a pixel to keep its pseudo-label.
     #[arg(long, default_value_t = 2)]
     pub pseudo_min_agree: usize,
+    /// Weight of the unlabeled samples' pseudo-label loss (0: the photometric loss alone).
+    #[arg(long, default_value_t = 1.0)]
+    pub pseudo_weight: f64,
+    /// Weight of the unlabeled samples' photometric loss (each source warped through the refined depth: SSIM,
+    /// L1 and gradient L1 against the reference, the --photometric-best lowest sources per pixel); 0 = off.
+    #[arg(long, default_value_t = 0.0)]
+    pub photometric_weight: f64,
+    #[arg(long, default_value_t = 1)]
+    pub photometric_best: usize,
+    /// Weight of the unlabeled samples' edge-aware smoothness loss of the refined depth; 0 = off.
+    #[arg(long, default_value_t = 0.0)]
+    pub smoothness_weight: f64,
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {
@@ -91,6 +103,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
         pseudo_rounds,
         pseudo_max_dim,
         pseudo_min_agree,
+        pseudo_weight,
+        photometric_weight,
+        photometric_best,
+        smoothness_weight,
     } = args;
     let cfg = PipelineConfig::load_or_default(config.as_deref())?;
     let opts = TrainOptions {
@@ -117,6 +133,13 @@ pub fn run(args: TrainArgs) -> Result<()> {
             ..Default::default()
         },
         pseudo_rounds: pseudo_rounds.max(1),
+        loss: LossWeights {
+            pseudo_label: pseudo_weight,
+            photometric: photometric_weight,
+            smoothness: smoothness_weight,
+            best_sources: photometric_best.max(1),
+            ..Default::default()
+        },
         command: std::env::args().collect::<Vec<_>>().join(" "),
     };
     let bar = progress_bar((epochs * steps_per_epoch) as u64, "train");

@@ -22,6 +22,8 @@ pub struct Sample {
     pub gt: Vec<f32>,
     /// Per-pixel loss weights (pseudo-labels: their confidence); None = 1 wherever `gt` is known.
     pub weight: Option<Vec<f32>>,
+    /// The images in [0, 1] (V, 3, H, W) for the photometric loss; only unlabeled samples carry them.
+    pub raw: Option<Tensor>,
 }
 
 /// Builds a sample from a generated scene: a random preset and reference view, its nearest views as sources.
@@ -137,6 +139,7 @@ pub fn synthetic_sample_with(
         },
         gt,
         weight: None,
+        raw: None,
     })
 }
 
@@ -335,6 +338,7 @@ impl FolderData {
             },
             gt,
             weight: None,
+            raw: None,
         })
     }
 }

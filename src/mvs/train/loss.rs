@@ -1,19 +1,27 @@
 //! The paper's multi-stage loss (eqs. 12-14): per stage, smooth-L1 between the predicted and true depth over
 //! valid pixels, normalised by that stage's plane interval; weighted sum over stages plus lambda x the same for
-//! the refined depth.
+//! the refined depth. Unlabeled samples (pseudo-labels) weight it by `pseudo_label` and add the photometric and
+//! smoothness losses of `photometric`.
 
 use super::data::Sample;
+use super::photometric::{photometric_loss, smoothness_loss};
 use crate::mvs::net::MsderNet;
 use crate::mvs::DepthConfig;
 use candle_core::{Result, Tensor};
 
 /// Loss weights.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct LossWeights {
     pub stage1: f64,
     pub stage2: f64,
     /// lambda for the refined depth (1.0 in the paper).
     pub refined: f64,
+    /// Unlabeled samples: the weight of their pseudo-label loss (the three terms above), of the photometric loss
+    /// and of the smoothness loss of the refined depth (`photometric`), and how many sources per pixel count.
+    pub pseudo_label: f64,
+    pub photometric: f64,
+    pub smoothness: f64,
+    pub best_sources: usize,
 }
 
 impl Default for LossWeights {
@@ -22,6 +30,10 @@ impl Default for LossWeights {
             stage1: 0.5,
             stage2: 1.0,
             refined: 1.0,
+            pseudo_label: 1.0,
+            photometric: 0.0,
+            smoothness: 0.0,
+            best_sources: 1,
         }
     }
 }
@@ -96,7 +108,19 @@ pub fn sample_loss(
     let l1 = smooth_l1(&out.depth1, &gt_q, &mask_q, out.interval1)?;
     let l2 = smooth_l1(&out.depth2, &gt, &mask, out.interval2)?;
     let lr = smooth_l1(&out.refined, &gt, &mask, out.interval2)?;
-    let total = ((l1 * weights.stage1)? + (l2 * weights.stage2)? + (lr * weights.refined)?)?;
+    let mut total = ((l1 * weights.stage1)? + (l2 * weights.stage2)? + (lr * weights.refined)?)?;
+    if let Some(raw) = &s.raw {
+        total = (total * weights.pseudo_label)?;
+        if weights.photometric > 0.0 {
+            let (photo, _) =
+                photometric_loss(raw, &s.batch.cameras, &out.refined, weights.best_sources)?;
+            total = (total + (photo * weights.photometric)?)?;
+        }
+        if weights.smoothness > 0.0 {
+            let smooth = smoothness_loss(&raw.get(0)?, &out.refined)?;
+            total = (total + (smooth * weights.smoothness)?)?;
+        }
+    }
     Ok((total, out.interval2))
 }
 

@@ -8,6 +8,7 @@
 pub mod data;
 pub mod loss;
 pub mod optim;
+pub mod photometric;
 pub mod unlabeled;
 
 pub use data::{synthetic_sample, synthetic_sample_with, Sample};
@@ -17,10 +18,10 @@ pub use optim::{learning_rate, Adam};
 use super::net::{MsderNet, Weights};
 use super::DepthConfig;
 use crate::error::{Error, Result};
+use crate::scene::{Scene, ViewPairs};
 use crate::synth::PhotoBank;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use crate::scene::{Scene, ViewPairs};
 use rand::{Rng, SeedableRng};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -55,6 +56,8 @@ pub struct TrainOptions {
     pub pseudo: unlabeled::PseudoLabelConfig,
     /// Self-training rounds: the pseudo-labels are made again with the current weights at the start of each.
     pub pseudo_rounds: usize,
+    /// The losses' weights (the unlabeled samples' among them).
+    pub loss: LossWeights,
     /// The command line, recorded in the model's metadata.
     pub command: String,
 }
@@ -255,7 +258,7 @@ pub fn train(
             )
         })?;
     }
-    let loss_weights = LossWeights::default();
+    let loss_weights = opts.loss;
     let started = std::time::Instant::now();
     // A resumed run's CSV continues the clock of the run it resumes (the last line's seconds).
     let seconds_before: f64 = if start_step > 0 {
@@ -345,7 +348,9 @@ pub fn train(
                     opts.photo_share,
                     &device,
                 ),
-                (Some(f), _) => f.sample(&mut data_rng, opts.width, opts.height, opts.views, &device),
+                (Some(f), _) => {
+                    f.sample(&mut data_rng, opts.width, opts.height, opts.views, &device)
+                }
             };
             if let Ok(s) = s {
                 break s;

@@ -94,13 +94,13 @@ pub fn open_unlabeled(root: &Path) -> Result<(Scene, Vec<ViewPairs>)> {
     }
     let pairs = match &scene.pairs {
         Some(p) => p.clone(),
-        None => {
-            crate::select::select_views(&scene, &crate::select::SelectConfig::default())?.pairs
-        }
+        None => crate::select::select_views(&scene, &crate::select::SelectConfig::default())?.pairs,
     };
-    let usable = pairs
-        .iter()
-        .any(|p| p.sources.iter().any(|s| s.0 != p.reference && s.0 < scene.len()));
+    let usable = pairs.iter().any(|p| {
+        p.sources
+            .iter()
+            .any(|s| s.0 != p.reference && s.0 < scene.len())
+    });
     if !usable {
         return Err(Error::format(
             root,
@@ -211,7 +211,13 @@ pub fn pseudo_label_scene(
             .iter()
             .zip(&m.depth.data)
             .zip(&confidences[r].data)
-            .map(|((&k, &d), &c)| if k { (d, c.clamp(0.0, 1.0)) } else { (0.0, 0.0) })
+            .map(|((&k, &d), &c)| {
+                if k {
+                    (d, c.clamp(0.0, 1.0))
+                } else {
+                    (0.0, 0.0)
+                }
+            })
             .unzip();
         let label = FloatImage::from_vec(m.depth.width, m.depth.height, depth.clone());
         write_pfm(&cache.join("pseudo").join(format!("{r:08}.pfm")), &label)?;
@@ -263,6 +269,7 @@ impl PseudoScene {
         let x0 = rng.random_range(0..=mw - cw);
         let y0 = rng.random_range(0..=mh - ch);
         let mut imgs = Vec::with_capacity(chosen.len());
+        let mut raws = Vec::with_capacity(chosen.len());
         let mut cameras = Vec::with_capacity(chosen.len());
         for &v in &chosen {
             let pv = &self.views[v];
@@ -280,6 +287,7 @@ impl PseudoScene {
                 image::imageops::FilterType::Triangle,
             );
             imgs.push(image_tensor(&img, device).map_err(|e| Error::Other(e.to_string()))?);
+            raws.push(img);
             cameras.push(
                 pv.camera
                     .cropped(x0 as i64, y0 as i64, cw, ch)
@@ -291,10 +299,11 @@ impl PseudoScene {
         let mut gt = vec![0f32; w * h];
         let mut weight = vec![0f32; w * h];
         for y in 0..h {
-            let sy = y0 as usize + (((y as f64 + 0.5) * ch as f64 / h as f64) as usize).min(ch as usize - 1);
+            let sy = y0 as usize
+                + (((y as f64 + 0.5) * ch as f64 / h as f64) as usize).min(ch as usize - 1);
             for x in 0..w {
-                let sx =
-                    x0 as usize + (((x as f64 + 0.5) * cw as f64 / w as f64) as usize).min(cw as usize - 1);
+                let sx = x0 as usize
+                    + (((x as f64 + 0.5) * cw as f64 / w as f64) as usize).min(cw as usize - 1);
                 let i = sy * mw as usize + sx;
                 gt[y * w + x] = rv.depth[i];
                 weight[y * w + x] = rv.weight[i];
@@ -316,6 +325,10 @@ impl PseudoScene {
             },
             gt,
             weight: Some(weight),
+            raw: Some(
+                super::photometric::raw_images(&raws, device)
+                    .map_err(|e| Error::Other(e.to_string()))?,
+            ),
         })
     }
 }
