@@ -61,6 +61,8 @@ pub struct ReconstructOptions {
     pub report: Option<PathBuf>,
     /// A folder of depth tasks' reports to merge into this run's report (`tasks`).
     pub task_reports: Option<PathBuf>,
+    /// Fine-tune a copy of the model on the scene's own images first (`mvs::adapt`) and reconstruct with it.
+    pub adapt: Option<crate::mvs::adapt::AdaptOptions>,
 }
 
 /// The stages `reconstruct` runs.
@@ -111,6 +113,8 @@ pub struct RunReport {
     pub slurm_job: Option<String>,
     /// The depth tasks' reports, where this run fused a scene that a cluster's tasks inferred.
     pub tasks: Vec<serde_json::Value>,
+    /// Self-adaptation (`--adapt`): steps, time, losses; the model it made is `model`.
+    pub adaptation: Option<crate::mvs::adapt::AdaptReport>,
 }
 
 /// This machine's name.
@@ -223,7 +227,7 @@ pub fn reconstruct(
     };
     let t = Instant::now();
     let scene = Scene::load(&scene_root)?;
-    let (weights, model_fp, model_name) = opts.model.load()?;
+    let (mut weights, mut model_fp, mut model_name) = opts.model.load()?;
     let model_path = match &opts.model {
         ModelSource::File(p) => p.clone(),
         ModelSource::Shipped => PathBuf::from("shipped model"),
@@ -253,6 +257,37 @@ pub fn reconstruct(
         stage: "select".into(),
         seconds: t.elapsed().as_secs_f64(),
     });
+    // Self-adaptation: the views are then inferred (and recognised as done) with the adapted model.
+    let mut adaptation = None;
+    if let Some(a) = &opts.adapt {
+        if shard || opts.stage == Stage::Fuse {
+            return Err(Error::Config(
+                "--adapt adapts the model to the whole scene: it runs with neither --views nor a depth or fuse \
+                 stage of its own (adapt once, then share OUT/adapted.safetensors with --model)"
+                    .into(),
+            ));
+        }
+        let t = Instant::now();
+        let (w, r) = crate::mvs::adapt::adapt_model(
+            &scene_root,
+            &weights,
+            model_fp,
+            &opts.config.depth,
+            a,
+            &opts.out,
+            &|done, total| progress("adapt", done, total),
+        )?;
+        let path = crate::mvs::adapt::adapted_path(&opts.out);
+        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+        model_fp = fingerprint(&bytes);
+        model_name = format!("{} (adapted from {model_name})", path.display());
+        weights = w;
+        adaptation = Some(r);
+        stages.push(StageTime {
+            stage: "adapt".into(),
+            seconds: t.elapsed().as_secs_f64(),
+        });
+    }
     // Depth per view, skipping views done with the same config and model.
     let t = Instant::now();
     let range = opts.views.clone().unwrap_or(0..scene.len());
@@ -377,6 +412,7 @@ pub fn reconstruct(
             Some(dir) => read_task_reports(dir)?,
             None => Vec::new(),
         },
+        adaptation,
     };
     let report_path = opts
         .report

@@ -253,6 +253,8 @@ fn folder_data_in_both_layouts_trains() {
             pseudo_rounds: 1,
             loss: Default::default(),
             command: "test".into(),
+            init_weights: None,
+            extra_metadata: Vec::new(),
         };
         let (err, _) = train(&opts, &cfg, |_, _, _, _| {}).unwrap();
         assert!(err.is_finite(), "{}", data.display());
@@ -295,6 +297,8 @@ fn resume_continues_from_the_checkpoint() {
         pseudo_rounds: 1,
         loss: Default::default(),
         command: "test".into(),
+        init_weights: None,
+        extra_metadata: Vec::new(),
     };
     train(&opts, &tiny(), |_, _, _, _| {}).unwrap();
     opts.epochs = 2;

@@ -162,6 +162,8 @@ fn training_with_unlabeled_scenes_uses_their_pseudo_labels_and_resumes() {
             ..Default::default()
         },
         command: "test".into(),
+        init_weights: None,
+        extra_metadata: Vec::new(),
     };
     let cfg = DepthConfig::default();
     opts.init = Some(d.path().join("shipped.safetensors"));
@@ -350,4 +352,123 @@ fn the_photometric_loss_gradient_matches_finite_differences() {
         (analytic_scaled - numeric).abs() < 0.1 * numeric.abs(),
         "analytic {analytic_scaled} vs numeric {numeric}"
     );
+}
+
+#[test]
+fn adaptation_lowers_the_unlabeled_loss_on_a_generated_scene() {
+    use msder::mvs::adapt::{adapt_model, AdaptOptions};
+    use msder::mvs::train::sample_loss;
+    use rand::SeedableRng;
+    let (d, root, _) = common::generated_scene(Preset::Dtu, 6, 29);
+    std::fs::remove_dir_all(root.join("gt_depth")).unwrap();
+    let (base, fp, _) = msder::pipeline::ModelSource::Shipped.load().unwrap();
+    let cfg = DepthConfig::default();
+    let opts = AdaptOptions {
+        steps: 12,
+        width: 320,
+        height: 256,
+        lr: 5e-5,
+        pseudo: PseudoLabelConfig {
+            max_dim: 320,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let out = d.path().join("run");
+    let (adapted, report) = adapt_model(&root, &base, fp, &cfg, &opts, &out, &|_, _| {}).unwrap();
+    assert_eq!(report.losses.len(), 12);
+    assert!(!report.reused && report.resumed_at_step == 0);
+    // The same windows (the pseudo-labels the adaptation made), before and after.
+    let (scene, pairs) = open_unlabeled(&root).unwrap();
+    let net = base.network(&candle_core::Device::Cpu).unwrap();
+    let cache = msder::mvs::train::pseudo_dir(&msder::mvs::adapt::adapted_path(&out), 0, 0);
+    let ps =
+        pseudo_label_scene(&scene, &pairs, &net, &cfg, &opts.pseudo, &cache, |_, _| {}).unwrap();
+    let after_net = adapted.network(&candle_core::Device::Cpu).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(99);
+    let (mut before, mut after, mut n) = (0.0, 0.0, 0);
+    while n < 8 {
+        let Ok(s) = ps.sample(&mut rng, 320, 256, 3, &candle_core::Device::Cpu) else {
+            continue;
+        };
+        let loss = |net: &msder::mvs::MsderNet| {
+            sample_loss(net, &cfg, &s, opts.loss)
+                .unwrap()
+                .0
+                .to_scalar::<f32>()
+                .unwrap() as f64
+        };
+        before += loss(&net);
+        after += loss(&after_net);
+        n += 1;
+    }
+    println!("unlabeled loss over 8 windows: {before:.3} -> {after:.3}");
+    assert!(after < 0.95 * before, "{before} -> {after}");
+    // Asking again with the same base and options reuses the adapted model.
+    let (_, again) = adapt_model(&root, &base, fp, &cfg, &opts, &out, &|_, _| {}).unwrap();
+    assert!(again.reused && again.losses.is_empty());
+}
+
+#[test]
+fn reconstruct_adapt_resumes_after_a_kill_and_records_the_adaptation() {
+    let (d, root, _) = common::generated_scene(Preset::Dtu, 5, 43);
+    let out = d.path().join("run");
+    let cmd = || {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_msder"));
+        c.args([
+            "reconstruct",
+            "--quiet",
+            "--adapt",
+            "--adapt-steps",
+            "10",
+            "-o",
+        ])
+        .arg(&out)
+        .arg(&root)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null());
+        c
+    };
+    // Killed once its first checkpoint (step 5) is written.
+    let ckpt = out.join("adapted.ckpt.safetensors");
+    let mut child = cmd().spawn().unwrap();
+    let start = std::time::Instant::now();
+    while !ckpt.is_file() && start.elapsed().as_secs() < 600 {
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let killed = child.try_wait().unwrap().is_none();
+    child.kill().ok();
+    child.wait().unwrap();
+    assert!(ckpt.is_file(), "no checkpoint was written");
+    let status = cmd().status().unwrap();
+    assert!(status.success());
+    let report = common::read_json(&out.join("run.json"));
+    let a = &report["adaptation"];
+    println!("{a}");
+    assert_eq!(a["steps"], 10);
+    if killed {
+        let at = a["resumed_at_step"].as_u64().unwrap();
+        assert!((5..10).contains(&at), "resumed at {at}");
+        assert_eq!(a["losses"].as_array().unwrap().len() as u64, 10 - at);
+    }
+    assert!(report["model"]
+        .as_str()
+        .unwrap()
+        .contains("adapted.safetensors"));
+    assert!(report["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|s| s["stage"] == "adapt"));
+    let w = msder::mvs::Weights::load(&out.join("adapted.safetensors")).unwrap();
+    assert_eq!(w.metadata["msder.train.steps"], "10");
+    assert!(report["points"].as_u64().unwrap() > 1000);
+    // A rerun reuses the adapted model and the views it inferred.
+    assert!(cmd().status().unwrap().success());
+    let report = common::read_json(&out.join("run.json"));
+    assert_eq!(report["adaptation"]["reused"], true);
+    assert_eq!(report["views_inferred"].as_array().unwrap().len(), 0);
 }

@@ -72,6 +72,7 @@ fn demo(
         stage: Default::default(),
         report: None,
         task_reports: None,
+        adapt: None,
     };
     let report = run_reconstruct(&opts, false)?;
     print_report(&report, &run);

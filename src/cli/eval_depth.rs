@@ -28,6 +28,10 @@ pub struct EvalDepthArgs {
     /// pipeline.toml whose [depth] settings to evaluate with (default: the built-in defaults).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Adapt the model to each stereo pair first, on that pair's own two images (`--adapt`, no ground truth),
+    /// for this many steps; 0 = off. The per-pair times are in the JSON.
+    #[arg(long, default_value_t = 0)]
+    pub adapt_steps: usize,
 }
 
 pub fn run(args: EvalDepthArgs) -> Result<()> {
@@ -39,11 +43,12 @@ pub fn run(args: EvalDepthArgs) -> Result<()> {
         views,
         out,
         config,
+        adapt_steps,
     } = args;
     use msder::mvs::eval::{eval_generated, eval_stereo};
     let cfg = PipelineConfig::load_or_default(config.as_deref())?;
     let src = model.map(ModelSource::File).unwrap_or(ModelSource::Shipped);
-    let (weights, _, name) = src.load()?;
+    let (weights, fingerprint, name) = src.load()?;
     weights.check_architecture(&cfg.depth.architecture, std::path::Path::new(&name))?;
     let net = weights.network(&candle_core::Device::Cpu)?;
     let mut stereo_rows = Vec::new();
@@ -58,8 +63,29 @@ pub fn run(args: EvalDepthArgs) -> Result<()> {
             "{:<14} {:>9} {:>8} {:>10}   network alone: {:>8} {:>10}",
             "scene", "GT px", "bad 2px", "within 1%", "bad 2px", "within 1%"
         );
+        let adapt_tmp = tempdir_path("adapt");
         for sc in scenes {
-            let r = eval_stereo(&sc, &net, &cfg.depth)?;
+            let r = if adapt_steps > 0 {
+                let dir = adapt_tmp.join(sc.file_name().unwrap_or_default());
+                let (w, report) = msder::mvs::adapt::adapt_model(
+                    &sc,
+                    &weights,
+                    fingerprint,
+                    &cfg.depth,
+                    &msder::mvs::adapt::AdaptOptions {
+                        steps: adapt_steps,
+                        ..Default::default()
+                    },
+                    &dir,
+                    &|_, _| {},
+                )?;
+                let mut r = eval_stereo(&sc, &w.network(&candle_core::Device::Cpu)?, &cfg.depth)?;
+                r.adapt_seconds = Some(report.seconds);
+                let _ = std::fs::remove_dir_all(&dir);
+                r
+            } else {
+                eval_stereo(&sc, &net, &cfg.depth)?
+            };
             println!(
                 "{:<14} {:>9} {:>7.1}% {:>9.1}%                  {:>7.1}% {:>9.1}%",
                 r.scene,
@@ -71,6 +97,7 @@ pub fn run(args: EvalDepthArgs) -> Result<()> {
             );
             stereo_rows.push(r);
         }
+        let _ = std::fs::remove_dir_all(&adapt_tmp);
         let n = stereo_rows.len().max(1) as f64;
         let total_px: usize = stereo_rows.iter().map(|r| r.gt_pixels).sum();
         let mean = |f: fn(&msder::mvs::eval::StereoRow) -> f64| {

@@ -42,6 +42,13 @@ pub struct InferArgs {
     pub colmap_out: Option<PathBuf>,
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// First fine-tune a copy of the model on this scene's own images (as `reconstruct --adapt`): the model goes
+    /// to OUT/adapted.safetensors, what adaptation did to OUT/adaptation.json.
+    #[arg(long, conflicts_with_all = ["init", "views"])]
+    pub adapt: bool,
+    /// Training steps of --adapt.
+    #[arg(long, default_value_t = 40, requires = "adapt")]
+    pub adapt_steps: usize,
 }
 
 pub fn run(args: InferArgs) -> Result<()> {
@@ -57,22 +64,24 @@ pub fn run(args: InferArgs) -> Result<()> {
         complete,
         colmap_out,
         config,
+        adapt,
+        adapt_steps,
     } = args;
     let mut cfg = PipelineConfig::load_or_default(config.as_deref())?;
     if let Some(m) = max_dim {
         cfg.depth.max_dim = m;
     }
     // The shipped model unless a file or a random init is asked for, as `reconstruct`, `demo` and `eval-depth` do.
-    let weights = match (&model, &init) {
-        (None, Some(_)) => Weights::random(&cfg.depth.architecture, seed)?,
+    let (weights, fingerprint) = match (&model, &init) {
+        (None, Some(_)) => (Weights::random(&cfg.depth.architecture, seed)?, 0),
         (file, _) => {
             let source = file
                 .clone()
                 .map(ModelSource::File)
                 .unwrap_or(ModelSource::Shipped);
-            let (w, _, name) = source.load()?;
+            let (w, fp, name) = source.load()?;
             w.check_architecture(&cfg.depth.architecture, std::path::Path::new(&name))?;
-            w
+            (w, fp)
         }
     };
     if let Some(p) = &save_model {
@@ -93,6 +102,33 @@ pub fn run(args: InferArgs) -> Result<()> {
         msder::lock::Access::for_shard(views.is_some()),
         &format!("msder infer {} -o {}", scene.display(), out.display()),
     )?;
+    let weights = if adapt {
+        let bar = progress_bar(adapt_steps as u64, "adapt");
+        let (w, report) = msder::mvs::adapt::adapt_model(
+            &scene,
+            &weights,
+            fingerprint,
+            &cfg.depth,
+            &msder::mvs::adapt::AdaptOptions {
+                steps: adapt_steps.max(1),
+                ..Default::default()
+            },
+            &out,
+            &|done, _| bar.set_position(done as u64),
+        )?;
+        bar.finish_and_clear();
+        msder::io::write_json(&out.join("adaptation.json"), &report)?;
+        println!(
+            "adapted the model in {} steps ({:.0} s{}): {}",
+            report.steps,
+            report.seconds,
+            if report.reused { ", reused" } else { "" },
+            report.model
+        );
+        w
+    } else {
+        weights
+    };
     let device = candle_core::Device::Cpu;
     let net = weights.network(&device)?;
     let bar = progress_bar(range.len() as u64, "infer");

@@ -43,6 +43,13 @@ pub struct ReconstructArgs {
     /// Merge the run reports in this folder (a cluster's depth tasks) into run.json's `tasks`.
     #[arg(long)]
     pub task_reports: Option<PathBuf>,
+    /// First fine-tune a copy of the model on this scene's own images (pseudo-labels from the model where the
+    /// views agree), write it to OUT/adapted.safetensors and reconstruct with it; resumable, recorded in run.json.
+    #[arg(long)]
+    pub adapt: bool,
+    /// Training steps of --adapt.
+    #[arg(long, default_value_t = 40, requires = "adapt")]
+    pub adapt_steps: usize,
     /// No progress output.
     #[arg(long)]
     pub quiet: bool,
@@ -98,7 +105,16 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         task_reports,
         quiet,
         slurm,
+        adapt,
+        adapt_steps,
     } = args;
+    if slurm.slurm && adapt {
+        return Err(msder::Error::Config(
+            "--adapt runs here, on the whole scene: adapt once without --slurm, then submit with --model \
+             OUT/adapted.safetensors"
+                .into(),
+        ));
+    }
     if slurm.slurm {
         return run_slurm(
             scene,
@@ -137,6 +153,10 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         stage,
         report,
         task_reports,
+        adapt: adapt.then(|| msder::mvs::adapt::AdaptOptions {
+            steps: adapt_steps.max(1),
+            ..Default::default()
+        }),
     };
     let report = run_reconstruct(&opts, quiet)?;
     if !quiet {

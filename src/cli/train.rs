@@ -141,6 +141,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
             ..Default::default()
         },
         command: std::env::args().collect::<Vec<_>>().join(" "),
+        init_weights: None,
+        extra_metadata: Vec::new(),
     };
     let bar = progress_bar((epochs * steps_per_epoch) as u64, "train");
     let start = std::time::Instant::now();

@@ -26,6 +26,8 @@ pub struct StereoRow {
     pub bad2_network: f64,
     pub within_1pct_network: f64,
     pub seconds: f64,
+    /// Seconds the model took to adapt to the pair first (`eval-depth --adapt-steps`).
+    pub adapt_seconds: Option<f64>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -109,6 +111,7 @@ pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<Ste
         bad2_network,
         within_1pct_network,
         seconds: start.elapsed().as_secs_f64(),
+        adapt_seconds: None,
     })
 }
 

@@ -5,6 +5,7 @@
 //! Dependencies run one way: `train`, `infer` and `eval` use `net`; `net` uses only the camera, the sampling
 //! helpers and candle (never `synth`, `select`, fusion or the maps on disk).
 
+pub mod adapt;
 pub mod config;
 pub mod eval;
 pub mod infer;

@@ -60,6 +60,41 @@ pub struct TrainOptions {
     pub loss: LossWeights,
     /// The command line, recorded in the model's metadata.
     pub command: String,
+    /// Start from these weights (as `init`, without a file): self-adaptation starts from the model in use.
+    #[serde(skip)]
+    pub init_weights: Option<std::sync::Arc<Weights>>,
+    /// More metadata for the model and its checkpoints.
+    pub extra_metadata: Vec<(String, String)>,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        TrainOptions {
+            data: "synthetic".into(),
+            out: PathBuf::from("model.safetensors"),
+            resume: None,
+            init: None,
+            epochs: 16,
+            steps_per_epoch: 100,
+            width: 160,
+            height: 128,
+            views: 3,
+            seed: 0,
+            lr: 1e-3,
+            checkpoint_every: 50,
+            validation_samples: 4,
+            texture_dirs: Vec::new(),
+            photo_share: 0.5,
+            unlabeled: Vec::new(),
+            unlabeled_share: 0.5,
+            pseudo: Default::default(),
+            pseudo_rounds: 1,
+            loss: Default::default(),
+            command: String::new(),
+            init_weights: None,
+            extra_metadata: Vec::new(),
+        }
+    }
 }
 
 /// Validation metrics of the refined depth: mean |error| in stage-2 intervals and share within 1% relative.
@@ -187,9 +222,18 @@ pub fn train(
                 Some(adam_state),
             )
         }
-        None => match &opts.init {
-            Some(p) => (Weights::load(p)?, 0, None),
-            None => (Weights::random(&cfg.architecture, opts.seed)?, 0, None),
+        None => match (&opts.init, &opts.init_weights) {
+            (Some(p), _) => (Weights::load(p)?, 0, None),
+            (None, Some(w)) => (
+                Weights {
+                    arch: w.arch.clone(),
+                    metadata: w.metadata.clone(),
+                    tensors: w.tensors.clone(),
+                },
+                0,
+                None,
+            ),
+            (None, None) => (Weights::random(&cfg.architecture, opts.seed)?, 0, None),
         },
     };
     init.check_architecture(
@@ -228,6 +272,7 @@ pub fn train(
     if let Some(p) = &opts.init {
         meta.insert("msder.train.init".into(), p.display().to_string());
     }
+    meta.extend(opts.extra_metadata.iter().cloned());
     meta.insert(
         "msder.train.options".into(),
         serde_json::to_string(opts).unwrap_or_default(),

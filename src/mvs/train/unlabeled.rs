@@ -197,9 +197,14 @@ pub fn pseudo_label_scene(
             .map(|s| maps[s].clone())
             .collect();
         let m = &maps[r];
+        // A view with fewer sources than min_agree (a stereo pair has one) needs all of them to agree.
         let kept = if srcs.is_empty() {
             vec![false; m.depth.data.len()]
         } else {
+            let fcfg = FusionConfig {
+                min_views: fcfg.min_views.min(srcs.len()),
+                ..fcfg.clone()
+            };
             check_view(r, m, None, &srcs, &fcfg).2
         };
         let range = scene.views[r]
