@@ -12,6 +12,8 @@ pub struct PipelineConfig {
     pub depth: crate::mvs::DepthConfig,
     pub fusion: crate::fusion::FusionConfig,
     pub sfm: crate::sfm::SfmConfig,
+    /// `--adapt`: fine-tuning the model on the scene's own images first.
+    pub adapt: crate::mvs::adapt::AdaptOptions,
 }
 
 impl PipelineConfig {
@@ -61,6 +63,7 @@ impl PipelineConfig {
         self.select.validate()?;
         self.depth.validate()?;
         self.fusion.validate()?;
+        self.adapt.validate()?;
         self.sfm.validate()
     }
 }

@@ -74,7 +74,7 @@ pub fn run(args: EvalDepthArgs) -> Result<()> {
                     &cfg.depth,
                     &msder::mvs::adapt::AdaptOptions {
                         steps: adapt_steps,
-                        ..Default::default()
+                        ..cfg.adapt.clone()
                     },
                     &dir,
                     &|_, _| {},

@@ -46,9 +46,9 @@ pub struct InferArgs {
     /// to OUT/adapted.safetensors, what adaptation did to OUT/adaptation.json.
     #[arg(long, conflicts_with_all = ["init", "views"])]
     pub adapt: bool,
-    /// Training steps of --adapt.
-    #[arg(long, default_value_t = 40, requires = "adapt")]
-    pub adapt_steps: usize,
+    /// Training steps of --adapt (default: adapt.steps in pipeline.toml).
+    #[arg(long, requires = "adapt")]
+    pub adapt_steps: Option<usize>,
 }
 
 pub fn run(args: InferArgs) -> Result<()> {
@@ -103,16 +103,17 @@ pub fn run(args: InferArgs) -> Result<()> {
         &format!("msder infer {} -o {}", scene.display(), out.display()),
     )?;
     let weights = if adapt {
-        let bar = progress_bar(adapt_steps as u64, "adapt");
+        let options = msder::mvs::adapt::AdaptOptions {
+            steps: adapt_steps.unwrap_or(cfg.adapt.steps).max(1),
+            ..cfg.adapt.clone()
+        };
+        let bar = progress_bar(options.steps as u64, "adapt");
         let (w, report) = msder::mvs::adapt::adapt_model(
             &scene,
             &weights,
             fingerprint,
             &cfg.depth,
-            &msder::mvs::adapt::AdaptOptions {
-                steps: adapt_steps.max(1),
-                ..Default::default()
-            },
+            &options,
             &out,
             &|done, _| bar.set_position(done as u64),
         )?;

@@ -47,9 +47,9 @@ pub struct ReconstructArgs {
     /// views agree), write it to OUT/adapted.safetensors and reconstruct with it; resumable, recorded in run.json.
     #[arg(long)]
     pub adapt: bool,
-    /// Training steps of --adapt.
-    #[arg(long, default_value_t = 40, requires = "adapt")]
-    pub adapt_steps: usize,
+    /// Training steps of --adapt (default: adapt.steps in pipeline.toml).
+    #[arg(long, requires = "adapt")]
+    pub adapt_steps: Option<usize>,
     /// No progress output.
     #[arg(long)]
     pub quiet: bool,
@@ -143,6 +143,10 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         Some(v) => Some(parse_views(Some(v), Scene::load(&scene)?.len())?),
         None => None,
     };
+    let adapt = adapt.then(|| msder::mvs::adapt::AdaptOptions {
+        steps: adapt_steps.unwrap_or(cfg.adapt.steps).max(1),
+        ..cfg.adapt.clone()
+    });
     let opts = ReconstructOptions {
         scene,
         out,
@@ -153,10 +157,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         stage,
         report,
         task_reports,
-        adapt: adapt.then(|| msder::mvs::adapt::AdaptOptions {
-            steps: adapt_steps.max(1),
-            ..Default::default()
-        }),
+        adapt,
     };
     let report = run_reconstruct(&opts, quiet)?;
     if !quiet {

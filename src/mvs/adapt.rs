@@ -12,8 +12,9 @@ use crate::error::{Error, Result};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
-/// How a scene adapts the model (`[depth.adapt]`-like options; set from the command line).
-#[derive(Clone, Debug, Serialize)]
+/// `[adapt]` in pipeline.toml: how `--adapt` fine-tunes the model on a scene.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct AdaptOptions {
     pub steps: usize,
     /// Training windows, at most this size (smaller where the scene's working images are).
@@ -39,6 +40,19 @@ impl Default for AdaptOptions {
             pseudo: PseudoLabelConfig::default(),
             loss: LossWeights::default(),
         }
+    }
+}
+
+impl AdaptOptions {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.steps == 0 || self.views < 2 || !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err("adapt: need steps >= 1, views >= 2 and lr > 0".into());
+        }
+        if self.width < 32 || self.height < 32 || self.width % 8 != 0 || self.height % 8 != 0 {
+            return Err("adapt.width and adapt.height must be multiples of 8, at least 32".into());
+        }
+        self.pseudo.validate()?;
+        self.loss.validate()
     }
 }
 

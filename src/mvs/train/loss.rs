@@ -10,7 +10,8 @@ use crate::mvs::DepthConfig;
 use candle_core::{Result, Tensor};
 
 /// Loss weights.
-#[derive(Clone, Copy, Debug, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct LossWeights {
     pub stage1: f64,
     pub stage2: f64,
@@ -35,6 +36,23 @@ impl Default for LossWeights {
             smoothness: 0.0,
             best_sources: 1,
         }
+    }
+}
+
+impl LossWeights {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let w = [
+            self.stage1,
+            self.stage2,
+            self.refined,
+            self.pseudo_label,
+            self.photometric,
+            self.smoothness,
+        ];
+        if !w.iter().all(|x| *x >= 0.0 && x.is_finite()) || self.best_sources == 0 {
+            return Err("loss weights must be >= 0 and best_sources >= 1".into());
+        }
+        Ok(())
     }
 }
 

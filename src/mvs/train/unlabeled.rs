@@ -22,8 +22,9 @@ use candle_core::{Device, Tensor};
 use rand::Rng;
 use std::path::{Path, PathBuf};
 
-/// How pseudo-labels are made (`msder train --pseudo-*`).
-#[derive(Clone, Debug, serde::Serialize)]
+/// How pseudo-labels are made (`msder train --pseudo-*`, `[adapt.pseudo]`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct PseudoLabelConfig {
     /// Longer image side the pipeline runs at (the labels' resolution; crops are taken from it).
     pub max_dim: u32,
@@ -46,6 +47,20 @@ impl Default for PseudoLabelConfig {
             depth_threshold: 0.01,
             num_sources: 10,
         }
+    }
+}
+
+impl PseudoLabelConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.max_dim < 32 || self.min_agree == 0 || self.num_sources == 0 {
+            return Err(
+                "pseudo-labels: need max_dim >= 32, min_agree >= 1 and num_sources >= 1".into(),
+            );
+        }
+        if !(self.pix_threshold > 0.0 && self.depth_threshold > 0.0) {
+            return Err("pseudo-labels: pix_threshold and depth_threshold must be positive".into());
+        }
+        Ok(())
     }
 }
 
