@@ -147,6 +147,7 @@ fn gn_setup() -> GnSetup {
         params: GnParams {
             eps: 1e-6,
             max_step: 4.0 * interval2 as f32,
+            max_step_per_depth_sq: None,
         },
     }
 }
@@ -221,27 +222,37 @@ fn fused_and_differentiable_steps_agree() {
     let (_, h, w) = s.dims;
     // A crop keeps the tensor version quick.
     let dev = Device::Cpu;
-    let (fused, _) = gauss_newton_step(&s.noisy, &s.f_ref, &s.f_src, &s.warps, s.dims, s.params);
-    let t = gauss_newton_step_tensor(
-        &Tensor::from_vec(s.noisy.clone(), (h, w), &dev).unwrap(),
-        &Tensor::from_vec(s.f_ref.clone(), (1, h, w), &dev).unwrap(),
-        &Tensor::from_vec(s.f_src.clone(), (s.warps.len(), 1, h, w), &dev).unwrap(),
-        &s.warps,
-        s.params,
-    )
-    .unwrap()
-    .flatten_all()
-    .unwrap()
-    .to_vec1::<f32>()
-    .unwrap();
-    let close = fused
-        .iter()
-        .zip(&t)
-        .filter(|(a, b)| (**a - **b).abs() <= 1e-3 * a.abs().max(1.0))
-        .count();
-    let share = close as f64 / fused.len() as f64;
-    println!("fused and differentiable Gauss-Newton agree on {share:.5} of the pixels");
-    assert!(share > 0.999, "{share}");
+    // The fixed bound, and the bound that follows depth^2 (the same at the mean depth, half of it a third nearer).
+    let mean = s.gt.iter().map(|&d| d as f64).sum::<f64>() / s.gt.len() as f64;
+    let per_depth = GnParams {
+        max_step_per_depth_sq: Some((s.params.max_step as f64 / (mean * mean)) as f32),
+        ..s.params
+    };
+    for params in [s.params, per_depth] {
+        let (fused, _) = gauss_newton_step(&s.noisy, &s.f_ref, &s.f_src, &s.warps, s.dims, params);
+        let t = gauss_newton_step_tensor(
+            &Tensor::from_vec(s.noisy.clone(), (h, w), &dev).unwrap(),
+            &Tensor::from_vec(s.f_ref.clone(), (1, h, w), &dev).unwrap(),
+            &Tensor::from_vec(s.f_src.clone(), (s.warps.len(), 1, h, w), &dev).unwrap(),
+            &s.warps,
+            params,
+        )
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+        let close = fused
+            .iter()
+            .zip(&t)
+            .filter(|(a, b)| (**a - **b).abs() <= 1e-3 * a.abs().max(1.0))
+            .count();
+        let share = close as f64 / fused.len() as f64;
+        println!(
+            "fused and differentiable Gauss-Newton agree on {share:.5} of the pixels ({params:?})"
+        );
+        assert!(share > 0.999, "{share}");
+    }
 }
 
 fn run_network(views: usize, size: (u32, u32)) {

@@ -22,8 +22,12 @@ pub struct DepthConfig {
     pub gn_eps: f64,
     /// Views per inference (reference + sources).
     pub num_views: usize,
-    /// Sample stage-1 planes uniformly in inverse depth (large outdoor ranges).
+    /// Sample stage-1 planes uniformly in inverse depth (a plane step moves a projection by about the same number of
+    /// pixels at every depth; see pipeline.toml for how it was chosen).
     pub inverse_depth: bool,
+    /// With inverse_depth: stage 2's step follows the local stage-1 spacing (depth^2 x the inverse-depth step)
+    /// instead of the range's mean spacing.
+    pub stage2_local_interval: bool,
     /// Downsize images whose longer side exceeds this (0 = keep the size).
     pub max_dim: u32,
     /// Semi-global aggregation of the stage-1 costs, in inference and training (`aggregate`): the penalty for a one-plane
@@ -55,7 +59,8 @@ impl Default for DepthConfig {
             gn_max_step_intervals: 1.0,
             gn_eps: 1e-6,
             num_views: 5,
-            inverse_depth: false,
+            inverse_depth: true,
+            stage2_local_interval: true,
             max_dim: 0,
             sgm_p1: 4.0,
             sgm_p2: 32.0,

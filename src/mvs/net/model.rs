@@ -85,6 +85,8 @@ struct StageOutput {
     prob: Tensor,
     depth: Tensor,
     interval: f64,
+    /// Stage 2 with `stage2_local_interval`: its step in inverse depth (the step at depth d is d^2 x this).
+    inverse_step: Option<f64>,
 }
 
 /// The network.
@@ -256,6 +258,9 @@ impl MsderNet {
         let params = GnParams {
             eps: cfg.gn_eps as f32,
             max_step: (cfg.gn_max_step_intervals * s2.interval) as f32,
+            max_step_per_depth_sq: s2
+                .inverse_step
+                .map(|k| (cfg.gn_max_step_intervals * k) as f32),
         };
         let refined = timed(Part::Refinement, || {
             refine(
@@ -335,6 +340,7 @@ impl MsderNet {
             prob,
             depth,
             interval,
+            inverse_step: None,
         })
     }
 
@@ -356,6 +362,13 @@ impl MsderNet {
         let dev = batch.images.device();
         let d2 = self.arch.stage2_planes;
         let interval = s1.interval * cfg.stage2_interval_ratio;
+        // With inverse-depth planes (and the option on) the stage-2 step follows the local stage-1 spacing,
+        // depth^2 x the inverse-depth step, instead of the range's mean spacing.
+        let inverse_step = (cfg.inverse_depth && cfg.stage2_local_interval).then(|| {
+            let d1 = self.arch.stage1_planes;
+            cfg.stage2_interval_ratio * (1.0 / batch.depth_min - 1.0 / batch.depth_max)
+                / (d1 - 1) as f64
+        });
         let d1_host = s1.depth.detach().flatten_all()?.to_vec1::<f32>()?;
         let hyp2 = timed(Part::Upsampling, || {
             let up = match &codes {
@@ -367,7 +380,9 @@ impl MsderNet {
                 ),
                 _ => upsample4(&d1_host, h, w),
             };
-            stage2_planes(&up, d2, interval, batch.depth_min)
+            // With inverse-depth planes (and the option on) the stage-2 step follows the local stage-1 spacing,
+            // depth^2 x the inverse-depth step, instead of the range's mean spacing.
+            stage2_planes(&up, d2, interval, inverse_step, batch.depth_min)
         });
         let census2 = match &codes {
             Some(codes) if cfg.census_weight_stage2 > 0.0 => {
@@ -397,6 +412,7 @@ impl MsderNet {
             prob,
             depth,
             interval,
+            inverse_step,
         })
     }
 
@@ -469,13 +485,22 @@ fn stage1_planes(d1: usize, lo: f64, hi: f64, inverse_depth: bool) -> Vec<f32> {
 
 /// Stage 2's per-pixel planes (plane-major, `d2` x pixels): `d2` steps of `interval2` centred on the upsampled
 /// stage-1 depth, kept above half the near end of the range.
-fn stage2_planes(up: &[f32], d2: usize, interval2: f64, lo: f64) -> Vec<f32> {
+/// With `inverse_step` (the stage-2 step in inverse depth) the step at depth u is u^2 x inverse_step instead.
+fn stage2_planes(
+    up: &[f32],
+    d2: usize,
+    interval2: f64,
+    inverse_step: Option<f64>,
+    lo: f64,
+) -> Vec<f32> {
     let n = up.len();
     let mut hyp2 = vec![0f32; d2 * n];
     for k in 0..d2 {
-        let off = (k as f64 - (d2 - 1) as f64 / 2.0) * interval2;
+        let t = k as f64 - (d2 - 1) as f64 / 2.0;
         for (o, &u) in hyp2[k * n..(k + 1) * n].iter_mut().zip(up) {
-            *o = (u as f64 + off).max(lo * 0.5) as f32;
+            let u = u as f64;
+            let step = inverse_step.map_or(interval2, |s| u * u * s);
+            *o = (u + t * step).max(lo * 0.5) as f32;
         }
     }
     hyp2

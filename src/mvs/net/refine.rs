@@ -17,8 +17,19 @@ use rayon::prelude::*;
 pub struct GnParams {
     /// Damping added to J^T J.
     pub eps: f32,
-    /// Largest |delta| per step (depth units).
+    /// Largest |delta| per step (depth units) ...
     pub max_step: f32,
+    /// ... or, when set, this times the pixel's depth squared (a bound that follows inverse-depth plane spacing).
+    pub max_step_per_depth_sq: Option<f32>,
+}
+
+impl GnParams {
+    /// The largest |delta| at depth `d`.
+    #[inline]
+    fn bound(&self, d: f64) -> f64 {
+        self.max_step_per_depth_sq
+            .map_or(self.max_step as f64, |k| k as f64 * d * d)
+    }
 }
 
 /// Per-pixel statistics of one step (for tests and diagnostics).
@@ -125,8 +136,8 @@ pub fn gauss_newton_step(
                     continue;
                 }
                 cons += 1;
-                let delta = (-a_sum / (b_sum + params.eps as f64))
-                    .clamp(-params.max_step as f64, params.max_step as f64);
+                let bound = params.bound(d);
+                let delta = (-a_sum / (b_sum + params.eps as f64)).clamp(-bound, bound);
                 let d1 = d + delta;
                 if d1 <= 0.0 {
                     continue;
@@ -228,8 +239,14 @@ pub fn gauss_newton_step_tensor(
         e0 = (e0 + r.sqr()?.sum_keepdim(0)?.mul(&mask)?)?;
         per_source.push((a, mask, fk));
     }
-    let delta =
-        (a_sum.neg()? / (b_sum + params.eps as f64)?)?.clamp(-params.max_step, params.max_step)?;
+    let raw = (a_sum.neg()? / (b_sum + params.eps as f64)?)?;
+    let delta = match params.max_step_per_depth_sq {
+        None => raw.clamp(-params.max_step, params.max_step)?,
+        Some(k) => {
+            let bound = (d.detach().sqr()? * k as f64)?;
+            raw.minimum(&bound)?.maximum(&bound.neg()?)?
+        }
+    };
     let d1 = (&d + delta)?;
     // Residual at the new depth, from detached values: the accept decision is a constant mask.
     let d1_host = d1.detach().flatten_all()?.to_vec1::<f32>()?;
