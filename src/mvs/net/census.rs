@@ -251,6 +251,37 @@ impl CensusCodes {
         let _ = (s, q);
     }
 
+    /// Whether the lookups can run eight pixels at a time (`stage1_row_avx512`): on a CPU with AVX-512 F and
+    /// VPOPCNTDQ, for three channels and a width that is a multiple of 8 (the padded batches').
+    fn wide_lookups(&self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.channels == 3
+                && self.size.1.is_multiple_of(8)
+                && std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512vpopcntdq")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    }
+
+    /// The reference's codes of rows y0..y0 + n, channel-planar (`planar[(row * 3 + c) * ww + u]`), so that the
+    /// wide lookups load eight pixels' channel c at once.
+    fn planar_rows(&self, y0: usize, n: usize, planar: &mut Vec<u64>) {
+        let (_, ww) = self.size;
+        let c = self.channels;
+        planar.clear();
+        planar.resize(n * c * ww, 0);
+        for r in 0..n {
+            let row = &self.codes[0][(y0 + r) * ww * c..(y0 + r + 1) * ww * c];
+            for (u, px) in row.chunks_exact(c).enumerate() {
+                for (ch, &code) in px.iter().enumerate() {
+                    planar[(r * c + ch) * ww + u] = code;
+                }
+            }
+        }
+    }
+
     /// Differing bits between reference pixel `p` and source `s`'s pixel `q` (flat indices).
     #[inline(always)]
     fn hamming_at(&self, s: usize, p: usize, q: usize) -> u32 {
@@ -270,6 +301,12 @@ impl CensusCodes {
     /// lookups (consecutive pixels, consecutive source pixels). The sums are integers, so the order in which
     /// they are added does not change them.
     pub fn stage1_cost(&self, warps: &[ViewWarp], planes: &[f32]) -> Vec<f32> {
+        self.stage1_cost_with(warps, planes, self.wide_lookups())
+    }
+
+    /// `stage1_cost` with the eight-pixel lookups (`wide`, where `wide_lookups` allows them) or the scalar ones.
+    fn stage1_cost_with(&self, warps: &[ViewWarp], planes: &[f32], wide: bool) -> Vec<f32> {
+        assert!(!wide || self.wide_lookups(), "census: wide lookups need AVX-512");
         assert_eq!(
             self.codes.len(),
             warps.len() + 1,
@@ -285,10 +322,20 @@ impl CensusCodes {
         }
         let mut per_pixel = vec![0f32; h * w * d];
         per_pixel.par_chunks_mut(w * d).enumerate().for_each_init(
-            || (vec![0u32; w * d], vec![0u32; w * d], vec![NONE; 4 * w]),
-            |(sum, count, idx), (y, row)| {
+            || {
+                (
+                    vec![0u32; w * d],
+                    vec![0u32; w * d],
+                    vec![NONE; 4 * w],
+                    Vec::new(),
+                )
+            },
+            |(sum, count, idx, planar), (y, row)| {
                 sum.iter_mut().for_each(|v| *v = 0);
                 count.iter_mut().for_each(|v| *v = 0);
+                if wide {
+                    self.planar_rows(4 * y, 4, planar);
+                }
                 // The block's four rows innermost: at one plane their source lines are neighbours, so the
                 // second row's lookups find the first row's cache lines.
                 for (s, warp) in warps.iter().enumerate() {
@@ -296,6 +343,23 @@ impl CensusCodes {
                         for by in 0..4 {
                             let v = 4 * y + by;
                             nearest_row(warp, v, z as f64, (hh, ww), idx);
+                            if wide {
+                                let reference = &planar[by * 3 * ww..(by + 1) * 3 * ww];
+                                #[cfg(target_arch = "x86_64")]
+                                // SAFETY: `wide_lookups` checked the CPU's AVX-512 F and VPOPCNTDQ, three
+                                // channels and a width that is a multiple of 8; every index in `idx` is NONE
+                                // or a pixel of the source.
+                                unsafe {
+                                    stage1_row_avx512(
+                                        reference,
+                                        &self.codes[s + 1],
+                                        idx,
+                                        (sum, count),
+                                        (d, k),
+                                    )
+                                };
+                                continue;
+                            }
                             for (u, &q) in idx.iter().enumerate() {
                                 self.prefetch(s, idx.get(u + PREFETCH_AHEAD));
                                 if q == NONE {
@@ -315,6 +379,53 @@ impl CensusCodes {
             },
         );
         plane_major(&per_pixel, h * w, d)
+    }
+}
+
+/// One reference row's stage-1 lookups, eight pixels (two 4x4 blocks) at a time: the source's three channel codes
+/// gathered at `idx` (lanes whose index is NONE masked off), XORed with the reference's (`reference`: the row's
+/// codes channel-planar, 3 x ww), VPOPCNTQ, and each half's sum and count added to its block's entries at plane k
+/// (`sum[x * d + k]`). Integer sums: the same numbers as the scalar loop.
+///
+/// # Safety
+/// The CPU must have AVX-512 F and VPOPCNTDQ; `idx.len()` must be a multiple of 8 with `reference.len() == 3 *
+/// idx.len()`, and every index must be NONE or below `source.len() / 3`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vpopcntdq")]
+unsafe fn stage1_row_avx512(
+    reference: &[u64],
+    source: &[u64],
+    idx: &[u32],
+    (sum, count): (&mut [u32], &mut [u32]),
+    (d, k): (usize, usize),
+) {
+    use std::arch::x86_64::*;
+    let ww = idx.len();
+    debug_assert!(ww.is_multiple_of(8) && reference.len() == 3 * ww);
+    let none = _mm512_set1_epi64(NONE as i64);
+    let src = source.as_ptr() as *const i64;
+    for j in (0..ww).step_by(8) {
+        // SAFETY (all loads): j + 8 <= ww, so idx[j..j + 8] and reference[c * ww + j..][..8] are in bounds;
+        // the gathers read only lanes whose index is a source pixel.
+        let q = _mm512_cvtepu32_epi64(_mm256_loadu_si256(idx.as_ptr().add(j) as *const __m256i));
+        let seen: __mmask8 = _mm512_cmpneq_epi64_mask(q, none);
+        if seen == 0 {
+            continue;
+        }
+        let q3 = _mm512_add_epi64(_mm512_add_epi64(q, q), q);
+        let mut bits = _mm512_setzero_si512();
+        for c in 0..3 {
+            let at = _mm512_add_epi64(q3, _mm512_set1_epi64(c as i64));
+            let s = _mm512_mask_i64gather_epi64::<8>(_mm512_setzero_si512(), seen, at, src);
+            let r = _mm512_loadu_si512(reference.as_ptr().add(c * ww + j) as *const _);
+            bits = _mm512_add_epi64(bits, _mm512_popcnt_epi64(_mm512_xor_si512(r, s)));
+        }
+        let b = j / 4;
+        let (lo, hi) = (seen & 0x0f, seen & 0xf0);
+        sum[b * d + k] += _mm512_mask_reduce_add_epi64(lo, bits) as u32;
+        count[b * d + k] += lo.count_ones();
+        sum[(b + 1) * d + k] += _mm512_mask_reduce_add_epi64(hi, bits) as u32;
+        count[(b + 1) * d + k] += hi.count_ones();
     }
 }
 
@@ -730,6 +841,7 @@ mod tests {
             (12, 20, 1, 2),
             (4, 4, 2, 3),
             (36, 28, 3, 4),
+            (20, 48, 3, 8),
             // Odd sizes (stage 1 uses the whole 4x4 blocks inside), a single column and a single row.
             (13, 17, 3, 5),
             (7, 1, 2, 6),
@@ -754,6 +866,11 @@ mod tests {
             if hh >= 4 && ww >= 4 {
                 let want = codes.stage1_cost_reference(&warps, &planes);
                 assert_eq!(bits(&got), bits(&want), "stage 1, {hh}x{ww}x{channels}");
+                // Both lookup paths where this CPU has the wide one (three channels, width a multiple of 8).
+                for wide in [false, codes.wide_lookups()] {
+                    let got = codes.stage1_cost_with(&warps, &planes, wide);
+                    assert_eq!(bits(&got), bits(&want), "stage 1, wide {wide}, {hh}x{ww}");
+                }
             } else {
                 // (The per-pixel kernel panicked here: a zero chunk size.)
                 assert!(got.is_empty());
