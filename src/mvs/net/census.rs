@@ -177,6 +177,15 @@ impl CensusCodes {
     /// row: per (source, plane) the projections of a whole row first (vectorisable), then its lookups, which
     /// walk the source along one line instead of jumping between planes.
     pub fn pixel_cost(&self, warps: &[ViewWarp], hyps: &[f32], d: usize) -> Vec<f32> {
+        self.pixel_cost_with(warps, hyps, d, self.wide_lookups())
+    }
+
+    /// `pixel_cost` with the eight-pixel lookups (`wide`, where `wide_lookups` allows them) or the scalar ones.
+    fn pixel_cost_with(&self, warps: &[ViewWarp], hyps: &[f32], d: usize, wide: bool) -> Vec<f32> {
+        assert!(
+            !wide || self.wide_lookups(),
+            "census: wide lookups need AVX-512"
+        );
         let (hh, ww) = self.size;
         let n = hh * ww;
         assert_eq!(hyps.len(), d * n, "census: hypotheses");
@@ -188,9 +197,23 @@ impl CensusCodes {
             |sc, (y, row)| {
                 sc.sum.iter_mut().for_each(|v| *v = 0);
                 sc.cnt.iter_mut().for_each(|v| *v = 0);
+                // Rows y - 1 ..= y + 1 of the reference, channel-planar, for the wide lookups.
+                let (r0, rows) = (y.saturating_sub(1), (y + 2).min(hh) - y.saturating_sub(1));
+                if wide {
+                    self.planar_rows(r0, rows, &mut sc.planar);
+                }
                 for (s, warp) in warps.iter().enumerate() {
                     for k in 0..d {
                         let zs = &hyps[k * n + y * ww..k * n + (y + 1) * ww];
+                        if wide {
+                            #[cfg(target_arch = "x86_64")]
+                            // SAFETY: `wide` implies AVX-512 F and VPOPCNTDQ, three channels and a width that
+                            // is a multiple of 8 (`wide_lookups`); the tap indices are NONE or source pixels.
+                            unsafe {
+                                self.window_sums_avx512(s, warp, (y, r0), zs, sc, (d, k))
+                            };
+                            continue;
+                        }
                         local_affine_row(warp, y, zs, &mut sc.affine);
                         for dy in -1i64..=1 {
                             let wy = y as i64 + dy;
@@ -251,6 +274,95 @@ impl CensusCodes {
         let _ = (s, q);
     }
 
+    /// One (source, plane) of row y of `pixel_cost`, eight pixels at a time: the local affine maps and the nine
+    /// window taps' source pixels (the scalar arithmetic compiled for AVX-512, so the same pixels), then per tap
+    /// the source's three channel codes gathered, XORed with the reference's (`sc.planar`: rows r0.., channel-
+    /// planar), VPOPCNTQ, summed over the taps per pixel, and added to the pixel's entry at plane k. Integer sums:
+    /// the same numbers as the scalar loop.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512 F and VPOPCNTDQ; three channels, a width that is a multiple of 8, and
+    /// `sc.planar` filled by `planar_rows(r0, ..)` with the rows y - 1 ..= y + 1 that exist.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512vpopcntdq")]
+    unsafe fn window_sums_avx512(
+        &self,
+        s: usize,
+        warp: &ViewWarp,
+        (y, r0): (usize, usize),
+        zs: &[f32],
+        sc: &mut WindowScratch,
+        (d, k): (usize, usize),
+    ) {
+        use std::arch::x86_64::*;
+        let (hh, ww) = self.size;
+        local_affine_row(warp, y, zs, &mut sc.affine);
+        sc.tap_sum.iter_mut().for_each(|v| *v = 0);
+        sc.tap_cnt.iter_mut().for_each(|v| *v = 0);
+        let none = _mm512_set1_epi64(NONE as i64);
+        let one = _mm512_set1_epi64(1);
+        let src = self.codes[s + 1].as_ptr() as *const i64;
+        for dy in -1i64..=1 {
+            let wy = y as i64 + dy;
+            if wy < 0 || wy >= hh as i64 {
+                continue;
+            }
+            let row = wy as usize - r0;
+            for dx in -1i64..=1 {
+                window_tap_row(&sc.affine, (dx, dy), (hh, ww), &mut sc.idx);
+                // Window pixels outside the reference are skipped (x + dx in 0..ww).
+                let lo = (-dx).max(0) as usize;
+                let hi = (ww as i64 - dx.max(0)).max(0) as usize;
+                for j in (0..ww).step_by(8) {
+                    // Lanes x = j..j + 8 inside lo..hi.
+                    let mut inside: __mmask8 = 0xff;
+                    if j < lo {
+                        inside &= 0xffu8 << (lo - j).min(8);
+                    }
+                    if j + 8 > hi {
+                        inside &= 0xffu8.checked_shr((j + 8 - hi) as u32).unwrap_or(0);
+                    }
+                    // SAFETY: j + 8 <= ww (a multiple of 8), so idx[j..j + 8] is in bounds.
+                    let q = _mm512_cvtepu32_epi64(_mm256_loadu_si256(
+                        sc.idx.as_ptr().add(j) as *const __m256i
+                    ));
+                    let seen = inside & _mm512_cmpneq_epi64_mask(q, none);
+                    if seen == 0 {
+                        continue;
+                    }
+                    let q3 = _mm512_add_epi64(_mm512_add_epi64(q, q), q);
+                    let mut bits = _mm512_setzero_si512();
+                    for c in 0..3 {
+                        let at = _mm512_add_epi64(q3, _mm512_set1_epi64(c as i64));
+                        let sv =
+                            _mm512_mask_i64gather_epi64::<8>(_mm512_setzero_si512(), seen, at, src);
+                        // Reference pixels x + dx of the lanes that are seen (inside 0..ww); the masked
+                        // load reads no other lane, and the pointer is formed without leaving the buffer's
+                        // arithmetic (wrapping).
+                        let base = sc.planar.as_ptr().wrapping_add((row * 3 + c) * ww + j);
+                        let rp = base.wrapping_offset(dx as isize);
+                        let rv = _mm512_maskz_loadu_epi64(seen, rp as *const i64);
+                        bits =
+                            _mm512_add_epi64(bits, _mm512_popcnt_epi64(_mm512_xor_si512(rv, sv)));
+                    }
+                    let bits = _mm512_maskz_mov_epi64(seen, bits);
+                    // SAFETY: j + 8 <= ww = tap_sum.len() = tap_cnt.len().
+                    let ps = sc.tap_sum.as_mut_ptr().add(j) as *mut __m512i;
+                    _mm512_storeu_si512(ps, _mm512_add_epi64(_mm512_loadu_si512(ps), bits));
+                    let pc = sc.tap_cnt.as_mut_ptr().add(j) as *mut __m512i;
+                    _mm512_storeu_si512(
+                        pc,
+                        _mm512_add_epi64(_mm512_loadu_si512(pc), _mm512_maskz_mov_epi64(seen, one)),
+                    );
+                }
+            }
+        }
+        for x in 0..ww {
+            sc.sum[x * d + k] += sc.tap_sum[x] as u32;
+            sc.cnt[x * d + k] += sc.tap_cnt[x] as u32;
+        }
+    }
+
     /// Whether the lookups can run eight pixels at a time (`stage1_row_avx512`): on a CPU with AVX-512 F and
     /// VPOPCNTDQ, for three channels and a width that is a multiple of 8 (the padded batches').
     fn wide_lookups(&self) -> bool {
@@ -306,7 +418,10 @@ impl CensusCodes {
 
     /// `stage1_cost` with the eight-pixel lookups (`wide`, where `wide_lookups` allows them) or the scalar ones.
     fn stage1_cost_with(&self, warps: &[ViewWarp], planes: &[f32], wide: bool) -> Vec<f32> {
-        assert!(!wide || self.wide_lookups(), "census: wide lookups need AVX-512");
+        assert!(
+            !wide || self.wide_lookups(),
+            "census: wide lookups need AVX-512"
+        );
         assert_eq!(
             self.codes.len(),
             warps.len() + 1,
@@ -342,7 +457,15 @@ impl CensusCodes {
                     for (k, &z) in planes.iter().enumerate() {
                         for by in 0..4 {
                             let v = 4 * y + by;
-                            nearest_row(warp, v, z as f64, (hh, ww), idx);
+                            if wide {
+                                #[cfg(target_arch = "x86_64")]
+                                // SAFETY: `wide` implies AVX-512 F (`wide_lookups`).
+                                unsafe {
+                                    nearest_row_avx512(warp, v, z as f64, (hh, ww), idx)
+                                };
+                            } else {
+                                nearest_row(warp, v, z as f64, (hh, ww), idx);
+                            }
                             if wide {
                                 let reference = &planar[by * 3 * ww..(by + 1) * 3 * ww];
                                 #[cfg(target_arch = "x86_64")]
@@ -458,6 +581,23 @@ fn nearest_row(warp: &ViewWarp, v: usize, z: f64, size: (usize, usize), out: &mu
     }
 }
 
+/// `nearest_row` compiled for AVX-512 (eight projections per vector). Division, rounding and comparisons are exact
+/// IEEE operations, and Rust never fuses a multiply and an add on its own, so the pixels are the same.
+///
+/// # Safety
+/// The CPU must have AVX-512 F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn nearest_row_avx512(
+    warp: &ViewWarp,
+    v: usize,
+    z: f64,
+    size: (usize, usize),
+    out: &mut [u32],
+) {
+    nearest_row(warp, v, z, size, out)
+}
+
 /// Per pixel of a row: its projection `c` and the steps `gx`, `gy` to its right and lower neighbours'
 /// projections at the pixel's own depth (the warp's local affine map), valid where all three projections are.
 struct AffineRow {
@@ -474,6 +614,11 @@ struct WindowScratch {
     idx: Vec<u32>,
     sum: Vec<u32>,
     cnt: Vec<u32>,
+    /// The wide lookups' buffers: reference rows channel-planar, and one (source, plane)'s per-pixel sums and
+    /// counts over the nine taps.
+    planar: Vec<u64>,
+    tap_sum: Vec<u64>,
+    tap_cnt: Vec<u64>,
 }
 
 impl WindowScratch {
@@ -488,6 +633,9 @@ impl WindowScratch {
             idx: vec![NONE; ww],
             sum: vec![0; ww * d],
             cnt: vec![0; ww * d],
+            planar: Vec::new(),
+            tap_sum: vec![0; ww],
+            tap_cnt: vec![0; ww],
         }
     }
 }
@@ -894,6 +1042,10 @@ mod tests {
             let got = codes.pixel_cost(&warps, &hyps, d);
             let want = codes.pixel_cost_reference(&warps, &hyps, d);
             assert_eq!(bits(&got), bits(&want), "stage 2, {hh}x{ww}x{channels}");
+            for wide in [false, codes.wide_lookups()] {
+                let got = codes.pixel_cost_with(&warps, &hyps, d, wide);
+                assert_eq!(bits(&got), bits(&want), "stage 2, wide {wide}, {hh}x{ww}");
+            }
             // The sources that see the reference are counted (not the neutral 0.5), the behind-source sees nothing.
             let seen = got.iter().filter(|&&c| c != 0.5).count();
             assert!(
@@ -903,10 +1055,12 @@ mod tests {
             );
             // (Negative hypotheses lie behind the reference, where the turned-round camera does see them.)
             let ahead: Vec<f32> = hyps.iter().map(|z| z.abs()).collect();
-            assert!(codes
-                .pixel_cost(&warps[2..], &ahead, d)
-                .iter()
-                .all(|&c| c == 0.5));
+            for wide in [false, codes.wide_lookups()] {
+                assert!(codes
+                    .pixel_cost_with(&warps[2..], &ahead, d, wide)
+                    .iter()
+                    .all(|&c| c == 0.5));
+            }
         }
     }
 
