@@ -146,6 +146,8 @@ fn network_gradients_match_finite_differences() {
             stage1: 1.0,
             stage2: 0.0,
             refined: 0.0,
+
+            ..Default::default()
         },
         stage1_only,
     );
@@ -155,6 +157,8 @@ fn network_gradients_match_finite_differences() {
             stage1: 0.0,
             stage2: 1.0,
             refined: 0.0,
+
+            ..Default::default()
         },
         stage2_only,
     );

@@ -48,7 +48,11 @@ impl AdaptOptions {
         if self.steps == 0 || self.views < 2 || !(self.lr > 0.0 && self.lr.is_finite()) {
             return Err("adapt: need steps >= 1, views >= 2 and lr > 0".into());
         }
-        if self.width < 32 || self.height < 32 || self.width % 8 != 0 || self.height % 8 != 0 {
+        if self.width < 32
+            || self.height < 32
+            || !self.width.is_multiple_of(8)
+            || !self.height.is_multiple_of(8)
+        {
             return Err("adapt.width and adapt.height must be multiples of 8, at least 32".into());
         }
         self.pseudo.validate()?;

@@ -163,7 +163,8 @@ pub fn pseudo_label_scene(
     for v in 0..n {
         let paths = run_paths(cache, v);
         let sources = sources_of(pairs, v, n, cfg.num_views - 1);
-        if !(paths.depth.is_file() && paths.confidence.is_file()) && !sources.is_empty() {
+        let cached = paths.depth.is_file() && paths.confidence.is_file();
+        if !cached && !sources.is_empty() {
             let r = infer_view(scene, net, &cfg, v, &sources, &dev)?;
             write_view(cache, scene, &r)?;
         }
