@@ -375,18 +375,7 @@ pub fn fusion_sources(
     r: usize,
     cfg: &FusionConfig,
 ) -> Vec<usize> {
-    pairs
-        .iter()
-        .find(|p| p.reference == r)
-        .map(|p| {
-            p.sources
-                .iter()
-                .map(|s| s.0)
-                .filter(|&s| s != r && s < scene.len())
-                .take(cfg.num_sources)
-                .collect()
-        })
-        .unwrap_or_default()
+    crate::scene::best_sources(pairs, r, scene.len(), cfg.num_sources)
 }
 
 /// View `r`'s confidence map, which must match its depth map; missing only where the photometric filter is off

@@ -57,6 +57,23 @@ pub struct ViewPairs {
     pub sources: Vec<(usize, f64)>,
 }
 
+/// The best `count` sources of view `r` in `pairs` that are other views of a scene of `n` views (none when `r` has no
+/// entry).
+pub fn best_sources(pairs: &[ViewPairs], r: usize, n: usize, count: usize) -> Vec<usize> {
+    pairs
+        .iter()
+        .find(|p| p.reference == r)
+        .map(|p| {
+            p.sources
+                .iter()
+                .map(|s| s.0)
+                .filter(|&s| s != r && s < n)
+                .take(count)
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
 /// A triangulated sparse point with the views that observe it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SparsePoint {

@@ -17,7 +17,7 @@ use crate::io::{read_pfm, write_pfm, FloatImage};
 use crate::mvs::infer::{infer_view, run_paths, write_view};
 use crate::mvs::net::{image_tensor, MsderNet, ViewBatch};
 use crate::mvs::DepthConfig;
-use crate::scene::{Scene, ViewPairs};
+use crate::scene::{best_sources, Scene, ViewPairs};
 use candle_core::{Device, Tensor};
 use rand::Rng;
 use std::path::{Path, PathBuf};
@@ -126,21 +126,6 @@ pub fn open_unlabeled(root: &Path) -> Result<(Scene, Vec<ViewPairs>)> {
     Ok((scene, pairs))
 }
 
-fn sources_of(pairs: &[ViewPairs], r: usize, n: usize, count: usize) -> Vec<usize> {
-    pairs
-        .iter()
-        .find(|p| p.reference == r)
-        .map(|p| {
-            p.sources
-                .iter()
-                .map(|s| s.0)
-                .filter(|&s| s != r && s < n)
-                .take(count)
-                .collect()
-        })
-        .unwrap_or_default()
-}
-
 /// Runs the pipeline over every view of `scene` into the run folder `cache` (views whose maps are there already are
 /// read back) and keeps the geometrically consistent pixels as pseudo-labels.
 pub fn pseudo_label_scene(
@@ -162,7 +147,7 @@ pub fn pseudo_label_scene(
     let mut confidences = Vec::with_capacity(n);
     for v in 0..n {
         let paths = run_paths(cache, v);
-        let sources = sources_of(pairs, v, n, cfg.num_views - 1);
+        let sources = best_sources(pairs, v, n, cfg.num_views - 1);
         let cached = paths.depth.is_file() && paths.confidence.is_file();
         if !cached && !sources.is_empty() {
             let r = infer_view(scene, net, &cfg, v, &sources, &dev)?;
@@ -208,7 +193,7 @@ pub fn pseudo_label_scene(
     };
     let mut views = Vec::with_capacity(n);
     for r in 0..n {
-        let srcs: Vec<std::sync::Arc<ViewMaps>> = sources_of(pairs, r, n, pl.num_sources)
+        let srcs: Vec<std::sync::Arc<ViewMaps>> = best_sources(pairs, r, n, pl.num_sources)
             .into_iter()
             .map(|s| maps[s].clone())
             .collect();
@@ -272,7 +257,7 @@ impl PseudoScene {
         let n = self.views.len();
         let r = rng.random_range(0..n);
         let mut chosen = vec![r];
-        chosen.extend(sources_of(&self.pairs, r, n, views - 1));
+        chosen.extend(best_sources(&self.pairs, r, n, views - 1));
         if chosen.len() < 2 {
             return Err(Error::format(&self.root, format!("view {r} has no source")));
         }
