@@ -364,7 +364,7 @@ fn adaptation_lowers_the_unlabeled_loss_on_a_generated_scene() {
     let (base, fp, _) = msder::pipeline::ModelSource::Shipped.load().unwrap();
     let cfg = DepthConfig::default();
     let opts = AdaptOptions {
-        steps: 12,
+        steps: 24,
         width: 320,
         height: 256,
         lr: 5e-5,
@@ -376,7 +376,7 @@ fn adaptation_lowers_the_unlabeled_loss_on_a_generated_scene() {
     };
     let out = d.path().join("run");
     let (adapted, report) = adapt_model(&root, &base, fp, &cfg, &opts, &out, &|_, _| {}).unwrap();
-    assert_eq!(report.losses.len(), 12);
+    assert_eq!(report.losses.len(), 24);
     assert!(!report.reused && report.resumed_at_step == 0);
     // The same windows (the pseudo-labels the adaptation made), before and after.
     let (scene, pairs) = open_unlabeled(&root).unwrap();
