@@ -330,21 +330,15 @@ impl CensusCodes {
                     if seen == 0 {
                         continue;
                     }
-                    let q3 = _mm512_add_epi64(_mm512_add_epi64(q, q), q);
-                    let mut bits = _mm512_setzero_si512();
-                    for c in 0..3 {
-                        let at = _mm512_add_epi64(q3, _mm512_set1_epi64(c as i64));
-                        let sv =
-                            _mm512_mask_i64gather_epi64::<8>(_mm512_setzero_si512(), seen, at, src);
-                        // Reference pixels x + dx of the lanes that are seen (inside 0..ww); the masked
-                        // load reads no other lane, and the pointer is formed without leaving the buffer's
-                        // arithmetic (wrapping).
+                    // Reference pixels x + dx of the lanes that are seen (inside 0..ww); the masked load
+                    // reads no other lane, and the pointer is formed with wrapping arithmetic.
+                    let bits = differing_bits8(src, q, seen, |c| {
                         let base = sc.planar.as_ptr().wrapping_add((row * 3 + c) * ww + j);
-                        let rp = base.wrapping_offset(dx as isize);
-                        let rv = _mm512_maskz_loadu_epi64(seen, rp as *const i64);
-                        bits =
-                            _mm512_add_epi64(bits, _mm512_popcnt_epi64(_mm512_xor_si512(rv, sv)));
-                    }
+                        _mm512_maskz_loadu_epi64(
+                            seen,
+                            base.wrapping_offset(dx as isize) as *const i64,
+                        )
+                    });
                     let bits = _mm512_maskz_mov_epi64(seen, bits);
                     // SAFETY: j + 8 <= ww = tap_sum.len() = tap_cnt.len().
                     let ps = sc.tap_sum.as_mut_ptr().add(j) as *mut __m512i;
@@ -535,14 +529,9 @@ unsafe fn stage1_row_avx512(
         if seen == 0 {
             continue;
         }
-        let q3 = _mm512_add_epi64(_mm512_add_epi64(q, q), q);
-        let mut bits = _mm512_setzero_si512();
-        for c in 0..3 {
-            let at = _mm512_add_epi64(q3, _mm512_set1_epi64(c as i64));
-            let s = _mm512_mask_i64gather_epi64::<8>(_mm512_setzero_si512(), seen, at, src);
-            let r = _mm512_loadu_si512(reference.as_ptr().add(c * ww + j) as *const _);
-            bits = _mm512_add_epi64(bits, _mm512_popcnt_epi64(_mm512_xor_si512(r, s)));
-        }
+        let bits = differing_bits8(src, q, seen, |c| {
+            _mm512_loadu_si512(reference.as_ptr().add(c * ww + j) as *const _)
+        });
         let b = j / 4;
         let (lo, hi) = (seen & 0x0f, seen & 0xf0);
         sum[b * d + k] += _mm512_mask_reduce_add_epi64(lo, bits) as u32;
@@ -550,6 +539,33 @@ unsafe fn stage1_row_avx512(
         sum[(b + 1) * d + k] += _mm512_mask_reduce_add_epi64(hi, bits) as u32;
         count[(b + 1) * d + k] += hi.count_ones();
     }
+}
+
+/// The differing bits of eight pixels (lanes): the source's three channel codes gathered at pixels `q` (lanes not
+/// in `seen` are not read and give the reference's own bits, so callers mask them), XORed with `reference(c)`, the
+/// reference's codes of channel c in the same lanes, and counted by VPOPCNTQ.
+///
+/// # Safety
+/// The CPU must have AVX-512 F and VPOPCNTDQ; every lane in `seen` must hold a source pixel, and `reference` must
+/// be safe to call.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vpopcntdq")]
+#[inline]
+unsafe fn differing_bits8(
+    src: *const i64,
+    q: std::arch::x86_64::__m512i,
+    seen: std::arch::x86_64::__mmask8,
+    reference: impl Fn(usize) -> std::arch::x86_64::__m512i,
+) -> std::arch::x86_64::__m512i {
+    use std::arch::x86_64::*;
+    let q3 = _mm512_add_epi64(_mm512_add_epi64(q, q), q);
+    let mut bits = _mm512_setzero_si512();
+    for c in 0..3 {
+        let at = _mm512_add_epi64(q3, _mm512_set1_epi64(c as i64));
+        let s = _mm512_mask_i64gather_epi64::<8>(_mm512_setzero_si512(), seen, at, src);
+        bits = _mm512_add_epi64(bits, _mm512_popcnt_epi64(_mm512_xor_si512(reference(c), s)));
+    }
+    bits
 }
 
 /// How many lookups ahead `CensusCodes::prefetch` asks for.

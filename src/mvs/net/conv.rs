@@ -1010,14 +1010,7 @@ mod tests {
             for v in [&x, &wt, &bias] {
                 let a = go.get(v.as_tensor()).unwrap();
                 let s = gs.get(v.as_tensor()).unwrap();
-                let d = (a - s)
-                    .unwrap()
-                    .abs()
-                    .unwrap()
-                    .max_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
+                let d = max_abs_diff(a, s);
                 let scale = s
                     .abs()
                     .unwrap()
