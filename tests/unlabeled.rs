@@ -133,10 +133,7 @@ fn training_with_unlabeled_scenes_uses_their_pseudo_labels_and_resumes() {
     std::fs::remove_dir_all(root.join("gt_depth")).unwrap();
     let out = d.path().join("m.safetensors");
     let mut opts = TrainOptions {
-        data: "synthetic".into(),
         out: out.clone(),
-        resume: None,
-        init: None,
         epochs: 1,
         steps_per_epoch: 2,
         width: 128,
@@ -146,8 +143,6 @@ fn training_with_unlabeled_scenes_uses_their_pseudo_labels_and_resumes() {
         lr: 1e-4,
         checkpoint_every: 2,
         validation_samples: 1,
-        texture_dirs: vec![],
-        photo_share: 0.5,
         unlabeled: vec![root.clone()],
         unlabeled_share: 1.0,
         pseudo: PseudoLabelConfig {
@@ -162,9 +157,9 @@ fn training_with_unlabeled_scenes_uses_their_pseudo_labels_and_resumes() {
             ..Default::default()
         },
         command: "test".into(),
-        init_weights: None,
-        extra_metadata: Vec::new(),
+        ..Default::default()
     };
+
     let cfg = DepthConfig::default();
     opts.init = Some(d.path().join("shipped.safetensors"));
     std::fs::write(opts.init.as_ref().unwrap(), msder::pipeline::SHIPPED_MODEL).unwrap();

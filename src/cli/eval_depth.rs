@@ -72,10 +72,7 @@ pub fn run(args: EvalDepthArgs) -> Result<()> {
                     &weights,
                     fingerprint,
                     &cfg.depth,
-                    &msder::mvs::adapt::AdaptOptions {
-                        steps: adapt_steps,
-                        ..cfg.adapt.clone()
-                    },
+                    &cfg.adapt.with_steps(Some(adapt_steps)),
                     &dir,
                     &|_, _| {},
                 )?;

@@ -103,10 +103,7 @@ pub fn run(args: InferArgs) -> Result<()> {
         &format!("msder infer {} -o {}", scene.display(), out.display()),
     )?;
     let weights = if adapt {
-        let options = msder::mvs::adapt::AdaptOptions {
-            steps: adapt_steps.unwrap_or(cfg.adapt.steps).max(1),
-            ..cfg.adapt.clone()
-        };
+        let options = cfg.adapt.with_steps(adapt_steps);
         let bar = progress_bar(options.steps as u64, "adapt");
         let (w, report) = msder::mvs::adapt::adapt_model(
             &scene,

@@ -143,10 +143,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         Some(v) => Some(parse_views(Some(v), Scene::load(&scene)?.len())?),
         None => None,
     };
-    let adapt = adapt.then(|| msder::mvs::adapt::AdaptOptions {
-        steps: adapt_steps.unwrap_or(cfg.adapt.steps).max(1),
-        ..cfg.adapt.clone()
-    });
+    let adapt = adapt.then(|| cfg.adapt.with_steps(adapt_steps));
     let opts = ReconstructOptions {
         scene,
         out,

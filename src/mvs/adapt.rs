@@ -44,6 +44,14 @@ impl Default for AdaptOptions {
 }
 
 impl AdaptOptions {
+    /// These options with `steps` instead of their own, where given (`--adapt-steps`).
+    pub fn with_steps(&self, steps: Option<usize>) -> Self {
+        AdaptOptions {
+            steps: steps.unwrap_or(self.steps).max(1),
+            ..self.clone()
+        }
+    }
+
     pub fn validate(&self) -> std::result::Result<(), String> {
         if self.steps == 0 || self.views < 2 || !(self.lr > 0.0 && self.lr.is_finite()) {
             return Err("adapt: need steps >= 1, views >= 2 and lr > 0".into());
@@ -107,10 +115,6 @@ pub fn adapt_model(
     let height = (opts.height.min(wh) / 8 * 8).max(8);
     let stamp = serde_json::to_string(&(format!("{base_fp:016x}"), opts, width, height))
         .unwrap_or_default();
-    let matches = |p: &Path| -> Option<Weights> {
-        let w = Weights::load(p).ok()?;
-        (w.metadata.get("msder.adapt.stamp") == Some(&stamp)).then_some(w)
-    };
     let mut report = AdaptReport {
         model: path.display().to_string(),
         base_fingerprint: format!("{base_fp:016x}"),
@@ -123,8 +127,11 @@ pub fn adapt_model(
         losses: Vec::new(),
         options: opts.clone(),
     };
-    if let Some(w) = matches(&path) {
-        if w.metadata.get("msder.train.steps") == Some(&opts.steps.to_string()) {
+    if let Ok(w) = Weights::load(&path) {
+        let meta = |k: &str| w.metadata.get(k).cloned();
+        if meta("msder.adapt.stamp") == Some(stamp.clone())
+            && meta("msder.train.steps") == Some(opts.steps.to_string())
+        {
             report.reused = true;
             report.resumed_at_step = opts.steps;
             report.seconds = started.elapsed().as_secs_f64();
