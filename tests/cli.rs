@@ -36,6 +36,8 @@ fn help_lists_every_subcommand() {
         "fuse",
         "score",
         "train",
+        "eval-depth",
+        "calibrate",
         "synth",
         "demo",
     ] {
@@ -202,4 +204,41 @@ fn bench_infer_counts_conv_arithmetic_in_proportion_to_pixels_and_views() {
         assert_eq!(parts.len(), 14, "{key}");
         assert!(parts.values().all(|v| v.as_f64().unwrap() >= 0.0));
     }
+}
+
+/// `msder calibrate` fits fusion's calibrated confidence on generated scenes: on the scenes it was not fitted on,
+/// its reliability curve is much nearer the diagonal than the raw confidence's.
+#[test]
+fn calibrate_fits_a_calibrated_confidence() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("calibration.json");
+    common::run_ok(
+        msder()
+            .args([
+                "calibrate",
+                "--views",
+                "6",
+                "--size",
+                "160x128",
+                "--stride",
+                "2",
+                "-o",
+            ])
+            .arg(&out),
+    );
+    let j = common::read_json(&out);
+    let error = |k: &str| j["calibration_error"][k].as_f64().unwrap();
+    let (raw, calibrated) = (error("check raw confidence"), error("check calibrated"));
+    println!("calibration error on the check scenes: raw {raw:.3}, calibrated {calibrated:.3}");
+    assert!(
+        calibrated < 0.15 && calibrated < 0.5 * raw,
+        "raw {raw} calibrated {calibrated}"
+    );
+    let fit = &j["calibration"];
+    assert!(
+        fit["texture_log"].as_f64().unwrap() > 0.0,
+        "more texture, more often right: {fit}"
+    );
+    let bins = j["reliability"]["check calibrated"].as_array().unwrap();
+    assert_eq!(bins.len(), 10);
 }

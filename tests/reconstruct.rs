@@ -107,6 +107,86 @@ fn reconstruct_and_score_a_generated_scene() {
     assert_eq!(report["views_reused"].as_array().unwrap().len(), 6);
 }
 
+/// Issue 20: on a generated ring of 32 views in front of a black, noisy backdrop (where every depth off the objects
+/// is wrong), the calibrated photometric filter (the default) keeps fewer off-surface points than the raw
+/// confidence at 0.5 (the previous default) and as much of the surface. Measured: precision 0.8725 -> 0.9072,
+/// recall 0.8631 -> 0.8582 (tau 2).
+#[test]
+fn the_calibrated_filter_drops_backdrop_and_keeps_the_surface() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, run) = (d.path().join("scene"), d.path().join("run"));
+    common::run_ok(
+        msder()
+            .args([
+                "synth",
+                "--preset",
+                "dark-ring",
+                "--views",
+                "32",
+                "--size",
+                "320x256",
+            ])
+            .args(["--seed", "5", "--out"])
+            .arg(&root),
+    );
+    common::run_ok(
+        msder()
+            .arg("reconstruct")
+            .arg(&root)
+            .arg("-o")
+            .arg(&run)
+            .arg("--quiet"),
+    );
+    let raw_config = d.path().join("raw.toml");
+    std::fs::write(
+        &raw_config,
+        "[fusion]\ncalibrated = false\nconf_threshold = 0.5\n",
+    )
+    .unwrap();
+    let scores = |config: Option<&Path>, tag: &str| {
+        let ply = d.path().join(format!("{tag}.ply"));
+        let mut fuse = msder();
+        fuse.arg("fuse")
+            .arg(&root)
+            .arg("--depths")
+            .arg(&run)
+            .arg("-o")
+            .arg(&ply);
+        if let Some(c) = config {
+            fuse.arg("--config").arg(c);
+        }
+        common::run_ok(&mut fuse);
+        let out = d.path().join(format!("score-{tag}"));
+        common::run_ok(
+            msder()
+                .args(["score", "tnt", "--tau", "2", "--no-downsample", "--pred"])
+                .arg(&ply)
+                .arg("--gt")
+                .arg(root.join("gt_points.ply"))
+                .arg("-o")
+                .arg(&out),
+        );
+        let s = common::read_json(&out.join("scores.json"));
+        let n = read_ply(&ply).unwrap().len() as f64;
+        let (p, r) = (
+            s["precision"].as_f64().unwrap(),
+            s["recall"].as_f64().unwrap(),
+        );
+        (n * (1.0 - p), r)
+    };
+    let (off_raw, recall_raw) = scores(Some(&raw_config), "raw");
+    let (off_calibrated, recall_calibrated) = scores(None, "calibrated");
+    println!("off-surface points {off_raw:.0} -> {off_calibrated:.0}; recall {recall_raw:.4} -> {recall_calibrated:.4}");
+    assert!(
+        off_calibrated < 0.8 * off_raw,
+        "off-surface points {off_raw} -> {off_calibrated}"
+    );
+    assert!(
+        recall_calibrated > recall_raw - 0.01,
+        "recall {recall_raw} -> {recall_calibrated}"
+    );
+}
+
 #[test]
 fn killed_run_resumes_to_the_same_cloud() {
     let d = tempfile::tempdir().unwrap();

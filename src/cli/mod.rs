@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 use msder::Result;
 
 mod bench;
+mod calibrate;
 mod colmap_export;
 mod common;
 mod demo;
@@ -48,6 +49,8 @@ enum Command {
     Train(train::TrainArgs),
     /// Measure a model's depth quality: real stereo pairs with dense GT (Middlebury layout) and generated held-out scenes.
     EvalDepth(eval_depth::EvalDepthArgs),
+    /// Fit fusion's calibrated confidence ([fusion.calibration]) on generated scenes with exact ground truth and print the reliability curves.
+    Calibrate(calibrate::CalibrateArgs),
     /// Benchmarks measured in one process (medians of several runs, peak RSS).
     Bench {
         #[command(subcommand)]
@@ -69,6 +72,7 @@ pub fn run() -> Result<()> {
         Command::Score { kind } => score::run(kind),
         Command::Train(args) => train::run(args),
         Command::EvalDepth(args) => eval_depth::run(args),
+        Command::Calibrate(args) => calibrate::run(args),
         Command::Bench { what } => bench::run(what),
         Command::Synth(args) => synth::run(args),
         Command::Demo(args) => demo::run(args),

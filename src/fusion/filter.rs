@@ -409,6 +409,8 @@ struct ViewCheck<'a> {
     texture: Option<Vec<f32>>,
     /// Pixels on the wrong side of a depth edge (`texture::wrong_side_of_edge`), when the filter uses it.
     halo: Option<Vec<bool>>,
+    /// The reference image's texture ratio (`texture::texture_ratio`), with a calibration.
+    texture_ratio: Option<Vec<f32>>,
     avx2: bool,
 }
 
@@ -555,6 +557,15 @@ impl<'a> ViewCheck<'a> {
                 cfg.texture_multiple,
             )
         });
+        // The calibration is of the network's confidence: maps without one (COLMAP's) are not filtered by it.
+        let texture_ratio = (cfg.calibrated && conf.is_some()).then(|| {
+            super::texture::texture_ratio(
+                &super::texture::grey(&reference.image),
+                w,
+                h,
+                cfg.texture_radius,
+            )
+        });
         let halo = (cfg.halo_radius > 0).then(|| {
             super::texture::wrong_side_of_edge(
                 &reference.depth.data,
@@ -575,6 +586,7 @@ impl<'a> ViewCheck<'a> {
             half_inverse: (0..=ns + 1).map(|n| 0.5 / n.max(1) as f64).collect(),
             texture,
             halo,
+            texture_ratio,
             avx2,
         }
     }
@@ -592,7 +604,10 @@ impl<'a> ViewCheck<'a> {
                 let mut ok = d > 0.0 && d.is_finite();
                 if ok {
                     stats.valid += 1;
-                    let c = self.conf.map_or(1.0, |c| c.data[i]);
+                    let mut c = self.conf.map_or(1.0, |c| c.data[i]);
+                    if let Some(r) = &self.texture_ratio {
+                        c = self.cfg.calibration.probability(c, r[i]);
+                    }
                     let t = self.texture.as_ref().map_or(1.0, |t| t[i]);
                     if self.conf.is_some() || self.texture.is_some() {
                         ok = c * t > self.cfg.conf_threshold;

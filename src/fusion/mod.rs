@@ -3,6 +3,7 @@
 //! reproject; consistent below a pixel and a relative depth error), then fused points with colours averaged over the
 //! consistent views, normals from the depth map's local surface, and the count of supporting views.
 
+pub mod calibration;
 pub mod filter;
 pub mod normals;
 pub mod texture;
@@ -55,12 +56,17 @@ pub struct FusionConfig {
     /// dropped; 0 = off.
     pub halo_radius: usize,
     pub halo_depth_ratio: f32,
+    /// The photometric filter compares p(within 1%) of the confidence and the reference image's texture ratio
+    /// (over the texture_radius window), from `[fusion.calibration]`, with conf_threshold instead of the raw
+    /// confidence. `msder calibrate` fits the calibration.
+    pub calibrated: bool,
+    pub calibration: calibration::Calibration,
 }
 
 impl Default for FusionConfig {
     fn default() -> Self {
         FusionConfig {
-            conf_threshold: 0.5,
+            conf_threshold: 0.1,
             pix_threshold: 1.0,
             depth_threshold: 0.01,
             min_views: 3,
@@ -74,6 +80,8 @@ impl Default for FusionConfig {
             texture_radius: 4,
             halo_radius: 0,
             halo_depth_ratio: 0.02,
+            calibrated: true,
+            calibration: calibration::Calibration::default(),
         }
     }
 }
@@ -100,6 +108,7 @@ impl FusionConfig {
         if self.halo_radius > 64 || !(self.halo_depth_ratio > 0.0) {
             return Err("fusion: need halo_radius <= 64 and halo_depth_ratio > 0".into());
         }
+        self.calibration.validate()?;
         Ok(())
     }
 }
@@ -158,22 +167,26 @@ impl<'a> MapCache<'a> {
         self.loads
             .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let (depth, camera) = read_depth_map(self.scene, &self.run, v)?;
-        let img = self.scene.load_image(v)?;
-        let img = if (img.width(), img.height()) != (depth.width as u32, depth.height as u32) {
-            image::imageops::resize(
-                &img,
-                depth.width as u32,
-                depth.height as u32,
-                image::imageops::FilterType::Triangle,
-            )
-        } else {
-            img
-        };
+        let image = image_at_size(self.scene.load_image(v)?, depth.width, depth.height);
         Ok(ViewMaps {
             depth,
-            image: img,
+            image,
             camera,
         })
+    }
+}
+
+/// A view's image at its depth map's size, as fusion sees it (the texture and the colours come from it).
+pub fn image_at_size(img: image::RgbImage, w: usize, h: usize) -> image::RgbImage {
+    if (img.width(), img.height()) != (w as u32, h as u32) {
+        image::imageops::resize(
+            &img,
+            w as u32,
+            h as u32,
+            image::imageops::FilterType::Triangle,
+        )
+    } else {
+        img
     }
 }
 

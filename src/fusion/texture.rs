@@ -84,30 +84,48 @@ fn box_moments(v: &[f32], w: usize, h: usize, radius: usize) -> (Vec<f64>, Vec<f
     (m1, m2)
 }
 
-/// Per pixel: 1 - exp(-(s / (multiple * sigma / 3))^2). s is the standard deviation, over the
-/// (2 radius + 1)^2 window, of the grey image averaged over 3x3 (texture at the scale the costs match, where
-/// averaging has cut the noise to a third), sigma the image's noise level (at least `NOISE_FLOOR`). Near 0 where
-/// the window holds only noise, 0.63 at `multiple` noise deviations, above 0.98 at twice that. `multiple` <= 0
-/// turns it off (every weight 1).
-pub fn texture_weight(grey: &[f32], w: usize, h: usize, radius: usize, multiple: f32) -> Vec<f32> {
-    if multiple <= 0.0 || w == 0 || h == 0 {
-        return vec![1.0; w * h];
-    }
+/// The variance, over (2 radius + 1)^2 windows, of the grey image averaged over 3x3 (texture at the scale the costs
+/// match), and the deviation of the noise left in that averaged image: the image's noise level (at least
+/// `NOISE_FLOOR`) over 3, since averaging nine pixels cuts it to a third.
+fn smoothed_variance(grey: &[f32], w: usize, h: usize, radius: usize) -> (Vec<f64>, f64) {
     let sigma = noise_sigma(grey, w, h).max(NOISE_FLOOR) as f64 / 3.0;
-    let scale = 1.0 / (multiple as f64 * sigma).powi(2);
     let smooth: Vec<f32> = box_moments(grey, w, h, 1)
         .0
         .iter()
         .map(|&v| v as f32)
         .collect();
     let (m1, m2) = box_moments(&smooth, w, h, radius);
-    m1.iter()
+    let var = m1
+        .iter()
         .zip(&m2)
-        .map(|(&mean, &sq)| {
-            let var = (sq - mean * mean).max(0.0);
-            (1.0 - (-var * scale).exp()) as f32
-        })
+        .map(|(&mean, &sq)| (sq - mean * mean).max(0.0))
+        .collect();
+    (var, sigma)
+}
+
+/// Per pixel: 1 - exp(-(s / (multiple * sigma / 3))^2). s is the standard deviation, over the
+/// (2 radius + 1)^2 window, of the grey image averaged over 3x3, sigma the image's noise level (at least
+/// `NOISE_FLOOR`; see `smoothed_variance`). Near 0 where the window holds only noise, 0.63 at `multiple` noise
+/// deviations, above 0.98 at twice that. `multiple` <= 0 turns it off (every weight 1).
+pub fn texture_weight(grey: &[f32], w: usize, h: usize, radius: usize, multiple: f32) -> Vec<f32> {
+    if multiple <= 0.0 || w == 0 || h == 0 {
+        return vec![1.0; w * h];
+    }
+    let (var, sigma) = smoothed_variance(grey, w, h, radius);
+    let scale = 1.0 / (multiple as f64 * sigma).powi(2);
+    var.iter()
+        .map(|&var| (1.0 - (-var * scale).exp()) as f32)
         .collect()
+}
+
+/// Per pixel: s / (sigma / 3), the texture of `texture_weight` in units of the noise left after the 3x3 average
+/// (about 1 where the window holds only noise). The input of the calibrated confidence (`calibration`).
+pub fn texture_ratio(grey: &[f32], w: usize, h: usize, radius: usize) -> Vec<f32> {
+    if w == 0 || h == 0 {
+        return Vec::new();
+    }
+    let (var, sigma) = smoothed_variance(grey, w, h, radius);
+    var.iter().map(|&var| (var.sqrt() / sigma) as f32).collect()
 }
 
 /// Pixels that took the depth of a surface their colour does not belong to: at a depth edge, a pixel whose colour

@@ -169,3 +169,68 @@ pub fn eval_generated(
         within_1pct: within as f64 / n.max(1) as f64,
     })
 }
+
+/// One pixel of a generated scene's depth map, for `msder calibrate`: the network's confidence, the texture ratio
+/// of the reference image as fusion computes it, and whether the depth is within 1% of the truth (never where no
+/// surface is: every depth on the empty backdrop is wrong).
+#[derive(Clone, Copy, Debug)]
+pub struct PixelOutcome {
+    pub confidence: f32,
+    pub texture_ratio: f32,
+    pub right: bool,
+}
+
+/// Every view of the generated scene `opts` as a reference (sources from view selection), every `stride`-th pixel
+/// of its depth map: the outcomes fusion's calibration is fitted and checked on.
+pub fn generated_outcomes(
+    opts: &crate::synth::SynthOptions,
+    net: &MsderNet,
+    cfg: &DepthConfig,
+    texture_radius: usize,
+    stride: usize,
+    tmp: &Path,
+) -> Result<Vec<PixelOutcome>> {
+    let root = tmp.join(format!("calibration-{:?}-{}", opts.preset, opts.seed));
+    crate::synth::write_scene(opts, &root)?;
+    let scene = Scene::load(&root)?;
+    let pairs = select_views(&scene, &SelectConfig::default())?.pairs;
+    let mut out = Vec::new();
+    for v in 0..scene.len() {
+        let sources: Vec<usize> = pairs[v].sources.iter().map(|s| s.0).collect();
+        if sources.is_empty() {
+            continue;
+        }
+        let r = infer_view(&scene, net, cfg, v, &sources, &candle_core::Device::Cpu)?;
+        let gt_path = root.join(format!("gt_depth/{v:08}.pfm"));
+        let gt = read_pfm(&gt_path)?;
+        if (gt.width, gt.height) != (r.width, r.height) {
+            return Err(Error::format(
+                &gt_path,
+                format!(
+                    "ground truth is {}x{}, the depth map {}x{} (calibrate at the scene's own size)",
+                    gt.width, gt.height, r.width, r.height
+                ),
+            ));
+        }
+        let image = crate::fusion::image_at_size(scene.load_image(v)?, r.width, r.height);
+        let ratio = crate::fusion::texture::texture_ratio(
+            &crate::fusion::texture::grey(&image),
+            r.width,
+            r.height,
+            texture_radius,
+        );
+        for i in (0..r.depth.len()).step_by(stride.max(1)) {
+            let (d, g) = (r.depth[i], gt.data[i]);
+            if !(d > 0.0 && d.is_finite()) {
+                continue;
+            }
+            out.push(PixelOutcome {
+                confidence: r.confidence[i],
+                texture_ratio: ratio[i],
+                right: g > 0.0 && ((d - g) / g).abs() < 0.01,
+            });
+        }
+    }
+    let _ = std::fs::remove_dir_all(&root);
+    Ok(out)
+}
