@@ -428,7 +428,8 @@ fn the_texture_and_halo_filters_drop_a_carried_in_backdrop_and_keep_the_objects(
 }
 
 /// The colour check (off by default): on the true images, exact depth keeps nearly every point; where every
-/// view's image is one flat grey, 30 levels from every other view's, no source agrees and nothing is kept.
+/// view's image is one flat grey, 30 levels from every other view's, no source agrees and nothing is kept. The
+/// calibrated confidence is off here (the raw one at its old threshold), since it reads texture from the images.
 #[test]
 fn the_colour_check_counts_only_sources_that_agree_in_colour() {
     let GtRun {
@@ -439,10 +440,15 @@ fn the_colour_check_counts_only_sources_that_agree_in_colour() {
         pairs,
         ..
     } = gt_run(Preset::Ring, 8, 35);
+    let raw = FusionConfig {
+        calibrated: false,
+        conf_threshold: 0.5,
+        ..Default::default()
+    };
     let colour = FusionConfig {
         colour_tolerance: 20.0,
         colour_ratio: 0.0,
-        ..Default::default()
+        ..raw.clone()
     };
     let count = |scene: &Scene, cfg: &FusionConfig| {
         fuse(scene, &pairs, &run, cfg, None, &|| {})
@@ -450,7 +456,7 @@ fn the_colour_check_counts_only_sources_that_agree_in_colour() {
             .cloud()
             .len()
     };
-    let plain = count(&scene, &FusionConfig::default());
+    let plain = count(&scene, &raw);
     let checked = count(&scene, &colour);
     // Flat images in a copy of the scene (same cameras).
     let noisy_root = dir.path().join("noisy");
@@ -469,7 +475,9 @@ fn the_colour_check_counts_only_sources_that_agree_in_colour() {
             .unwrap();
     }
     let noisy = Scene::load(&noisy_root).unwrap();
-    let noisy_plain = count(&noisy, &FusionConfig::default());
+    let noisy_plain = count(&noisy, &raw);
+    // With the calibration (the default), flat images have no texture: nothing is measured, nothing kept.
+    assert_eq!(count(&noisy, &FusionConfig::default()), 0);
     let noisy_checked = count(&noisy, &colour);
     println!("points: true images {plain} -> {checked} with the check; flat images {noisy_plain} -> {noisy_checked}");
     assert_eq!(

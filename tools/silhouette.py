@@ -1,6 +1,8 @@
 #!/usr/bin/env python3
 """Silhouette agreement of a fused cloud with a scene's object masks: the share of points that project into the
-mask (255), over every view the point projects into.
+mask (255), over every view the point projects into, and the mask recall: the share of the masks' pixels that
+some point projects into, on a grid of 4x4-pixel cells (so that recall does not depend on the cloud's density
+below one point per cell).
 
 Usage: python tools/silhouette.py CLOUD.ply SCENE   (SCENE has cams/%08d_cam.txt and masks/%08d.png)
 """
@@ -17,6 +19,8 @@ def main():
     ply, scene = sys.argv[1], sys.argv[2]
     p = np.asarray(o3d.io.read_point_cloud(ply).points)
     inside_total = hit_total = 0
+    mask_cells = covered_cells = 0
+    cell = 4
     for cam in sorted(glob.glob(os.path.join(scene, "cams", "*_cam.txt"))):
         v = os.path.basename(cam)[:8]
         mask_path = os.path.join(scene, "masks", f"{v}.png")
@@ -35,8 +39,21 @@ def main():
         inb = (u >= 0) & (vv >= 0) & (u < w) & (vv < h)
         inside_total += int(inb.sum())
         hit_total += int((m[vv[inb], u[inb]] > 127).sum())
+        # A cell is on the object when most of its pixels are.
+        hc, wc = h // cell, w // cell
+        cells = m[: hc * cell, : wc * cell].reshape(hc, cell, wc, cell).mean(axis=(1, 3)) > 127
+        hit = np.zeros((hc, wc), bool)
+        cu, cv = u[inb] // cell, vv[inb] // cell
+        ok = (cu < wc) & (cv < hc)
+        hit[cv[ok], cu[ok]] = True
+        mask_cells += int(cells.sum())
+        covered_cells += int((cells & hit).sum())
     share = hit_total / max(inside_total, 1)
-    print(f"{len(p)} points; {hit_total} of {inside_total} projections fall inside the object masks: {100 * share:.1f}%")
+    recall = covered_cells / max(mask_cells, 1)
+    print(
+        f"{len(p)} points; {hit_total} of {inside_total} projections fall inside the object masks: {100 * share:.1f}%; "
+        f"mask recall {100 * recall:.1f}% ({covered_cells} of {mask_cells} {cell}x{cell} cells)"
+    )
 
 
 if __name__ == "__main__":

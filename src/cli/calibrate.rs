@@ -122,7 +122,7 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
         }
     }
     println!(
-        "\n[fusion.calibration]\nconfidence_logit = {:.4}\ntexture_log = {:.4}\ntexture_log_sq = {:.4}\nbias = {:.4}",
+        "\n[fusion.calibration]\nconfidence_logit = {}\ntexture_log = {}\ntexture_log_sq = {}\nbias = {}",
         fit.confidence_logit, fit.texture_log, fit.texture_log_sq, fit.bias
     );
     if let Some(o) = args.out {

@@ -29,10 +29,10 @@ impl Default for Calibration {
     /// `msder calibrate` with the shipped model and the default [depth] settings (see pipeline.toml).
     fn default() -> Self {
         Calibration {
-            confidence_logit: 0.5697,
-            texture_log: 1.8352,
-            texture_log_sq: -0.3078,
-            bias: -4.7264,
+            confidence_logit: 0.576394277153174,
+            texture_log: 1.1487568894824218,
+            texture_log_sq: -0.034443680258159984,
+            bias: -4.892462738632066,
         }
     }
 }

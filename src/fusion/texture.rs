@@ -118,15 +118,53 @@ pub fn texture_weight(grey: &[f32], w: usize, h: usize, radius: usize, multiple:
         .collect()
 }
 
-/// Per pixel: s / (sigma / 3), the texture of `texture_weight` in units of the noise left after the 3x3 average
-/// (about 1 where the window holds only noise). The input of the calibrated confidence (`calibration`).
+/// Per pixel: s / (sigma / 3), in units of the noise left after the 3x3 average (about 1 where there is only
+/// noise), where s is the deviation of the 3x3-averaged grey image over the pixels of the (2 radius + 1)^2 window
+/// that look like the centre: within `SIMILAR_NOISE` noise deviations plus `SIMILAR_SHARE` of the brighter of the
+/// two levels. A backdrop pixel beside an object's silhouette then sees only backdrop, not the object's edge in
+/// its window (the edge would make a carried-in depth look measured), while a textured surface keeps its texture.
+/// The input of the calibrated confidence (`calibration`).
 pub fn texture_ratio(grey: &[f32], w: usize, h: usize, radius: usize) -> Vec<f32> {
     if w == 0 || h == 0 {
         return Vec::new();
     }
-    let (var, sigma) = smoothed_variance(grey, w, h, radius);
-    var.iter().map(|&var| (var.sqrt() / sigma) as f32).collect()
+    let sigma = noise_sigma(grey, w, h).max(NOISE_FLOOR) / 3.0;
+    let smooth: Vec<f32> = box_moments(grey, w, h, 1)
+        .0
+        .iter()
+        .map(|&v| v as f32)
+        .collect();
+    let base = SIMILAR_NOISE * sigma;
+    let mut out = vec![0f32; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let (y0, y1) = (y.saturating_sub(radius), (y + radius + 1).min(h));
+        for (x, o) in row.iter_mut().enumerate() {
+            let (x0, x1) = (x.saturating_sub(radius), (x + radius + 1).min(w));
+            let c = smooth[y * w + x];
+            let (mut n, mut s1, mut s2) = (0u32, 0f64, 0f64);
+            for yy in y0..y1 {
+                for &v in &smooth[yy * w + x0..yy * w + x1] {
+                    if (v - c).abs() <= base + SIMILAR_SHARE * v.max(c) {
+                        let d = (v - c) as f64;
+                        n += 1;
+                        s1 += d;
+                        s2 += d * d;
+                    }
+                }
+            }
+            let mean = s1 / n as f64;
+            *o = ((s2 / n as f64 - mean * mean).max(0.0).sqrt() / sigma as f64) as f32;
+        }
+    });
+    out
 }
+
+/// What "looks like the centre" means for `texture_ratio`, against (2, 0.05) and (3, 0.2) on the generated 32-view
+/// dark ring and the two dark-backdrop rings (issue 20's note; all three within a point of each other): (2, 0.05)
+/// lost object points on both rings; (3, 0.2) kept them too, but with a larger calibration error on the check
+/// scenes (0.069 against 0.055) and more dark points.
+const SIMILAR_NOISE: f32 = 3.0;
+const SIMILAR_SHARE: f32 = 0.1;
 
 /// Pixels that took the depth of a surface their colour does not belong to: at a depth edge, a pixel whose colour
 /// is much nearer (half the distance) the mean colour of the window's pixels on other surfaces than that of the
@@ -284,5 +322,44 @@ mod tests {
         let odd = texture_weight(&g[..7 * 13], 7, 13, 4, 2.0);
         assert_eq!(odd.len(), 91);
         assert!(odd.iter().all(|v| v.is_finite() && (0.0..=1.0).contains(v)));
+    }
+
+    /// Beside a bright textured square on a noisy black backdrop, the backdrop's texture ratio stays at the noise
+    /// (about 1) although the square's edge is in its window, where the plain window deviation is many times the
+    /// noise; the square keeps its texture, and so does a textured pixel right at the edge.
+    #[test]
+    fn the_texture_ratio_of_a_backdrop_pixel_ignores_the_object_beside_it() {
+        let (w, h) = (80, 60);
+        let inside = |x: usize, y: usize| (30..60).contains(&x) && (15..45).contains(&y);
+        let g = noisy(w, h, 1.0, 5, |x, y| {
+            if !inside(x, y) {
+                4.0
+            } else if (x / 3 + y / 3) % 2 == 0 {
+                150.0
+            } else {
+                190.0
+            }
+        });
+        let ratio = texture_ratio(&g, w, h, 4);
+        let plain = texture_weight(&g, w, h, 4, 1.0);
+        let at = |v: &[f32], x: usize, y: usize| v[y * w + x];
+        for (x, y) in [(27, 30), (28, 20), (45, 12), (10, 30)] {
+            assert!(
+                at(&ratio, x, y) < 1.6,
+                "backdrop ({x}, {y}): {}",
+                at(&ratio, x, y)
+            );
+        }
+        // The plain deviation at the same pixels beside the edge: far above the noise.
+        assert!(at(&plain, 27, 30) > 0.99 && at(&plain, 45, 12) > 0.99);
+        for (x, y) in [(31, 30), (45, 30), (58, 43)] {
+            assert!(
+                at(&ratio, x, y) > 10.0,
+                "square ({x}, {y}): {}",
+                at(&ratio, x, y)
+            );
+        }
+        assert!(texture_ratio(&[], 0, 0, 4).is_empty());
+        assert_eq!(texture_ratio(&[3.0], 1, 1, 4), vec![0.0]);
     }
 }
