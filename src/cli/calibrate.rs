@@ -14,6 +14,17 @@ use std::path::PathBuf;
 /// and from `eval-depth`'s held-out scenes (2000000 + i).
 const FIT_SEEDS: u64 = 3_000_000;
 const CHECK_SEEDS: u64 = 3_100_000;
+/// The generated scenes, (preset, exposure): each preset also over-exposed, because real photographs saturate
+/// (DTU's bright skull) where the depth carried in from the textured surroundings is often right, while a black
+/// backdrop is where it is wrong; a fit without saturated surfaces took every saturated pixel for wrong.
+const SCENE_KINDS: [(Preset, f64); 6] = [
+    (Preset::Dtu, 1.0),
+    (Preset::Dtu, 2.0),
+    (Preset::Ring, 1.0),
+    (Preset::Ring, 2.0),
+    (Preset::DarkRing, 1.0),
+    (Preset::DarkRing, 2.0),
+];
 
 // The arguments of `msder calibrate`; its help text is the doc comment of its `Command` variant.
 #[derive(clap::Args)]
@@ -24,7 +35,7 @@ pub struct CalibrateArgs {
     /// pipeline.toml whose [depth] (inference) and [fusion] texture_radius to calibrate for.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Scenes per preset (dtu, ring, dark-ring) to fit on, and as many others to check on.
+    /// Scenes per preset (dtu, ring, dark-ring; each at exposure 1 and 2) to fit on, and as many others to check on.
     #[arg(long, default_value_t = 1)]
     pub scenes: usize,
     /// Views per scene (every one is a reference).
@@ -52,7 +63,7 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
     let tmp = tempdir_path("calibrate");
     let outcomes = |base: u64| -> Result<Vec<PixelOutcome>> {
         let mut all = Vec::new();
-        for preset in [Preset::Dtu, Preset::Ring, Preset::DarkRing] {
+        for (preset, exposure) in SCENE_KINDS {
             for i in 0..args.scenes {
                 let opts = SynthOptions {
                     preset,
@@ -61,6 +72,7 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
                     height: args.size.1,
                     seed: base + i as u64,
                     gt_spacing: 10.0,
+                    exposure,
                     ..Default::default()
                 };
                 let o = generated_outcomes(
@@ -73,7 +85,7 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
                 )?;
                 let right = o.iter().filter(|p| p.right).count();
                 eprintln!(
-                    "{preset:?} seed {}: {} pixels, {:.1}% within 1%",
+                    "{preset:?} exposure {exposure} seed {}: {} pixels, {:.1}% within 1%",
                     opts.seed,
                     o.len(),
                     100.0 * right as f64 / o.len().max(1) as f64
@@ -86,9 +98,14 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
     let fit_set = outcomes(FIT_SEEDS)?;
     let check_set = outcomes(CHECK_SEEDS)?;
     let _ = std::fs::remove_dir_all(&tmp);
-    let samples: Vec<([f64; 2], bool)> = fit_set
+    let samples: Vec<([f64; 4], bool)> = fit_set
         .iter()
-        .map(|p| (features(p.confidence, p.texture_ratio), p.right))
+        .map(|p| {
+            (
+                features(p.confidence, p.texture_ratio, p.saturated),
+                p.right,
+            )
+        })
         .collect();
     let fit = Calibration::fit(&samples).map_err(msder::Error::Other)?;
     let (mut curves, mut errors) = (serde_json::Map::new(), serde_json::Map::new());
@@ -97,7 +114,7 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
         let raw: Vec<f32> = set.iter().map(|p| p.confidence).collect();
         let calibrated: Vec<f32> = set
             .iter()
-            .map(|p| fit.probability(p.confidence, p.texture_ratio))
+            .map(|p| fit.probability(p.confidence, p.texture_ratio, p.saturated))
             .collect();
         for (what, predicted) in [("raw confidence", raw), ("calibrated", calibrated)] {
             let bins = reliability(&predicted, &right, 10);
@@ -122,8 +139,8 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
         }
     }
     println!(
-        "\n[fusion.calibration]\nconfidence_logit = {}\ntexture_log = {}\ntexture_log_sq = {}\nbias = {}",
-        fit.confidence_logit, fit.texture_log, fit.texture_log_sq, fit.bias
+        "\n[fusion.calibration]\nconfidence_logit = {}\ntexture_log = {}\ntexture_log_sq = {}\nsaturated = {}\nbias = {}",
+        fit.confidence_logit, fit.texture_log, fit.texture_log_sq, fit.saturated, fit.bias
     );
     if let Some(o) = args.out {
         let json = serde_json::json!({"model": name, "calibration": fit, "reliability": curves, "calibration_error": errors});

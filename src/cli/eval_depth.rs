@@ -76,12 +76,17 @@ pub fn run(args: EvalDepthArgs) -> Result<()> {
                     &dir,
                     &|_, _| {},
                 )?;
-                let mut r = eval_stereo(&sc, &w.network(&candle_core::Device::Cpu)?, &cfg.depth)?;
+                let mut r = eval_stereo(
+                    &sc,
+                    &w.network(&candle_core::Device::Cpu)?,
+                    &cfg.depth,
+                    cfg.fusion.texture_radius,
+                )?;
                 r.adapt_seconds = Some(report.seconds);
                 let _ = std::fs::remove_dir_all(&dir);
                 r
             } else {
-                eval_stereo(&sc, &net, &cfg.depth)?
+                eval_stereo(&sc, &net, &cfg.depth, cfg.fusion.texture_radius)?
             };
             println!(
                 "{:<14} {:>9} {:>7.1}% {:>9.1}%                  {:>7.1}% {:>9.1}%",
@@ -110,6 +115,10 @@ pub fn run(args: EvalDepthArgs) -> Result<()> {
             mean(|r| r.within_1pct_network)
         );
     }
+    let mut reliability_json = serde_json::Value::Null;
+    if !stereo_rows.is_empty() {
+        reliability_json = print_stereo_reliability(&stereo_rows, &cfg.fusion.calibration);
+    }
     let tmp = tempdir_path("eval");
     let mut gen_rows = Vec::new();
     if generated > 0 {
@@ -131,8 +140,54 @@ pub fn run(args: EvalDepthArgs) -> Result<()> {
     }
     let _ = std::fs::remove_dir_all(&tmp);
     if let Some(o) = out {
-        let json = serde_json::json!({"model": name, "stereo": stereo_rows, "generated": gen_rows});
+        let json = serde_json::json!({"model": name, "stereo": stereo_rows, "generated": gen_rows, "stereo_reliability": reliability_json});
         msder::io::write_json(&o, &json)?;
     }
     Ok(())
+}
+
+/// The reliability curves of the network maps' raw and calibrated confidence over every pair's GT pixels (real
+/// photographs: the calibration was fitted on generated scenes only). Returns them for the JSON.
+fn print_stereo_reliability(
+    rows: &[msder::mvs::eval::StereoRow],
+    calibration: &msder::fusion::calibration::Calibration,
+) -> serde_json::Value {
+    use msder::fusion::calibration::{calibration_error, reliability};
+    let all: Vec<_> = rows.iter().flat_map(|r| r.outcomes.iter()).collect();
+    let right: Vec<bool> = all.iter().map(|p| p.right).collect();
+    let raw: Vec<f32> = all.iter().map(|p| p.confidence).collect();
+    let calibrated: Vec<f32> = all
+        .iter()
+        .map(|p| calibration.probability(p.confidence, p.texture_ratio, p.saturated))
+        .collect();
+    let mut out = serde_json::Map::new();
+    println!("reliability of the network maps' confidence on the GT pixels (within 1%):");
+    println!("  {:>9} {:>21} {:>21}", "", "raw", "calibrated");
+    println!(
+        "  {:>9} {:>9} {:>5} {:>5} {:>9} {:>5} {:>5}",
+        "bin", "pixels", "pred", "obs", "pixels", "pred", "obs"
+    );
+    let (b_raw, b_cal) = (
+        reliability(&raw, &right, 10),
+        reliability(&calibrated, &right, 10),
+    );
+    for (a, b) in b_raw.iter().zip(&b_cal) {
+        println!(
+            "  {:.1}-{:.1}   {:>9} {:>5.2} {:>5.2} {:>9} {:>5.2} {:>5.2}",
+            a.lo, a.hi, a.pixels, a.predicted, a.observed, b.pixels, b.predicted, b.observed
+        );
+    }
+    let (e_raw, e_cal) = (calibration_error(&b_raw), calibration_error(&b_cal));
+    println!("  calibration error: raw {e_raw:.3}, calibrated {e_cal:.3}");
+    out.insert(
+        "raw".into(),
+        serde_json::to_value(&b_raw).unwrap_or_default(),
+    );
+    out.insert(
+        "calibrated".into(),
+        serde_json::to_value(&b_cal).unwrap_or_default(),
+    );
+    out.insert("calibration_error_raw".into(), e_raw.into());
+    out.insert("calibration_error_calibrated".into(), e_cal.into());
+    out.into()
 }

@@ -54,6 +54,7 @@ pub fn run(args: SynthArgs) -> Result<()> {
         seed,
         gt_spacing,
         lighting_jitter: 1.0,
+        exposure: 1.0,
     };
     let s = write_scene(&options, &out)?;
     println!(

@@ -13,15 +13,18 @@ const RATIO_MIN: f64 = 0.05;
 const RATIO_MAX: f64 = 100.0;
 
 /// p = sigmoid(confidence_logit x logit(confidence) + texture_log x ln(texture ratio) + texture_log_sq x
-/// ln(texture ratio)^2 + bias), the texture ratio being `texture::texture_ratio` (local deviation of the smoothed
-/// reference image over its noise). The square lets the probability fall again at the strongest contrasts, which
-/// are depth edges more often than texture.
+/// ln(texture ratio)^2 + saturated x [the pixel is saturated] + bias), the texture ratio being
+/// `texture::texture_ratio` (local deviation of the smoothed reference image over its noise). The square lets the
+/// probability fall again at the strongest contrasts, which are depth edges more often than texture. Saturation
+/// (`texture::saturated`) hides texture the way darkness does, but a saturated pixel saw a lit surface: its own
+/// term lets the fit tell the two apart.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Calibration {
     pub confidence_logit: f64,
     pub texture_log: f64,
     pub texture_log_sq: f64,
+    pub saturated: f64,
     pub bias: f64,
 }
 
@@ -29,20 +32,27 @@ impl Default for Calibration {
     /// `msder calibrate` with the shipped model and the default [depth] settings (see pipeline.toml).
     fn default() -> Self {
         Calibration {
-            confidence_logit: 0.576394277153174,
-            texture_log: 1.1487568894824218,
-            texture_log_sq: -0.034443680258159984,
-            bias: -4.892462738632066,
+            confidence_logit: 0.5474766974509959,
+            texture_log: 1.532999796354155,
+            texture_log_sq: -0.16879752706820297,
+            saturated: 3.1935755772504497,
+            bias: -4.849942169381706,
         }
     }
 }
 
-/// The model's inputs for one pixel: (logit of the confidence, log of the texture ratio), both clamped.
+/// The model's inputs for one pixel: (logit of the confidence, log of the texture ratio, its square, 1 if
+/// saturated), the first two clamped. A saturated pixel's texture is unknown, not absent: its texture terms are 0
+/// and its own term stands for them.
 #[inline]
-pub fn features(confidence: f32, texture_ratio: f32) -> [f64; 2] {
+pub fn features(confidence: f32, texture_ratio: f32, saturated: bool) -> [f64; 4] {
     let c = (confidence as f64).clamp(CONF_EPS, 1.0 - CONF_EPS);
-    let r = (texture_ratio as f64).clamp(RATIO_MIN, RATIO_MAX);
-    [(c / (1.0 - c)).ln(), r.ln()]
+    let r = if saturated {
+        0.0
+    } else {
+        (texture_ratio as f64).clamp(RATIO_MIN, RATIO_MAX).ln()
+    };
+    [(c / (1.0 - c)).ln(), r, r * r, saturated as u8 as f64]
 }
 
 fn sigmoid(z: f64) -> f64 {
@@ -55,6 +65,7 @@ impl Calibration {
             self.confidence_logit,
             self.texture_log,
             self.texture_log_sq,
+            self.saturated,
             self.bias,
         ]
         .iter()
@@ -62,26 +73,34 @@ impl Calibration {
         {
             Ok(())
         } else {
-            Err("fusion.calibration: confidence_logit, texture_log, texture_log_sq and bias must be finite numbers".into())
+            Err("fusion.calibration: confidence_logit, texture_log, texture_log_sq, saturated and bias must be finite numbers".into())
         }
     }
 
-    /// p(within 1%) of a pixel with this confidence and texture ratio.
+    /// p(within 1%) of a pixel with this confidence, texture ratio and saturation.
     #[inline]
-    pub fn probability(&self, confidence: f32, texture_ratio: f32) -> f32 {
-        let [a, b] = features(confidence, texture_ratio);
+    pub fn probability(&self, confidence: f32, texture_ratio: f32, saturated: bool) -> f32 {
+        let x = features(confidence, texture_ratio, saturated);
         sigmoid(
-            self.confidence_logit * a
-                + self.texture_log * b
-                + self.texture_log_sq * b * b
-                + self.bias,
+            self.weights()
+                .dot(&nalgebra::Vector5::new(x[0], x[1], x[2], x[3], 1.0)),
         ) as f32
+    }
+
+    fn weights(&self) -> nalgebra::Vector5<f64> {
+        nalgebra::Vector5::new(
+            self.confidence_logit,
+            self.texture_log,
+            self.texture_log_sq,
+            self.saturated,
+            self.bias,
+        )
     }
 
     /// Maximum-likelihood logistic fit (Newton's method, i.e. iteratively reweighted least squares, with a tiny
     /// ridge so that separable data stays finite). `samples` are (features, within 1%). Written here because the
-    /// model has four parameters; a machine-learning crate would be most of the binary for it.
-    pub fn fit(samples: &[([f64; 2], bool)]) -> std::result::Result<Calibration, String> {
+    /// model has five parameters; a machine-learning crate would be most of the binary for it.
+    pub fn fit(samples: &[([f64; 4], bool)]) -> std::result::Result<Calibration, String> {
         let positives = samples.iter().filter(|s| s.1).count();
         if positives == 0 || positives == samples.len() {
             return Err(format!(
@@ -90,12 +109,12 @@ impl Calibration {
             ));
         }
         let ridge = 1e-6 * samples.len() as f64;
-        let mut beta = nalgebra::Vector4::<f64>::zeros();
+        let mut beta = nalgebra::Vector5::<f64>::zeros();
         for _ in 0..50 {
-            let mut hess = nalgebra::Matrix4::<f64>::identity() * ridge;
+            let mut hess = nalgebra::Matrix5::<f64>::identity() * ridge;
             let mut grad = -beta * ridge;
             for (x, y) in samples {
-                let v = nalgebra::Vector4::new(x[0], x[1], x[1] * x[1], 1.0);
+                let v = nalgebra::Vector5::new(x[0], x[1], x[2], x[3], 1.0);
                 let p = sigmoid(beta.dot(&v));
                 grad += v * ((*y as u8 as f64) - p);
                 hess += v * v.transpose() * (p * (1.0 - p)).max(1e-12);
@@ -113,7 +132,8 @@ impl Calibration {
             confidence_logit: beta[0],
             texture_log: beta[1],
             texture_log_sq: beta[2],
-            bias: beta[3],
+            saturated: beta[3],
+            bias: beta[4],
         };
         c.validate().map(|_| c)
     }
@@ -174,6 +194,7 @@ mod tests {
             confidence_logit: 0.8,
             texture_log: 1.5,
             texture_log_sq: -0.2,
+            saturated: 2.0,
             bias: -1.0,
         };
         // A deterministic generator (splitmix64) for the inputs and the Bernoulli draws.
@@ -190,39 +211,43 @@ mod tests {
         for _ in 0..40_000 {
             let c = (0.02 + 0.96 * uniform()) as f32;
             let r = (0.1 * 300f64.powf(uniform())) as f32;
-            let p = truth.probability(c, r) as f64;
-            samples.push((features(c, r), uniform() < p));
-            conf_ratio.push((c, r));
+            let sat = uniform() < 0.2;
+            let p = truth.probability(c, r, sat) as f64;
+            samples.push((features(c, r, sat), uniform() < p));
+            conf_ratio.push((c, r, sat));
         }
         let fit = Calibration::fit(&samples).unwrap();
         assert!(
             (fit.confidence_logit - 0.8).abs() < 0.08
                 && (fit.texture_log - 1.5).abs() < 0.1
                 && (fit.texture_log_sq + 0.2).abs() < 0.05
+                && (fit.saturated - 2.0).abs() < 0.2
                 && (fit.bias + 1.0).abs() < 0.1,
             "{fit:?}"
         );
         let predicted: Vec<f32> = conf_ratio
             .iter()
-            .map(|&(c, r)| fit.probability(c, r))
+            .map(|&(c, r, sat)| fit.probability(c, r, sat))
             .collect();
         let right: Vec<bool> = samples.iter().map(|s| s.1).collect();
         let bins = reliability(&predicted, &right, 10);
         assert_eq!(bins.iter().map(|b| b.pixels).sum::<usize>(), 40_000);
         assert!(calibration_error(&bins) < 0.02, "{bins:?}");
         // The raw confidence is not calibrated against the same outcomes.
-        let raw: Vec<f32> = conf_ratio.iter().map(|&(c, _)| c).collect();
+        let raw: Vec<f32> = conf_ratio.iter().map(|&(c, _, _)| c).collect();
         assert!(calibration_error(&reliability(&raw, &right, 10)) > 0.05);
     }
 
     #[test]
     fn a_fit_needs_both_outcomes_and_varying_features() {
-        let all_right = vec![([0.0, 1.0], true); 10];
+        let all_right = vec![([0.0, 1.0, 1.0, 0.0], true); 10];
         assert!(Calibration::fit(&all_right).unwrap_err().contains("both"));
-        let constant: Vec<_> = (0..10).map(|i| ([0.5, 0.5], i % 2 == 0)).collect();
-        // Constant features: only the bias is determined; the ridge keeps the other two at 0.
+        let constant: Vec<_> = (0..10)
+            .map(|i| ([0.5, 0.5, 0.25, 0.0], i % 2 == 0))
+            .collect();
+        // Constant features: only the bias is determined; the ridge keeps the others finite.
         let c = Calibration::fit(&constant).unwrap();
-        assert!(c.probability(0.9, 5.0).is_finite());
+        assert!(c.probability(0.9, 5.0, false).is_finite());
     }
 
     #[test]

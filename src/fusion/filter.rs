@@ -409,8 +409,8 @@ struct ViewCheck<'a> {
     texture: Option<Vec<f32>>,
     /// Pixels on the wrong side of a depth edge (`texture::wrong_side_of_edge`), when the filter uses it.
     halo: Option<Vec<bool>>,
-    /// The reference image's texture ratio (`texture::texture_ratio`), with a calibration.
-    texture_ratio: Option<Vec<f32>>,
+    /// The reference image's texture ratio (`texture::texture_ratio`) and saturated pixels, with a calibration.
+    texture_ratio: Option<(Vec<f32>, Vec<bool>)>,
     avx2: bool,
 }
 
@@ -559,11 +559,14 @@ impl<'a> ViewCheck<'a> {
         });
         // The calibration is of the network's confidence: maps without one (COLMAP's) are not filtered by it.
         let texture_ratio = (cfg.calibrated && conf.is_some()).then(|| {
-            super::texture::texture_ratio(
-                &super::texture::grey(&reference.image),
-                w,
-                h,
-                cfg.texture_radius,
+            (
+                super::texture::texture_ratio(
+                    &super::texture::grey(&reference.image),
+                    w,
+                    h,
+                    cfg.texture_radius,
+                ),
+                super::texture::saturated(&reference.image),
             )
         });
         let halo = (cfg.halo_radius > 0).then(|| {
@@ -605,8 +608,8 @@ impl<'a> ViewCheck<'a> {
                 if ok {
                     stats.valid += 1;
                     let mut c = self.conf.map_or(1.0, |c| c.data[i]);
-                    if let Some(r) = &self.texture_ratio {
-                        c = self.cfg.calibration.probability(c, r[i]);
+                    if let Some((r, sat)) = &self.texture_ratio {
+                        c = self.cfg.calibration.probability(c, r[i], sat[i]);
                     }
                     let t = self.texture.as_ref().map_or(1.0, |t| t[i]);
                     if self.conf.is_some() || self.texture.is_some() {

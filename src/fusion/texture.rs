@@ -15,6 +15,16 @@ pub fn grey_level(r: u8, g: u8, b: u8) -> f32 {
     (r as f32 + g as f32 + b as f32) / 3.0
 }
 
+/// The grey level (mean of R, G and B) from which a pixel counts as saturated: its texture, if any, was clipped.
+pub const SATURATED_GREY: f32 = 250.0;
+
+/// Saturated pixels of an RGB image (grey level at least `SATURATED_GREY`).
+pub fn saturated(img: &image::RgbImage) -> Vec<bool> {
+    img.pixels()
+        .map(|p| grey_level(p[0], p[1], p[2]) >= SATURATED_GREY)
+        .collect()
+}
+
 /// Grey levels of an RGB image.
 pub fn grey(img: &image::RgbImage) -> Vec<f32> {
     img.pixels().map(|p| grey_level(p[0], p[1], p[2])).collect()

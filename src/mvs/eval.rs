@@ -28,6 +28,10 @@ pub struct StereoRow {
     pub seconds: f64,
     /// Seconds the model took to adapt to the pair first (`eval-depth --adapt-steps`).
     pub adapt_seconds: Option<f64>,
+    /// The network map's GT pixels as fusion's calibration sees them (confidence, texture ratio of the left image,
+    /// within 1%): its reliability on real photographs.
+    #[serde(skip)]
+    pub outcomes: Vec<PixelOutcome>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -62,7 +66,13 @@ pub fn stereo_errors(depth: &[f32], gt: &[f32], fb: f64) -> (usize, f64, f64) {
 
 /// Evaluates a two-view scene folder (reference = view 0) against `gt_depth/00000000.pfm`: the network's depth
 /// map, and that map completed with the help of the right view's (inferred with the left as its source).
-pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<StereoRow> {
+/// `texture_radius` is fusion's, for the pixels' texture ratios (`StereoRow::outcomes`).
+pub fn eval_stereo(
+    root: &Path,
+    net: &MsderNet,
+    cfg: &DepthConfig,
+    texture_radius: usize,
+) -> Result<StereoRow> {
     let start = std::time::Instant::now();
     let scene = Scene::load(root)?;
     if scene.len() < 2 {
@@ -100,6 +110,23 @@ pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<Ste
     let fb = c0.k[(0, 0)] * (c0.center() - c1.center()).norm();
     let (n, bad2_network, within_1pct_network) = stereo_errors(&left.depth, &gt.data, fb);
     let (_, bad2, within_1pct) = stereo_errors(&dense, &gt.data, fb);
+    let image = crate::fusion::image_at_size(scene.load_image(0)?, left.width, left.height);
+    let ratio = crate::fusion::texture::texture_ratio(
+        &crate::fusion::texture::grey(&image),
+        left.width,
+        left.height,
+        texture_radius,
+    );
+    let saturated = crate::fusion::texture::saturated(&image);
+    let outcomes = (0..gt.data.len())
+        .filter(|&i| gt.data[i] > 0.0 && left.depth[i] > 0.0)
+        .map(|i| PixelOutcome {
+            confidence: left.confidence[i],
+            texture_ratio: ratio[i],
+            saturated: saturated[i],
+            right: ((left.depth[i] - gt.data[i]) / gt.data[i]).abs() < 0.01,
+        })
+        .collect();
     Ok(StereoRow {
         scene: root
             .file_name()
@@ -112,6 +139,7 @@ pub fn eval_stereo(root: &Path, net: &MsderNet, cfg: &DepthConfig) -> Result<Ste
         within_1pct_network,
         seconds: start.elapsed().as_secs_f64(),
         adapt_seconds: None,
+        outcomes,
     })
 }
 
@@ -177,6 +205,7 @@ pub fn eval_generated(
 pub struct PixelOutcome {
     pub confidence: f32,
     pub texture_ratio: f32,
+    pub saturated: bool,
     pub right: bool,
 }
 
@@ -190,7 +219,10 @@ pub fn generated_outcomes(
     stride: usize,
     tmp: &Path,
 ) -> Result<Vec<PixelOutcome>> {
-    let root = tmp.join(format!("calibration-{:?}-{}", opts.preset, opts.seed));
+    let root = tmp.join(format!(
+        "calibration-{:?}-{}-{}",
+        opts.preset, opts.exposure, opts.seed
+    ));
     crate::synth::write_scene(opts, &root)?;
     let scene = Scene::load(&root)?;
     let pairs = select_views(&scene, &SelectConfig::default())?.pairs;
@@ -219,6 +251,7 @@ pub fn generated_outcomes(
             r.height,
             texture_radius,
         );
+        let saturated = crate::fusion::texture::saturated(&image);
         for i in (0..r.depth.len()).step_by(stride.max(1)) {
             let (d, g) = (r.depth[i], gt.data[i]);
             if !(d > 0.0 && d.is_finite()) {
@@ -227,6 +260,7 @@ pub fn generated_outcomes(
             out.push(PixelOutcome {
                 confidence: r.confidence[i],
                 texture_ratio: ratio[i],
+                saturated: saturated[i],
                 right: g > 0.0 && ((d - g) / g).abs() < 0.01,
             });
         }

@@ -57,6 +57,9 @@ pub struct SynthOptions {
     #[serde(skip)]
     pub photos: Option<Arc<PhotoBank>>,
     pub photo_share: f64,
+    /// Exposure: the rendered radiance is multiplied by this before the 8-bit clip, so that above 1 bright
+    /// surfaces saturate as in an over-exposed photograph (`msder calibrate` renders some scenes so).
+    pub exposure: f64,
 }
 
 impl Default for SynthOptions {
@@ -71,6 +74,7 @@ impl Default for SynthOptions {
             lighting_jitter: 1.0,
             photos: None,
             photo_share: 0.5,
+            exposure: 1.0,
         }
     }
 }
@@ -354,7 +358,8 @@ impl SynthScene {
                         }
                         None => 0.0,
                     };
-                    rgb.push(c.map(|v| (v * 255.0 + noise).round().clamp(0.0, 255.0) as u8));
+                    let gain = 255.0 * self.options.exposure;
+                    rgb.push(c.map(|v| (v * gain + noise).round().clamp(0.0, 255.0) as u8));
                 }
                 (rgb, depth, surf)
             })

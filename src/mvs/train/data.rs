@@ -80,6 +80,7 @@ pub fn synthetic_sample_with(
         lighting_jitter: rng.random_range(0.0..2.0),
         photos: photos.cloned(),
         photo_share,
+        exposure: 1.0,
     };
     let mut scene = SynthScene::build(&opts)?;
     if preset == Preset::Stereo {
