@@ -109,8 +109,8 @@ fn reconstruct_and_score_a_generated_scene() {
 
 /// Issue 20: on a generated ring of 32 views in front of a black, noisy backdrop (where every depth off the objects
 /// is wrong), the calibrated photometric filter (the default) keeps fewer off-surface points than the raw
-/// confidence at 0.5 (the previous default) and as much of the surface. Measured: precision 0.8725 -> 0.9128
-/// (135,800 -> 87,300 off-surface points), recall 0.8631 -> 0.8579 (tau 2).
+/// confidence at 0.5 (the previous default) and as much of the surface. Measured: precision 0.8725 -> 0.9171
+/// (135,800 -> 82,800 off-surface points), recall 0.8631 -> 0.8573 (tau 2).
 #[test]
 fn the_calibrated_filter_drops_backdrop_and_keeps_the_surface() {
     let d = tempfile::tempdir().unwrap();
