@@ -558,17 +558,8 @@ impl<'a> ViewCheck<'a> {
             )
         });
         // The calibration is of the network's confidence: maps without one (COLMAP's) are not filtered by it.
-        let texture_ratio = (cfg.calibrated && conf.is_some()).then(|| {
-            (
-                super::texture::texture_ratio(
-                    &super::texture::grey(&reference.image),
-                    w,
-                    h,
-                    cfg.texture_radius,
-                ),
-                super::texture::saturated(&reference.image),
-            )
-        });
+        let texture_ratio = (cfg.calibrated && conf.is_some())
+            .then(|| super::texture::calibration_inputs(&reference.image, cfg.texture_radius));
         let halo = (cfg.halo_radius > 0).then(|| {
             super::texture::wrong_side_of_edge(
                 &reference.depth.data,

@@ -25,6 +25,13 @@ pub fn saturated(img: &image::RgbImage) -> Vec<bool> {
         .collect()
 }
 
+/// What the calibrated confidence reads from a reference image (at its depth map's size): the texture ratio over
+/// (2 radius + 1)^2 windows and the saturated pixels.
+pub fn calibration_inputs(img: &image::RgbImage, radius: usize) -> (Vec<f32>, Vec<bool>) {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    (texture_ratio(&grey(img), w, h, radius), saturated(img))
+}
+
 /// Grey levels of an RGB image.
 pub fn grey(img: &image::RgbImage) -> Vec<f32> {
     img.pixels().map(|p| grey_level(p[0], p[1], p[2])).collect()

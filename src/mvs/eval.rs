@@ -111,13 +111,7 @@ pub fn eval_stereo(
     let (n, bad2_network, within_1pct_network) = stereo_errors(&left.depth, &gt.data, fb);
     let (_, bad2, within_1pct) = stereo_errors(&dense, &gt.data, fb);
     let image = crate::fusion::image_at_size(scene.load_image(0)?, left.width, left.height);
-    let ratio = crate::fusion::texture::texture_ratio(
-        &crate::fusion::texture::grey(&image),
-        left.width,
-        left.height,
-        texture_radius,
-    );
-    let saturated = crate::fusion::texture::saturated(&image);
+    let (ratio, saturated) = crate::fusion::texture::calibration_inputs(&image, texture_radius);
     let outcomes = (0..gt.data.len())
         .filter(|&i| gt.data[i] > 0.0 && left.depth[i] > 0.0)
         .map(|i| PixelOutcome {
@@ -245,13 +239,7 @@ pub fn generated_outcomes(
             ));
         }
         let image = crate::fusion::image_at_size(scene.load_image(v)?, r.width, r.height);
-        let ratio = crate::fusion::texture::texture_ratio(
-            &crate::fusion::texture::grey(&image),
-            r.width,
-            r.height,
-            texture_radius,
-        );
-        let saturated = crate::fusion::texture::saturated(&image);
+        let (ratio, saturated) = crate::fusion::texture::calibration_inputs(&image, texture_radius);
         for i in (0..r.depth.len()).step_by(stride.max(1)) {
             let (d, g) = (r.depth[i], gt.data[i]);
             if !(d > 0.0 && d.is_finite()) {
