@@ -24,7 +24,8 @@ use std::sync::{Arc, Mutex};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FusionConfig {
-    /// Photometric filter: keep pixels with confidence above this (0.8 is the usual DTU setting).
+    /// Photometric filter: keep pixels whose confidence is above this; with `calibrated`, the calibrated
+    /// probability of being within 1% (0.8 is the usual DTU setting for a raw MVSNet confidence).
     pub conf_threshold: f32,
     /// Geometric filter: reprojection error below this many pixels ...
     pub pix_threshold: f64,
@@ -56,9 +57,9 @@ pub struct FusionConfig {
     /// dropped; 0 = off.
     pub halo_radius: usize,
     pub halo_depth_ratio: f32,
-    /// The photometric filter compares p(within 1%) of the confidence and the reference image's texture ratio
-    /// (over the texture_radius window), from `[fusion.calibration]`, with conf_threshold instead of the raw
-    /// confidence. `msder calibrate` fits the calibration.
+    /// The photometric filter compares p(within 1%) of the confidence, the reference image's texture ratio (over
+    /// the texture_radius window) and its saturation, from `[fusion.calibration]`, with conf_threshold instead of
+    /// the raw confidence. `msder calibrate` fits the calibration.
     pub calibrated: bool,
     pub calibration: calibration::Calibration,
 }
