@@ -153,24 +153,43 @@ pub fn texture_ratio(grey: &[f32], w: usize, h: usize, radius: usize) -> Vec<f32
         .collect();
     let base = SIMILAR_NOISE * sigma;
     let mut out = vec![0f32; w * h];
+    // Window offset by window offset over a whole row (elementwise, so it vectorises), in the same order per pixel
+    // as a loop over its window would sum: rows of the window, then columns.
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
         let (y0, y1) = (y.saturating_sub(radius), (y + radius + 1).min(h));
-        for (x, o) in row.iter_mut().enumerate() {
-            let (x0, x1) = (x.saturating_sub(radius), (x + radius + 1).min(w));
-            let c = smooth[y * w + x];
-            let (mut n, mut s1, mut s2) = (0u32, 0f64, 0f64);
-            for yy in y0..y1 {
-                for &v in &smooth[yy * w + x0..yy * w + x1] {
-                    if (v - c).abs() <= base + SIMILAR_SHARE * v.max(c) {
-                        let d = (v - c) as f64;
-                        n += 1;
-                        s1 += d;
-                        s2 += d * d;
-                    }
+        let centre = &smooth[y * w..(y + 1) * w];
+        let (mut n, mut s1, mut s2) = (vec![0f64; w], vec![0f64; w], vec![0f64; w]);
+        let r = radius as isize;
+        for yy in y0..y1 {
+            let line = &smooth[yy * w..(yy + 1) * w];
+            for dx in -r..=r {
+                // Pixels x whose neighbour x + dx is inside the row.
+                let (xa, xb) = (
+                    (-dx).max(0) as usize,
+                    (w as isize - dx.max(0)).max(0) as usize,
+                );
+                if xa >= xb {
+                    continue;
+                }
+                let shifted = &line[(xa as isize + dx) as usize..(xb as isize + dx) as usize];
+                for ((((&v, &c), n), s1), s2) in shifted
+                    .iter()
+                    .zip(&centre[xa..xb])
+                    .zip(&mut n[xa..xb])
+                    .zip(&mut s1[xa..xb])
+                    .zip(&mut s2[xa..xb])
+                {
+                    let m = ((v - c).abs() <= base + SIMILAR_SHARE * v.max(c)) as u8 as f64;
+                    let d = (v - c) as f64;
+                    *n += m;
+                    *s1 += m * d;
+                    *s2 += m * (d * d);
                 }
             }
-            let mean = s1 / n as f64;
-            *o = ((s2 / n as f64 - mean * mean).max(0.0).sqrt() / sigma as f64) as f32;
+        }
+        for (x, o) in row.iter_mut().enumerate() {
+            let mean = s1[x] / n[x];
+            *o = ((s2[x] / n[x] - mean * mean).max(0.0).sqrt() / sigma as f64) as f32;
         }
     });
     out
@@ -377,6 +396,51 @@ mod tests {
             );
         }
         assert!(texture_ratio(&[], 0, 0, 4).is_empty());
+        // The row-wise kernel gives the bits of a plain loop over each pixel's window, at odd sizes and at a
+        // radius wider than the image.
+        for (w, h, radius) in [(80, 60, 4), (37, 23, 2), (5, 3, 4)] {
+            let g = noisy(w, h, 2.0, 9, |x, y| {
+                if (x * 7 + y * 3) % 11 < 5 {
+                    30.0
+                } else {
+                    90.0
+                }
+            });
+            let sigma = noise_sigma(&g, w, h).max(NOISE_FLOOR) / 3.0;
+            let smooth: Vec<f32> = box_moments(&g, w, h, 1)
+                .0
+                .iter()
+                .map(|&v| v as f32)
+                .collect();
+            let plain: Vec<f32> = (0..w * h)
+                .map(|i| {
+                    let (x, y) = (i % w, i / w);
+                    let c = smooth[i];
+                    let (mut n, mut s1, mut s2) = (0u32, 0f64, 0f64);
+                    for yy in y.saturating_sub(radius)..(y + radius + 1).min(h) {
+                        for xx in x.saturating_sub(radius)..(x + radius + 1).min(w) {
+                            let v = smooth[yy * w + xx];
+                            if (v - c).abs() <= SIMILAR_NOISE * sigma + SIMILAR_SHARE * v.max(c) {
+                                let d = (v - c) as f64;
+                                n += 1;
+                                s1 += d;
+                                s2 += d * d;
+                            }
+                        }
+                    }
+                    let mean = s1 / n as f64;
+                    ((s2 / n as f64 - mean * mean).max(0.0).sqrt() / sigma as f64) as f32
+                })
+                .collect();
+            let fast = texture_ratio(&g, w, h, radius);
+            assert!(
+                plain
+                    .iter()
+                    .zip(&fast)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{w}x{h} radius {radius}"
+            );
+        }
         assert_eq!(texture_ratio(&[3.0], 1, 1, 4), vec![0.0]);
     }
 }
