@@ -16,7 +16,7 @@ const RATIO_MAX: f64 = 100.0;
 /// ln(texture ratio)^2 + saturated x [the pixel is saturated] + bias), the texture ratio being
 /// `texture::texture_ratio` (local deviation of the smoothed reference image over its noise). The square lets the
 /// probability fall again at the strongest contrasts, which are depth edges more often than texture. Saturation
-/// (`texture::saturated`) hides texture the way darkness does, but a saturated pixel saw a lit surface: its own
+/// (`texture::SATURATED_GREY`) hides texture the way darkness does, but a saturated pixel saw a lit surface: its own
 /// term lets the fit tell the two apart.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

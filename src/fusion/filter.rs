@@ -409,8 +409,8 @@ struct ViewCheck<'a> {
     texture: Option<Vec<f32>>,
     /// Pixels on the wrong side of a depth edge (`texture::wrong_side_of_edge`), when the filter uses it.
     halo: Option<Vec<bool>>,
-    /// The reference image's texture ratio (`texture::texture_ratio`) and saturated pixels, with a calibration.
-    texture_ratio: Option<(Vec<f32>, Vec<bool>)>,
+    /// The calibrated probability per pixel (`calibration`), in place of the confidence when fusion uses it.
+    calibrated: Option<Vec<f32>>,
     avx2: bool,
 }
 
@@ -558,8 +558,16 @@ impl<'a> ViewCheck<'a> {
             )
         });
         // The calibration is of the network's confidence: maps without one (COLMAP's) are not filtered by it.
-        let texture_ratio = (cfg.calibrated && conf.is_some())
-            .then(|| super::texture::calibration_inputs(&reference.image, cfg.texture_radius));
+        let calibrated = conf.filter(|_| cfg.calibrated).map(|c| {
+            let (ratio, saturated) =
+                super::texture::calibration_inputs(&reference.image, cfg.texture_radius);
+            c.data
+                .iter()
+                .zip(&ratio)
+                .zip(&saturated)
+                .map(|((&c, &r), &sat)| cfg.calibration.probability(c, r, sat))
+                .collect()
+        });
         let halo = (cfg.halo_radius > 0).then(|| {
             super::texture::wrong_side_of_edge(
                 &reference.depth.data,
@@ -580,7 +588,7 @@ impl<'a> ViewCheck<'a> {
             half_inverse: (0..=ns + 1).map(|n| 0.5 / n.max(1) as f64).collect(),
             texture,
             halo,
-            texture_ratio,
+            calibrated,
             avx2,
         }
     }
@@ -598,10 +606,10 @@ impl<'a> ViewCheck<'a> {
                 let mut ok = d > 0.0 && d.is_finite();
                 if ok {
                     stats.valid += 1;
-                    let mut c = self.conf.map_or(1.0, |c| c.data[i]);
-                    if let Some((r, sat)) = &self.texture_ratio {
-                        c = self.cfg.calibration.probability(c, r[i], sat[i]);
-                    }
+                    let c = match &self.calibrated {
+                        Some(p) => p[i],
+                        None => self.conf.map_or(1.0, |c| c.data[i]),
+                    };
                     let t = self.texture.as_ref().map_or(1.0, |t| t[i]);
                     if self.conf.is_some() || self.texture.is_some() {
                         ok = c * t > self.cfg.conf_threshold;

@@ -18,18 +18,13 @@ pub fn grey_level(r: u8, g: u8, b: u8) -> f32 {
 /// The grey level (mean of R, G and B) from which a pixel counts as saturated: its texture, if any, was clipped.
 pub const SATURATED_GREY: f32 = 250.0;
 
-/// Saturated pixels of an RGB image (grey level at least `SATURATED_GREY`).
-pub fn saturated(img: &image::RgbImage) -> Vec<bool> {
-    img.pixels()
-        .map(|p| grey_level(p[0], p[1], p[2]) >= SATURATED_GREY)
-        .collect()
-}
-
 /// What the calibrated confidence reads from a reference image (at its depth map's size): the texture ratio over
-/// (2 radius + 1)^2 windows and the saturated pixels.
+/// (2 radius + 1)^2 windows and the saturated pixels (grey level at least `SATURATED_GREY`).
 pub fn calibration_inputs(img: &image::RgbImage, radius: usize) -> (Vec<f32>, Vec<bool>) {
     let (w, h) = (img.width() as usize, img.height() as usize);
-    (texture_ratio(&grey(img), w, h, radius), saturated(img))
+    let g = grey(img);
+    let saturated = g.iter().map(|&v| v >= SATURATED_GREY).collect();
+    (texture_ratio(&g, w, h, radius), saturated)
 }
 
 /// Grey levels of an RGB image.
@@ -101,37 +96,36 @@ fn box_moments(v: &[f32], w: usize, h: usize, radius: usize) -> (Vec<f64>, Vec<f
     (m1, m2)
 }
 
-/// The variance, over (2 radius + 1)^2 windows, of the grey image averaged over 3x3 (texture at the scale the costs
-/// match), and the deviation of the noise left in that averaged image: the image's noise level (at least
-/// `NOISE_FLOOR`) over 3, since averaging nine pixels cuts it to a third.
-fn smoothed_variance(grey: &[f32], w: usize, h: usize, radius: usize) -> (Vec<f64>, f64) {
-    let sigma = noise_sigma(grey, w, h).max(NOISE_FLOOR) as f64 / 3.0;
-    let smooth: Vec<f32> = box_moments(grey, w, h, 1)
+/// The grey image averaged over 3x3 (texture at the scale the costs match) and the image's noise level (at least
+/// `NOISE_FLOOR`); averaging nine pixels cuts that noise to a third.
+fn smoothed(grey: &[f32], w: usize, h: usize) -> (Vec<f32>, f32) {
+    let noise = noise_sigma(grey, w, h).max(NOISE_FLOOR);
+    let smooth = box_moments(grey, w, h, 1)
         .0
         .iter()
         .map(|&v| v as f32)
         .collect();
-    let (m1, m2) = box_moments(&smooth, w, h, radius);
-    let var = m1
-        .iter()
-        .zip(&m2)
-        .map(|(&mean, &sq)| (sq - mean * mean).max(0.0))
-        .collect();
-    (var, sigma)
+    (smooth, noise)
 }
 
 /// Per pixel: 1 - exp(-(s / (multiple * sigma / 3))^2). s is the standard deviation, over the
 /// (2 radius + 1)^2 window, of the grey image averaged over 3x3, sigma the image's noise level (at least
-/// `NOISE_FLOOR`; see `smoothed_variance`). Near 0 where the window holds only noise, 0.63 at `multiple` noise
+/// `NOISE_FLOOR`; see `smoothed`). Near 0 where the window holds only noise, 0.63 at `multiple` noise
 /// deviations, above 0.98 at twice that. `multiple` <= 0 turns it off (every weight 1).
 pub fn texture_weight(grey: &[f32], w: usize, h: usize, radius: usize, multiple: f32) -> Vec<f32> {
     if multiple <= 0.0 || w == 0 || h == 0 {
         return vec![1.0; w * h];
     }
-    let (var, sigma) = smoothed_variance(grey, w, h, radius);
+    let (smooth, noise) = smoothed(grey, w, h);
+    let sigma = noise as f64 / 3.0;
     let scale = 1.0 / (multiple as f64 * sigma).powi(2);
-    var.iter()
-        .map(|&var| (1.0 - (-var * scale).exp()) as f32)
+    let (m1, m2) = box_moments(&smooth, w, h, radius);
+    m1.iter()
+        .zip(&m2)
+        .map(|(&mean, &sq)| {
+            let var = (sq - mean * mean).max(0.0);
+            (1.0 - (-var * scale).exp()) as f32
+        })
         .collect()
 }
 
@@ -145,12 +139,8 @@ pub fn texture_ratio(grey: &[f32], w: usize, h: usize, radius: usize) -> Vec<f32
     if w == 0 || h == 0 {
         return Vec::new();
     }
-    let sigma = noise_sigma(grey, w, h).max(NOISE_FLOOR) / 3.0;
-    let smooth: Vec<f32> = box_moments(grey, w, h, 1)
-        .0
-        .iter()
-        .map(|&v| v as f32)
-        .collect();
+    let (smooth, noise) = smoothed(grey, w, h);
+    let sigma = noise / 3.0;
     let base = SIMILAR_NOISE * sigma;
     let mut out = vec![0f32; w * h];
     // Window offset by window offset over a whole row (elementwise, so it vectorises), in the same order per pixel

@@ -222,7 +222,7 @@ pub fn generated_outcomes(
     let pairs = select_views(&scene, &SelectConfig::default())?.pairs;
     let mut out = Vec::new();
     for v in 0..scene.len() {
-        let sources: Vec<usize> = pairs[v].sources.iter().map(|s| s.0).collect();
+        let sources = crate::scene::best_sources(&pairs, v, scene.len(), cfg.num_views - 1);
         if sources.is_empty() {
             continue;
         }

@@ -452,21 +452,13 @@ impl CensusCodes {
                         for by in 0..4 {
                             let v = 4 * y + by;
                             if wide {
-                                #[cfg(target_arch = "x86_64")]
-                                // SAFETY: `wide` implies AVX-512 F (`wide_lookups`).
-                                unsafe {
-                                    nearest_row_avx512(warp, v, z as f64, (hh, ww), idx)
-                                };
-                            } else {
-                                nearest_row(warp, v, z as f64, (hh, ww), idx);
-                            }
-                            if wide {
                                 let reference = &planar[by * 3 * ww..(by + 1) * 3 * ww];
                                 #[cfg(target_arch = "x86_64")]
                                 // SAFETY: `wide_lookups` checked the CPU's AVX-512 F and VPOPCNTDQ, three
-                                // channels and a width that is a multiple of 8; every index in `idx` is NONE
-                                // or a pixel of the source.
+                                // channels and a width that is a multiple of 8; `nearest_row` leaves every
+                                // index in `idx` NONE or a pixel of the source.
                                 unsafe {
+                                    nearest_row_avx512(warp, v, z as f64, (hh, ww), idx);
                                     stage1_row_avx512(
                                         reference,
                                         &self.codes[s + 1],
@@ -477,6 +469,7 @@ impl CensusCodes {
                                 };
                                 continue;
                             }
+                            nearest_row(warp, v, z as f64, (hh, ww), idx);
                             for (u, &q) in idx.iter().enumerate() {
                                 self.prefetch(s, idx.get(u + PREFETCH_AHEAD));
                                 if q == NONE {

@@ -380,8 +380,6 @@ impl MsderNet {
                 ),
                 _ => upsample4(&d1_host, h, w),
             };
-            // With inverse-depth planes (and the option on) the stage-2 step follows the local stage-1 spacing,
-            // depth^2 x the inverse-depth step, instead of the range's mean spacing.
             stage2_planes(&up, d2, interval, inverse_step, batch.depth_min)
         });
         let census2 = match &codes {
