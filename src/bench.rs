@@ -108,6 +108,9 @@ pub fn bench_conv(shape: ConvShape, runs: usize) -> Result<serde_json::Value> {
 }
 
 /// Seconds per view of `infer_view` on `scene` (reference `view`, `views` views in all) and the peak RSS after.
+/// With `references` > 1 each run infers that many reference views from `view` on, as `msder infer` does (one
+/// `ViewCache` of `[depth] view_cache_mb` per run), and the times and parts are per reference view.
+#[allow(clippy::too_many_arguments)]
 pub fn bench_infer(
     scene: &crate::scene::Scene,
     weights: &crate::mvs::Weights,
@@ -116,6 +119,7 @@ pub fn bench_infer(
     runs: usize,
     max_dim: u32,
     depth: &crate::mvs::DepthConfig,
+    references: usize,
 ) -> Result<serde_json::Value> {
     let cfg = crate::mvs::DepthConfig {
         num_views: views,
@@ -124,19 +128,46 @@ pub fn bench_infer(
     };
     let net = weights.network(&Device::Cpu)?;
     let pairs = crate::select::select_views(scene, &crate::select::SelectConfig::default())?.pairs;
-    let sources: Vec<usize> = pairs[view].sources.iter().map(|s| s.0).collect();
-    // Each timed run infers the view and writes its maps (as `infer` does), its parts profiled on their own.
+    let references = references.max(1);
+    if view + references > scene.len() {
+        return Err(Error::Other(format!(
+            "bench infer: views {view}..{} of a scene of {}",
+            view + references,
+            scene.len()
+        )));
+    }
+    let sources_of = |v: usize| -> Vec<usize> { pairs[v].sources.iter().map(|s| s.0).collect() };
+    let schedule: Vec<Vec<usize>> = (view..view + references)
+        .map(|v| crate::mvs::infer::batch_views(v, &sources_of(v), cfg.num_views))
+        .collect();
+    let (mut hits, mut misses) = (0, 0);
+    // Each timed run infers the views and writes their maps (as `infer` does), its parts profiled on their own.
     let out = std::env::temp_dir().join(format!("msder-bench-infer-{}", std::process::id()));
     let mut parts_per_run: Vec<crate::profile::PartTimes> = Vec::new();
     let s = time_it(runs, || {
         crate::profile::reset();
-        let r = crate::mvs::infer::infer_view(scene, &net, &cfg, view, &sources, &Device::Cpu)?;
-        crate::mvs::infer::write_view(&out, scene, &r)?;
-        parts_per_run.push(crate::profile::PartTimes::now());
+        let budget = if references > 1 { cfg.view_cache_mb } else { 0 };
+        let mut cache = crate::mvs::infer::ViewCache::new(budget, schedule.clone());
+        for v in view..view + references {
+            let r = crate::mvs::infer::infer_view_cached(
+                scene,
+                &net,
+                &cfg,
+                v,
+                &sources_of(v),
+                &Device::Cpu,
+                &mut cache,
+            )?;
+            crate::mvs::infer::write_view(&out, scene, &r)?;
+        }
+        (hits, misses) = (cache.hits, cache.misses);
+        let mut parts = crate::profile::PartTimes::now();
+        parts.0.iter_mut().for_each(|p| p.1 /= references as f64);
+        parts_per_run.push(parts);
         Ok(())
     });
     let _ = std::fs::remove_dir_all(&out);
-    let s = s?;
+    let s = s? / references as f64;
     // The first call is the untimed warm-up.
     let timed_runs = &parts_per_run[1..];
     let parts: Vec<(String, f64)> = crate::profile::Part::ALL
@@ -190,6 +221,10 @@ pub fn bench_infer(
         "views": views,
         "runs": runs,
         "median_s_per_view": s,
+        "references": references,
+        "view_cache_mb": if references > 1 { cfg.view_cache_mb } else { 0 },
+        "cached_views_reused": hits,
+        "views_computed": misses,
         "parts_median_s": crate::profile::PartTimes(parts).to_json(),
         "peak_rss_mb": crate::pipeline::peak_rss_mb(),
         "threads": rayon::current_num_threads(),

@@ -7,7 +7,7 @@ use crate::config::PipelineConfig;
 use crate::depthmap::{confidence_path, depth_path};
 use crate::error::{write_atomic, Error, Result};
 use crate::fusion::fuse_to_ply;
-use crate::mvs::infer::{infer_view, write_view};
+use crate::mvs::infer::{batch_views, infer_view_cached, write_view, ViewCache};
 use crate::mvs::Weights;
 use crate::scene::{mvsnet, Scene, ViewPairs};
 use crate::select::{fingerprint, select_views};
@@ -143,7 +143,12 @@ pub fn peak_rss_mb() -> Option<f64> {
 
 /// The fingerprint a view's outputs are stamped with: depth-related config and model.
 pub fn view_stamp(cfg: &PipelineConfig, model_fp: u64) -> String {
-    let relevant = serde_json::json!({ "depth": cfg.depth, "select": cfg.select });
+    let mut depth = serde_json::json!(cfg.depth);
+    // The cache's size changes no map (and stamps made before it existed stay valid).
+    if let Some(d) = depth.as_object_mut() {
+        d.remove("view_cache_mb");
+    }
+    let relevant = serde_json::json!({ "depth": depth, "select": cfg.select });
     format!(
         "{:016x}-{:016x}",
         fingerprint(relevant.to_string().as_bytes()),
@@ -307,21 +312,44 @@ pub fn reconstruct(
     } else {
         range.clone()
     };
+    let sources_of = |v: usize| -> Vec<usize> {
+        pairs
+            .iter()
+            .find(|p| p.reference == v)
+            .map(|p| p.sources.iter().map(|s| s.0).collect())
+            .unwrap_or_default()
+    };
+    let to_infer: Vec<usize> = infer_range
+        .clone()
+        .filter(|&v| opts.force || !view_done(&opts.out, v, &stamp))
+        .filter(|&v| !sources_of(v).is_empty())
+        .collect();
+    let mut cache = ViewCache::new(
+        opts.config.depth.view_cache_mb,
+        to_infer
+            .iter()
+            .map(|&v| batch_views(v, &sources_of(v), opts.config.depth.num_views))
+            .collect(),
+    );
     for (k, v) in infer_range.enumerate() {
         if !opts.force && view_done(&opts.out, v, &stamp) {
             reused.push(v);
         } else {
-            let sources: Vec<usize> = pairs
-                .iter()
-                .find(|p| p.reference == v)
-                .map(|p| p.sources.iter().map(|s| s.0).collect())
-                .unwrap_or_default();
+            let sources = sources_of(v);
             if sources.is_empty() {
                 warnings.push(format!("view {v}: no source view, skipped"));
                 continue;
             }
-            let r = infer_view(&scene, &net, &opts.config.depth, v, &sources, &device)
-                .map_err(|e| Error::Other(format!("view {v} ('{}'): {e}", scene.views[v].name)))?;
+            let r = infer_view_cached(
+                &scene,
+                &net,
+                &opts.config.depth,
+                v,
+                &sources,
+                &device,
+                &mut cache,
+            )
+            .map_err(|e| Error::Other(format!("view {v} ('{}'): {e}", scene.views[v].name)))?;
             write_view(&opts.out, &scene, &r)?;
             write_atomic(&stamp_path(&opts.out, v), |w| {
                 std::io::Write::write_all(w, stamp.as_bytes())

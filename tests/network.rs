@@ -6,7 +6,7 @@ mod common;
 use candle_core::{Device, Tensor};
 use msder::camera::ViewWarp;
 use msder::io::read_pfm;
-use msder::mvs::infer::{infer_view, prepare_batch};
+use msder::mvs::infer::{batch_views, infer_view, infer_view_cached, prepare_batch, ViewCache};
 use msder::mvs::net::refine::{gauss_newton_step, gauss_newton_step_tensor, GnParams};
 use msder::mvs::{Architecture, DepthConfig, Weights};
 use msder::scene::Scene;
@@ -289,6 +289,63 @@ fn run_network(views: usize, size: (u32, u32)) {
         .iter()
         .all(|d| d.is_finite() && *d as f64 > range.min * 0.5 && (*d as f64) < range.max * 1.5));
     assert!(r.confidence.iter().all(|c| (0.0..=1.0).contains(c)));
+}
+
+/// Every reference view of a generated scene at an odd size, inferred with views reused between batches (a
+/// budget that keeps all, and one that keeps two and evicts) and without: the same maps, bit for bit.
+#[test]
+fn reusing_views_between_reference_views_changes_no_map() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("s");
+    let opts = msder::synth::SynthOptions {
+        preset: Preset::Dtu,
+        views: 6,
+        width: 163,
+        height: 125,
+        seed: 23,
+        gt_spacing: 4.0,
+        ..Default::default()
+    };
+    msder::synth::write_scene(&opts, &root).unwrap();
+    let scene = Scene::load(&root).unwrap();
+    let cfg = DepthConfig {
+        num_views: 4,
+        ..Default::default()
+    };
+    let net = Weights::random(&cfg.architecture, 2)
+        .unwrap()
+        .network(&Device::Cpu)
+        .unwrap();
+    let sel = select_views(&scene, &SelectConfig::default()).unwrap();
+    let sources = |v: usize| -> Vec<usize> { sel.pairs[v].sources.iter().map(|s| s.0).collect() };
+    let schedule: Vec<Vec<usize>> = (0..scene.len())
+        .map(|v| batch_views(v, &sources(v), cfg.num_views))
+        .collect();
+    let plain: Vec<_> = (0..scene.len())
+        .map(|v| infer_view(&scene, &net, &cfg, v, &sources(v), &Device::Cpu).unwrap())
+        .collect();
+    let mut hits = Vec::new();
+    // A 168x128 view holds about 1.5 MiB: 3 MiB keeps two.
+    for budget in [64, 3] {
+        let mut cache = ViewCache::new(budget, schedule.clone());
+        for (v, want) in plain.iter().enumerate() {
+            let got =
+                infer_view_cached(&scene, &net, &cfg, v, &sources(v), &Device::Cpu, &mut cache)
+                    .unwrap();
+            assert_eq!(
+                got.depth, want.depth,
+                "view {v}, budget {budget} MiB: depth"
+            );
+            assert_eq!(got.confidence, want.confidence, "view {v}: confidence");
+            assert_eq!(got.stage1.data, want.stage1.data, "view {v}: stage-1 depth");
+            assert_eq!(got.sources, want.sources);
+        }
+        assert_eq!(cache.hits + cache.misses, 6 * 4);
+        hits.push(cache.hits);
+    }
+    // With room for every view each is computed once; with two, some twice.
+    assert_eq!(hits[0], 6 * 4 - 6, "{hits:?}");
+    assert!(hits[1] > 0 && hits[1] < hits[0], "{hits:?}");
 }
 
 #[test]

@@ -20,6 +20,10 @@ pub enum BenchKind {
         views: usize,
         #[arg(long, default_value_t = 0)]
         view: usize,
+        /// Infer this many reference views from --view on in each run, reusing views between them as `msder
+        /// infer` does (`[depth] view_cache_mb`); times are per reference view.
+        #[arg(long, default_value_t = 1)]
+        references: usize,
         #[arg(long, default_value_t = 3)]
         runs: usize,
         #[arg(long, default_value_t = 0)]
@@ -64,6 +68,7 @@ pub fn run(what: BenchKind) -> Result<()> {
             size,
             views,
             view,
+            references,
             runs,
             max_dim,
             config,
@@ -101,7 +106,7 @@ pub fn run(what: BenchKind) -> Result<()> {
             };
             let loaded = Scene::load(&root)?;
             let row = msder::bench::bench_infer(
-                &loaded, &weights, view, views, runs, max_dim, &cfg.depth,
+                &loaded, &weights, view, views, runs, max_dim, &cfg.depth, references,
             )?;
             let _ = std::fs::remove_dir_all(&tmp);
             eprint!("{}", msder::bench::infer_parts_table(&row));

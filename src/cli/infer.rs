@@ -2,7 +2,7 @@
 
 use super::common::{parse_views, progress_bar};
 use msder::config::PipelineConfig;
-use msder::mvs::infer::{infer_view, write_view};
+use msder::mvs::infer::{batch_views, infer_view_cached, write_view, ViewCache};
 use msder::mvs::Weights;
 use msder::pipeline::ModelSource;
 use msder::scene::Scene;
@@ -131,13 +131,30 @@ pub fn run(args: InferArgs) -> Result<()> {
     let net = weights.network(&device)?;
     let bar = progress_bar(range.len() as u64, "infer");
     let start = std::time::Instant::now();
-    for v in range.clone() {
-        let sources: Vec<usize> = pairs
+    let sources_of = |v: usize| -> Vec<usize> {
+        pairs
             .iter()
             .find(|p| p.reference == v)
             .map(|p| p.sources.iter().map(|s| s.0).collect())
-            .unwrap_or_default();
-        let r = infer_view(&loaded, &net, &cfg.depth, v, &sources, &device)?;
+            .unwrap_or_default()
+    };
+    let mut cache = ViewCache::new(
+        cfg.depth.view_cache_mb,
+        range
+            .clone()
+            .map(|v| batch_views(v, &sources_of(v), cfg.depth.num_views))
+            .collect(),
+    );
+    for v in range.clone() {
+        let r = infer_view_cached(
+            &loaded,
+            &net,
+            &cfg.depth,
+            v,
+            &sources_of(v),
+            &device,
+            &mut cache,
+        )?;
         write_view(&out, &loaded, &r)?;
         bar.inc(1);
     }

@@ -30,6 +30,10 @@ pub struct DepthConfig {
     pub stage2_local_interval: bool,
     /// Downsize images whose longer side exceeds this (0 = keep the size).
     pub max_dim: u32,
+    /// MiB a run that infers several views may keep of views between batches (decoded images, features, census
+    /// codes; `mvs::infer::ViewCache`), 0 = none. Changes only the time and the memory, never a map, so it is not
+    /// part of a view's stamp.
+    pub view_cache_mb: usize,
     /// Semi-global aggregation of the stage-1 costs, in inference and training (`aggregate`): the penalty for a one-plane
     /// step between neighbours and for a larger one, in nats; both 0 turn it off.
     pub sgm_p1: f64,
@@ -62,6 +66,7 @@ impl Default for DepthConfig {
             inverse_depth: true,
             stage2_local_interval: true,
             max_dim: 0,
+            view_cache_mb: 512,
             sgm_p1: 4.0,
             sgm_p2: 32.0,
             sgm_edge: 0.0,

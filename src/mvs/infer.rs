@@ -2,7 +2,7 @@
 //! previews. Images are optionally downsized (`max_dim`), padded to the multiple of 8 the network needs, and
 //! the outputs cropped back; cameras follow every resize.
 
-use super::net::{image_tensor, MsderNet, ViewBatch};
+use super::net::{image_tensor, MsderNet, ViewBatch, ViewFeatures};
 use super::DepthConfig;
 use crate::camera::Camera;
 use crate::error::{Error, Result};
@@ -12,6 +12,7 @@ use crate::profile::{timed, Part};
 use crate::scene::Scene;
 use candle_core::{Device, Tensor};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Size a view is processed at: its own size, scaled down so the longer side is at most `max_dim` (0 = no limit).
 pub fn working_size(width: u32, height: u32, max_dim: u32) -> (u32, u32) {
@@ -45,15 +46,53 @@ pub fn prepare_batch(
     max_dim: u32,
     device: &Device,
 ) -> Result<(ViewBatch, (u32, u32))> {
+    let (batch, size, _) =
+        prepare_batch_with(scene, views, max_dim, device, &mut ViewCache::none())?;
+    Ok((batch, size))
+}
+
+/// `prepare_batch` taking the views `cache` holds from it (not decoded again); per view, its padded image (its
+/// own storage, so that a cache may keep it without the batch) and the cached features.
+fn prepare_batch_with(
+    scene: &Scene,
+    views: &[usize],
+    max_dim: u32,
+    device: &Device,
+    cache: &mut ViewCache,
+) -> Result<(
+    ViewBatch,
+    (u32, u32),
+    Vec<(Tensor, Option<Arc<ViewFeatures>>)>,
+)> {
     let reference = &scene.views[views[0]];
     let range = reference
         .depth_range
         .as_ref()
         .ok_or_else(|| Error::format(&reference.image_path, "no depth range for this view (run select-views with sparse points, or add a depth line to its cam file)"))?;
-    let mut imgs = Vec::with_capacity(views.len());
+    // Sizes from the cameras (a cached view is not decoded again); a decoded image must agree.
+    let sizes: Vec<(u32, u32)> = views
+        .iter()
+        .map(|&v| {
+            let c = &scene.views[v].camera;
+            working_size(c.width, c.height, max_dim)
+        })
+        .collect();
+    let pw = sizes.iter().map(|s| s.0).max().unwrap_or(8).div_ceil(8) * 8;
+    let ph = sizes.iter().map(|s| s.1).max().unwrap_or(8).div_ceil(8) * 8;
+    let mut tensors = Vec::with_capacity(views.len());
+    let mut cached = Vec::with_capacity(views.len());
     let mut cams: Vec<Camera> = Vec::with_capacity(views.len());
-    for &v in views {
+    for (&v, &(w, h)) in views.iter().zip(&sizes) {
         let view = &scene.views[v];
+        let mut cam = view.camera.scaled(w, h);
+        cam.width = pw;
+        cam.height = ph;
+        cams.push(cam);
+        if let Some((t, f)) = cache.get(v, ((w, h), (pw, ph))) {
+            tensors.push(t);
+            cached.push(Some(f));
+            continue;
+        }
         let img = scene.load_image(v)?;
         if (img.width(), img.height()) != (view.camera.width, view.camera.height) {
             return Err(Error::format(
@@ -61,45 +100,21 @@ pub fn prepare_batch(
                 "image size changed since the scene was loaded",
             ));
         }
-        let (w, h) = working_size(img.width(), img.height(), max_dim);
         let img = if (w, h) != (img.width(), img.height()) {
             image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle)
         } else {
             img
         };
-        cams.push(view.camera.scaled(w, h));
-        imgs.push(img);
-    }
-    let pw = imgs
-        .iter()
-        .map(|i| i.width())
-        .max()
-        .unwrap_or(8)
-        .div_ceil(8)
-        * 8;
-    let ph = imgs
-        .iter()
-        .map(|i| i.height())
-        .max()
-        .unwrap_or(8)
-        .div_ceil(8)
-        * 8;
-    let mut tensors = Vec::with_capacity(imgs.len());
-    for img in &imgs {
-        let t = image_tensor(img, device).map_err(|e| Error::Other(e.to_string()))?;
+        let t = image_tensor(&img, device).map_err(|e| Error::Other(e.to_string()))?;
         // Zero padding (the normalised mean) at the right and bottom keeps the intrinsics unchanged.
         let t = t
-            .pad_with_zeros(2, 0, (pw - img.width()) as usize)
-            .and_then(|t| t.pad_with_zeros(1, 0, (ph - img.height()) as usize))
+            .pad_with_zeros(2, 0, (pw - w) as usize)
+            .and_then(|t| t.pad_with_zeros(1, 0, (ph - h) as usize))
             .map_err(|e| Error::Other(e.to_string()))?;
         tensors.push(t);
-    }
-    for c in cams.iter_mut() {
-        c.width = pw;
-        c.height = ph;
+        cached.push(None);
     }
     let images = Tensor::stack(&tensors, 0).map_err(|e| Error::Other(e.to_string()))?;
-    let size = (imgs[0].width(), imgs[0].height());
     Ok((
         ViewBatch {
             images,
@@ -107,8 +122,117 @@ pub fn prepare_batch(
             depth_min: range.min,
             depth_max: range.max,
         },
-        size,
+        sizes[0],
+        tensors.into_iter().zip(cached).collect(),
     ))
+}
+
+/// The views a batch for reference `v` uses: the reference, then its first `num_views - 1` sources.
+pub fn batch_views(v: usize, sources: &[usize], num_views: usize) -> Vec<usize> {
+    let mut views = vec![v];
+    views.extend(sources.iter().copied().take(num_views.saturating_sub(1)));
+    views
+}
+
+/// One view as inference needs it: the normalised image padded to the batch size, its features and census codes.
+struct CachedView {
+    /// Working size and padded size.
+    key: ((u32, u32), (u32, u32)),
+    image: Tensor,
+    features: Arc<ViewFeatures>,
+}
+
+impl CachedView {
+    fn bytes(&self) -> usize {
+        4 * self.image.elem_count() + self.features.bytes()
+    }
+}
+
+/// What a run that infers several views keeps of each view between batches: a view is a source of several
+/// reference views (and a reference itself), and its decoding, features and census codes do not depend on the
+/// batch. Within a budget of bytes; when it is full, the view whose next use in the run's `schedule` (the
+/// batches' views, in the order they run) is furthest goes first (Belady's rule: the schedule is known).
+/// Reuse changes no number: a view's maps are the same whichever batch computes them.
+pub struct ViewCache {
+    budget: usize,
+    schedule: Vec<Vec<usize>>,
+    /// Batches of the schedule done so far.
+    done: usize,
+    entries: std::collections::HashMap<usize, CachedView>,
+    /// Views found in the cache and views computed.
+    pub hits: usize,
+    pub misses: usize,
+}
+
+impl ViewCache {
+    /// A cache of `budget_mb` MiB for a run whose batches use `schedule`'s views in this order (0: none kept).
+    pub fn new(budget_mb: usize, schedule: Vec<Vec<usize>>) -> Self {
+        ViewCache {
+            budget: budget_mb << 20,
+            schedule,
+            done: 0,
+            entries: Default::default(),
+            hits: 0,
+            misses: 0,
+        }
+    }
+
+    /// No reuse (a single view, or tests).
+    pub fn none() -> Self {
+        Self::new(0, Vec::new())
+    }
+
+    fn get(
+        &mut self,
+        view: usize,
+        key: ((u32, u32), (u32, u32)),
+    ) -> Option<(Tensor, Arc<ViewFeatures>)> {
+        let found = self
+            .entries
+            .get(&view)
+            .filter(|e| e.key == key)
+            .map(|e| (e.image.clone(), e.features.clone()));
+        if found.is_some() {
+            self.hits += 1;
+        } else {
+            self.misses += 1;
+        }
+        found
+    }
+
+    /// After a batch of `views`: keeps its views that fit in the budget, and advances the schedule when the batch
+    /// is its next one.
+    fn keep(&mut self, views: &[usize], kept: Vec<CachedView>, batch: &[usize]) {
+        if self.schedule.get(self.done).is_some_and(|b| b == batch) {
+            self.done += 1;
+        }
+        if self.budget == 0 {
+            self.entries.clear();
+            return;
+        }
+        for (&v, e) in views.iter().zip(kept) {
+            self.entries.insert(v, e);
+        }
+        // Views no later batch uses go first, then the one needed furthest ahead.
+        let next_use = |v: usize| {
+            self.schedule[self.done.min(self.schedule.len())..]
+                .iter()
+                .position(|b| b.contains(&v))
+                .unwrap_or(usize::MAX)
+        };
+        let mut order: Vec<(usize, usize)> =
+            self.entries.keys().map(|&v| (next_use(v), v)).collect();
+        order.sort_unstable_by(|a, b| b.cmp(a));
+        let mut held: usize = self.entries.values().map(CachedView::bytes).sum();
+        for (next, v) in order {
+            if held <= self.budget && next != usize::MAX {
+                break;
+            }
+            if let Some(e) = self.entries.remove(&v) {
+                held -= e.bytes();
+            }
+        }
+    }
 }
 
 /// Runs the network for reference view `v` with the given sources.
@@ -120,8 +244,20 @@ pub fn infer_view(
     sources: &[usize],
     device: &Device,
 ) -> Result<ViewDepth> {
-    let mut views = vec![v];
-    views.extend(sources.iter().copied().take(cfg.num_views - 1));
+    infer_view_cached(scene, net, cfg, v, sources, device, &mut ViewCache::none())
+}
+
+/// `infer_view` reusing (and keeping) views in `cache`.
+pub fn infer_view_cached(
+    scene: &Scene,
+    net: &MsderNet,
+    cfg: &DepthConfig,
+    v: usize,
+    sources: &[usize],
+    device: &Device,
+    cache: &mut ViewCache,
+) -> Result<ViewDepth> {
+    let views = batch_views(v, sources, cfg.num_views);
     if views.len() < 2 {
         return Err(Error::format(
             &scene.views[v].image_path,
@@ -130,13 +266,45 @@ pub fn infer_view(
         ));
     }
     crate::alloc::keep_freed_memory();
-    let (batch, (w, h)) = timed(Part::Decode, || {
-        prepare_batch(scene, &views, cfg.max_dim, device)
+    let (batch, (w, h), cached) = timed(Part::Decode, || {
+        prepare_batch_with(scene, &views, cfg.max_dim, device, cache)
     })?;
     let pw = batch.cameras[0].width as usize;
-    let out = net
-        .forward(&batch, cfg, false)
-        .map_err(|e| Error::Other(format!("view {v}: {e}")))?;
+    let err = |e: candle_core::Error| Error::Other(format!("view {v}: {e}"));
+    let mut features = Vec::with_capacity(views.len());
+    let mut kept = Vec::new();
+    for (i, (image, c)) in cached.into_iter().enumerate() {
+        features.push(match c {
+            Some(f) => f,
+            None => {
+                let f = Arc::new(net.view_features(&image, cfg).map_err(err)?);
+                kept.push((views[i], image, f.clone()));
+                f
+            }
+        });
+    }
+    let key = |view: usize| {
+        let c = &scene.views[view].camera;
+        (
+            working_size(c.width, c.height, cfg.max_dim),
+            (batch.cameras[0].width, batch.cameras[0].height),
+        )
+    };
+    let (kept_views, kept): (Vec<usize>, Vec<CachedView>) = kept
+        .into_iter()
+        .map(|(view, image, features)| {
+            (
+                view,
+                CachedView {
+                    key: key(view),
+                    image,
+                    features,
+                },
+            )
+        })
+        .unzip();
+    cache.keep(&kept_views, kept, &views);
+    let out = net.forward_inference(&batch, cfg, features).map_err(err)?;
     let full = out
         .refined
         .flatten_all()
@@ -208,4 +376,61 @@ fn write_view_files(out: &Path, scene: &Scene, r: &ViewDepth) -> Result<()> {
     write_pfm(&p.confidence, &conf)?;
     // The depth map last: its presence marks the view as done.
     write_pfm(&p.depth, &depth)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A cache entry of 1 MiB of level-2 features (and a few bytes besides).
+    fn entry() -> CachedView {
+        CachedView {
+            key: ((8, 8), (8, 8)),
+            image: Tensor::zeros((3, 8, 8), candle_core::DType::F32, &Device::Cpu).unwrap(),
+            features: Arc::new(ViewFeatures {
+                size: (8, 8),
+                channels: 3,
+                level1: ((1, 2, 2), vec![0.0; 4]),
+                level2: ((1, 512, 512), Arc::new(vec![0.0; 1 << 18])),
+                codes: None,
+            }),
+        }
+    }
+
+    fn held(cache: &ViewCache) -> Vec<usize> {
+        let mut v: Vec<usize> = cache.entries.keys().copied().collect();
+        v.sort_unstable();
+        v
+    }
+
+    #[test]
+    fn the_cache_drops_views_no_later_batch_uses_then_the_furthest_needed() {
+        let schedule = vec![vec![0, 1, 2], vec![0, 3, 4], vec![1, 5, 6], vec![3, 0]];
+        // Room for two entries, not three.
+        let mut cache = ViewCache::new(3, schedule.clone());
+        cache.keep(&[0, 1, 2], vec![entry(), entry(), entry()], &schedule[0]);
+        // View 2 is never used again; 0 and 1 fit.
+        assert_eq!(held(&cache), [0, 1]);
+        assert!(cache.get(0, ((8, 8), (8, 8))).is_some());
+        assert!(
+            cache.get(0, ((8, 8), (16, 8))).is_none(),
+            "another padded size"
+        );
+        cache.keep(&[3, 4], vec![entry(), entry()], &schedule[1]);
+        // Next: [1, 5, 6] then [3, 0]. 4 is never used again; of 0 and 3 (both needed two batches ahead) one goes;
+        // 1, needed next, stays.
+        assert_eq!(held(&cache), [0, 1]);
+        assert_eq!((cache.hits, cache.misses), (1, 1));
+        cache.keep(&[5, 6], vec![entry(), entry()], &schedule[2]);
+        // Only [3, 0] is left: everything else goes, whatever the room.
+        assert_eq!(held(&cache), [0]);
+    }
+
+    #[test]
+    fn a_cache_of_no_bytes_keeps_nothing() {
+        let schedule = vec![vec![0, 1], vec![1, 0]];
+        let mut cache = ViewCache::new(0, schedule.clone());
+        cache.keep(&[0, 1], vec![entry(), entry()], &schedule[0]);
+        assert!(cache.entries.is_empty());
+    }
 }

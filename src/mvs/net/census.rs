@@ -10,6 +10,7 @@
 use super::upsample::{upsample4, upsample4_taps};
 use crate::camera::ViewWarp;
 use rayon::prelude::*;
+use std::sync::Arc;
 
 /// Half width of the census window (7x7: 48 comparison bits; 5x5 was 0.4 points worse on Middlebury bad-2px).
 const RADIUS: i64 = 3;
@@ -66,36 +67,59 @@ pub fn view_channels(images: &[f32], i: usize, c: usize, n: usize) -> Vec<&[f32]
 /// Census codes of every view of a batch, one per colour channel (so that colour texture of even brightness
 /// counts too): `codes[view][pixel * channels + channel]`.
 pub struct CensusCodes {
-    codes: Vec<Vec<u64>>,
+    /// Shared, so that a run that infers several views can keep each view's codes for the next batches that use it.
+    codes: Vec<Arc<Vec<u64>>>,
     channels: usize,
     size: (usize, usize),
 }
 
+/// One view's census codes from its `planes` (one per channel) of hh x ww pixels: pixel-major, the channels of a
+/// pixel side by side (one cache line per lookup).
+pub fn view_codes(planes: &[&[f32]], (hh, ww): (usize, usize)) -> Vec<u64> {
+    let channels = planes.len();
+    let per: Vec<Vec<u64>> = planes.iter().map(|p| census_transform(p, hh, ww)).collect();
+    let mut codes = vec![0u64; hh * ww * channels];
+    codes
+        .par_chunks_mut(ww * channels)
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (x, px) in row.chunks_exact_mut(channels).enumerate() {
+                for (o, c) in px.iter_mut().zip(&per) {
+                    *o = c[y * ww + x];
+                }
+            }
+        });
+    codes
+}
+
 impl CensusCodes {
     /// From `views[i][channel]` planes of hh x ww pixels (reference first).
-    pub fn new(views: &[Vec<&[f32]>], (hh, ww): (usize, usize)) -> Self {
+    pub fn new(views: &[Vec<&[f32]>], size: (usize, usize)) -> Self {
         let channels = views[0].len();
         let codes = views
             .iter()
             .map(|planes| {
                 assert_eq!(planes.len(), channels, "census: channels per view");
-                let per: Vec<Vec<u64>> =
-                    planes.iter().map(|p| census_transform(p, hh, ww)).collect();
-                // Pixel-major, the channels of a pixel side by side (one cache line per lookup).
-                let mut codes = vec![0u64; hh * ww * channels];
-                codes
-                    .par_chunks_mut(ww * channels)
-                    .enumerate()
-                    .for_each(|(y, row)| {
-                        for (x, px) in row.chunks_exact_mut(channels).enumerate() {
-                            for (o, c) in px.iter_mut().zip(&per) {
-                                *o = c[y * ww + x];
-                            }
-                        }
-                    });
-                codes
+                Arc::new(view_codes(planes, size))
             })
             .collect();
+        CensusCodes {
+            codes,
+            channels,
+            size,
+        }
+    }
+
+    /// From codes `view_codes` made (reference first), each of `channels` per pixel of hh x ww.
+    pub fn from_views(
+        codes: Vec<Arc<Vec<u64>>>,
+        channels: usize,
+        (hh, ww): (usize, usize),
+    ) -> Self {
+        assert!(
+            codes.iter().all(|c| c.len() == hh * ww * channels),
+            "census: codes of another size"
+        );
         CensusCodes {
             codes,
             channels,

@@ -5,11 +5,11 @@
 use super::aggregate::{semi_global_logits_tensor, Aggregation};
 use super::census;
 use super::features::FeatureNet;
-use super::refine::{gauss_newton_step, gauss_newton_step_tensor, GnParams};
+use super::refine::{gauss_newton_step_channels_last, gauss_newton_step_tensor, GnParams};
 use super::regress::{confidence, expected_depth, probabilities};
 use super::regularize::CostRegularizer;
 use super::upsample::upsample4;
-use super::warp::{variance_cost, variance_cost_inference, SourceFeatures};
+use super::warp::{channels_last, variance_cost, variance_cost_inference, SourceFeatures};
 use super::with_host_values;
 use crate::camera::{Camera, ViewWarp};
 use crate::mvs::config::DepthConfig;
@@ -18,6 +18,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 
 /// What a weights file must match: every shape of the network follows from these.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -65,6 +66,26 @@ pub struct ViewBatch {
     pub depth_max: f64,
 }
 
+/// What inference needs of one view besides its image: both FPN levels and its census codes (None when every
+/// census part is off), for a normalised image padded to `size` with `channels` channels.
+pub struct ViewFeatures {
+    pub size: (usize, usize),
+    pub channels: usize,
+    /// (C1, H/4, W/4) and its values.
+    pub level1: ((usize, usize, usize), Vec<f32>),
+    /// (C2, H, W) and its values channels-last (H, W, C2), as the stage-2 cost and the refinement read them.
+    pub level2: ((usize, usize, usize), Arc<Vec<f32>>),
+    pub codes: Option<Arc<Vec<u64>>>,
+}
+
+impl ViewFeatures {
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        4 * (self.level1.1.len() + self.level2.1.len())
+            + 8 * self.codes.as_ref().map_or(0, |c| c.len())
+    }
+}
+
 /// Network outputs for the reference view.
 pub struct NetOutput {
     /// Stage-1 depth at 1/4 resolution (h, w).
@@ -78,6 +99,14 @@ pub struct NetOutput {
     /// Stage-1 and stage-2 plane intervals.
     pub interval1: f64,
     pub interval2: f64,
+}
+
+/// A stage's source features: a tensor (S, C, h, w) (training, and stage 1), or already channels-last on the host
+/// (stage 2 and the refinement in inference).
+#[derive(Clone, Copy)]
+enum Sources<'a> {
+    Tensor(&'a Tensor),
+    ChannelsLast(&'a SourceFeatures),
 }
 
 /// One cascade stage's probability volume (planes, h, w), depth (h, w) and plane interval.
@@ -155,7 +184,7 @@ impl MsderNet {
         &self,
         reg: &CostRegularizer,
         f_ref: &Tensor,
-        f_src: &Tensor,
+        f_src: Sources,
         hyps: &Tensor,
         warps: &[ViewWarp],
         train: bool,
@@ -166,10 +195,20 @@ impl MsderNet {
         let (d, h, w) = hyps.dims3()?;
         let c = f_ref.dim(0)?;
         let logits = if train {
+            let Sources::Tensor(f_src) = f_src else {
+                candle_core::bail!("training needs the source features as a tensor");
+            };
             reg.forward(&variance_cost(f_ref, f_src, hyps, warps)?)?
         } else {
             let chunk = plane_chunk(d, c * h * w, 8 << 20);
-            let sources = timed(cost_part, || SourceFeatures::new(f_src))?;
+            let built;
+            let sources = match f_src {
+                Sources::Tensor(t) => {
+                    built = timed(cost_part, || SourceFeatures::new(t))?;
+                    &built
+                }
+                Sources::ChannelsLast(s) => s,
+            };
             let (mut sp, mut red) = (Vec::new(), Vec::new());
             let mut start = 0;
             while start < d {
@@ -236,24 +275,147 @@ impl MsderNet {
         cfg: &DepthConfig,
         train: bool,
     ) -> candle_core::Result<NetOutput> {
-        let (v, _, hh, ww) = batch.images.dims4()?;
-        if v < 2 || batch.cameras.len() != v {
-            candle_core::bail!("need a reference and at least one source view with cameras ({v} images, {} cameras)", batch.cameras.len());
+        let v = check_batch(batch)?;
+        if !train {
+            // Image by image (less memory than the whole batch at once), as a run that reuses views does it.
+            let views = (0..v)
+                .map(|i| Ok(Arc::new(self.view_features(&batch.images.get(i)?, cfg)?)))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            return self.forward_inference(batch, cfg, views);
         }
-        if hh % 8 != 0 || ww % 8 != 0 {
-            candle_core::bail!("image size {ww}x{hh} must be a multiple of 8 (pad first)");
-        }
-        let (f1, f2) = timed(Part::Features, || {
-            self.extract_features(&batch.images, train)
+        let (f1, f2) = timed(Part::Features, || self.features.forward(&batch.images))?;
+        let codes = timed(Part::CensusCodes, || census_codes(cfg, &batch.images))?;
+        let (f2_ref, f2_src) = (f2.get(0)?, f2.narrow(0, 1, v - 1)?);
+        self.cascade(
+            batch,
+            cfg,
+            (&f1, &f2_ref, Sources::Tensor(&f2_src)),
+            codes,
+            train,
+        )
+    }
+
+    /// One view's features (both FPN levels) and census codes (when a census part is on) for inference, from its
+    /// normalised, padded image (3, H, W): what a batch needs of each view, so a run can keep them for the next
+    /// batches that use the view.
+    pub fn view_features(
+        &self,
+        image: &Tensor,
+        cfg: &DepthConfig,
+    ) -> candle_core::Result<ViewFeatures> {
+        let (c, hh, ww) = image.dims3()?;
+        let (level1, level2) = timed(Part::Features, || {
+            let (a, b) = self.features.forward(&image.unsqueeze(0)?)?;
+            let (_, c1, h1, w1) = a.dims4()?;
+            let (_, c2, h2, w2) = b.dims4()?;
+            Ok::<_, candle_core::Error>((
+                ((c1, h1, w1), with_host_values(&a, |x| x.to_vec())?),
+                (
+                    (c2, h2, w2),
+                    Arc::new(with_host_values(&b, |x| channels_last(x, 1, c2, h2 * w2))?),
+                ),
+            ))
         })?;
+        let codes = timed(Part::CensusCodes, || {
+            census_on(cfg)
+                .then(|| {
+                    with_host_values(image, |host| {
+                        Arc::new(census::view_codes(
+                            &census::view_channels(host, 0, c, hh * ww),
+                            (hh, ww),
+                        ))
+                    })
+                })
+                .transpose()
+        })?;
+        Ok(ViewFeatures {
+            size: (hh, ww),
+            channels: c,
+            level1,
+            level2,
+            codes,
+        })
+    }
+
+    /// Inference from every view's `view_features` (reference first, in the batch's order).
+    pub fn forward_inference(
+        &self,
+        batch: &ViewBatch,
+        cfg: &DepthConfig,
+        views: Vec<Arc<ViewFeatures>>,
+    ) -> candle_core::Result<NetOutput> {
+        let v = check_batch(batch)?;
+        let (_, c, hh, ww) = batch.images.dims4()?;
+        if views.len() != v || views.iter().any(|f| f.size != (hh, ww) || f.channels != c) {
+            candle_core::bail!(
+                "features of {} views do not fit a batch of {v} at {ww}x{hh}",
+                views.len()
+            );
+        }
+        let dev = batch.images.device();
+        let same = |f: &Arc<ViewFeatures>| {
+            (f.level1.0, f.level2.0) == (views[0].level1.0, views[0].level2.0)
+        };
+        if !views.iter().all(same) {
+            candle_core::bail!("features of different shapes in one batch");
+        }
+        // Level 1 (small) stacked for every view; level 2 the reference's as a tensor and the sources'
+        // channels-last, as the stage-2 cost and the refinement read them (no stacked (V, C, H, W) copy).
+        let (f1, f2_ref) = timed(Part::Features, || {
+            let ((c1, h1, w1), first) = &views[0].level1;
+            let mut all = Vec::with_capacity(v * first.len());
+            for f in &views {
+                all.extend_from_slice(&f.level1.1);
+            }
+            let ((c2, h2, w2), reference) = &views[0].level2;
+            Ok::<_, candle_core::Error>((
+                Tensor::from_vec(all, (v, *c1, *h1, *w1), dev)?,
+                Tensor::from_vec(
+                    super::warp::planar(reference, *c2, h2 * w2),
+                    (*c2, *h2, *w2),
+                    dev,
+                )?,
+            ))
+        })?;
+        let sources2 =
+            SourceFeatures::from_views(views[1..].iter().map(|f| f.level2.1.clone()).collect());
+        let codes = match views
+            .iter()
+            .map(|f| f.codes.clone())
+            .collect::<Option<Vec<_>>>()
+        {
+            Some(codes) if census_on(cfg) => {
+                Some(census::CensusCodes::from_views(codes, c, (hh, ww)))
+            }
+            _ => None,
+        };
+        // The maps are copied now: what no cache holds goes before the stages.
+        drop(views);
+        self.cascade(
+            batch,
+            cfg,
+            (&f1, &f2_ref, Sources::ChannelsLast(&sources2)),
+            codes,
+            false,
+        )
+    }
+
+    /// The cascade and the refinement from both FPN levels of every view (V, C, h, w) and the census codes.
+    fn cascade(
+        &self,
+        batch: &ViewBatch,
+        cfg: &DepthConfig,
+        (f1, f2_ref, f2_src): (&Tensor, &Tensor, Sources),
+        codes: Option<census::CensusCodes>,
+        train: bool,
+    ) -> candle_core::Result<NetOutput> {
+        let (_, _, hh, ww) = batch.images.dims4()?;
         let warps: Vec<ViewWarp> = batch.cameras[1..]
             .iter()
             .map(|c| ViewWarp::new(&batch.cameras[0], c))
             .collect();
-        let codes = timed(Part::CensusCodes, || census_codes(cfg, &batch.images))?;
-        let s1 = self.stage1(batch, cfg, &f1, codes.as_ref(), &warps, train)?;
-        let (f2_ref, f2_src) = (f2.get(0)?, f2.narrow(0, 1, v - 1)?);
-        let s2 = self.stage2(batch, cfg, (&f2_ref, &f2_src), codes, &warps, &s1, train)?;
+        let s1 = self.stage1(batch, cfg, f1, codes.as_ref(), &warps, train)?;
+        let s2 = self.stage2(batch, cfg, (f2_ref, f2_src), codes, &warps, &s1, train)?;
         // Gauss-Newton refinement on the full-resolution features, then the two stages' confidence.
         let params = GnParams {
             eps: cfg.gn_eps as f32,
@@ -265,8 +427,8 @@ impl MsderNet {
         let refined = timed(Part::Refinement, || {
             refine(
                 &s2.depth,
-                &f2_ref,
-                &f2_src,
+                f2_ref,
+                f2_src,
                 &warps,
                 cfg.gn_steps,
                 params,
@@ -328,7 +490,7 @@ impl MsderNet {
         let (prob, depth) = self.stage(
             &self.reg1,
             &f1.get(0)?,
-            &f1.narrow(0, 1, v - 1)?,
+            Sources::Tensor(&f1.narrow(0, 1, v - 1)?),
             &hyps1,
             &warps1,
             train,
@@ -351,7 +513,7 @@ impl MsderNet {
         &self,
         batch: &ViewBatch,
         cfg: &DepthConfig,
-        (f2_ref, f2_src): (&Tensor, &Tensor),
+        (f2_ref, f2_src): (&Tensor, Sources),
         codes: Option<census::CensusCodes>,
         warps: &[ViewWarp],
         s1: &StageOutput,
@@ -413,41 +575,27 @@ impl MsderNet {
             inverse_step,
         })
     }
+}
 
-    /// Both FPN levels of every view: the whole batch at once when training, else image by image (less memory).
-    fn extract_features(
-        &self,
-        images: &Tensor,
-        train: bool,
-    ) -> candle_core::Result<(Tensor, Tensor)> {
-        if train {
-            return self.features.forward(images);
-        }
-        // Each view's maps are appended to one buffer per level as they come (a `Tensor::cat` at the end would
-        // hold every view's maps twice: 0.3 GB more at 1600x1200).
-        let v = images.dim(0)?;
-        let (mut l1, mut l2) = (Vec::new(), Vec::new());
-        let mut shapes = None;
-        for i in 0..v {
-            let (a, b) = self.features.forward(&images.narrow(0, i, 1)?)?;
-            let (sa, sb) = (a.dims4()?, b.dims4()?);
-            if i == 0 {
-                l1.reserve_exact(v * a.elem_count());
-                l2.reserve_exact(v * b.elem_count());
-                shapes = Some((sa, sb));
-            }
-            with_host_values(&a, |x| l1.extend_from_slice(x))?;
-            with_host_values(&b, |x| l2.extend_from_slice(x))?;
-        }
-        let Some(((_, c1, h1, w1), (_, c2, h2, w2))) = shapes else {
-            candle_core::bail!("no views to extract features from");
-        };
-        let dev = images.device();
-        Ok((
-            Tensor::from_vec(l1, (v, c1, h1, w1), dev)?,
-            Tensor::from_vec(l2, (v, c2, h2, w2), dev)?,
-        ))
+/// The number of views of a batch the forward pass can run: a reference and at least one source, each with a
+/// camera, at a size that is a multiple of 8.
+fn check_batch(batch: &ViewBatch) -> candle_core::Result<usize> {
+    let (v, _, hh, ww) = batch.images.dims4()?;
+    if v < 2 || batch.cameras.len() != v {
+        candle_core::bail!(
+            "need a reference and at least one source view with cameras ({v} images, {} cameras)",
+            batch.cameras.len()
+        );
     }
+    if hh % 8 != 0 || ww % 8 != 0 {
+        candle_core::bail!("image size {ww}x{hh} must be a multiple of 8 (pad first)");
+    }
+    Ok(v)
+}
+
+/// Whether any of the three census parts is on (they share the codes).
+fn census_on(cfg: &DepthConfig) -> bool {
+    cfg.census_weight > 0.0 || cfg.census_weight_stage2 > 0.0 || cfg.edge_tolerance > 0.0
 }
 
 /// The census codes of every view at full resolution, when any of the three census parts is on.
@@ -455,7 +603,7 @@ fn census_codes(
     cfg: &DepthConfig,
     images: &Tensor,
 ) -> candle_core::Result<Option<census::CensusCodes>> {
-    if !(cfg.census_weight > 0.0 || cfg.census_weight_stage2 > 0.0 || cfg.edge_tolerance > 0.0) {
+    if !census_on(cfg) {
         return Ok(None);
     }
     let (v, c, hh, ww) = images.dims4()?;
@@ -508,7 +656,7 @@ fn stage2_planes(
 fn refine(
     depth2: &Tensor,
     f_ref: &Tensor,
-    f_src: &Tensor,
+    f_src: Sources,
     warps: &[ViewWarp],
     steps: usize,
     params: GnParams,
@@ -516,6 +664,9 @@ fn refine(
 ) -> candle_core::Result<Tensor> {
     let mut refined = depth2.clone();
     if train {
+        let Sources::Tensor(f_src) = f_src else {
+            candle_core::bail!("training needs the source features as a tensor");
+        };
         for _ in 0..steps {
             refined = gauss_newton_step_tensor(&refined, f_ref, f_src, warps, params)?;
         }
@@ -523,13 +674,27 @@ fn refine(
         let (hh, ww) = depth2.dims2()?;
         let c2 = f_ref.dim(0)?;
         let mut d = refined.flatten_all()?.to_vec1::<f32>()?;
+        let built;
+        let sources = match f_src {
+            Sources::Tensor(t) => {
+                built = SourceFeatures::new(t)?;
+                &built
+            }
+            Sources::ChannelsLast(s) => s,
+        };
         with_host_values(f_ref, |fr| {
-            with_host_values(f_src, |fs| {
-                for _ in 0..steps {
-                    d = gauss_newton_step(&d, fr, fs, warps, (c2, hh, ww), params).0;
-                }
-            })
-        })??;
+            for _ in 0..steps {
+                d = gauss_newton_step_channels_last(
+                    &d,
+                    fr,
+                    &sources.channels_last(),
+                    warps,
+                    (c2, hh, ww),
+                    params,
+                )
+                .0;
+            }
+        })?;
         refined = Tensor::from_vec(d, (hh, ww), depth2.device())?;
     }
     Ok(refined)

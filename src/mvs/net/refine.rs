@@ -8,7 +8,7 @@
 
 use super::warp::sample_at;
 use crate::camera::ViewWarp;
-use crate::sampling::{bilinear_taps, sample};
+use crate::sampling::bilinear_taps;
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
@@ -52,7 +52,7 @@ fn residual_energy(
     y: usize,
     used: &[bool],
     f_ref: &[f32],
-    f_src: &[f32],
+    f_src: &[&[f32]],
     warps: &[ViewWarp],
     c: usize,
     h: usize,
@@ -70,13 +70,19 @@ fn residual_energy(
             return None;
         }
         let taps = bilinear_taps(u, v, h, w);
+        let source = f_src[k];
         for ch in 0..c {
-            let r = sample(&f_src[(k * c + ch) * hw..(k * c + ch + 1) * hw], &taps)
-                - f_ref[ch * hw + p];
+            let r = sample_channel(source, c, ch, &taps) - f_ref[ch * hw + p];
             e += (r as f64) * (r as f64);
         }
     }
     Some(e)
+}
+
+/// `sampling::sample` of channel `ch` of channels-last features (H, W, C): the same taps, products and order.
+#[inline(always)]
+fn sample_channel(hwc: &[f32], c: usize, ch: usize, taps: &[(usize, f32); 4]) -> f32 {
+    taps.iter().map(|&(i, w)| hwc[i * c + ch] * w).sum()
 }
 
 /// One fused Gauss-Newton step over a whole depth map (H, W) with features f_ref (C, H, W) and f_src (S, C, H, W).
@@ -88,7 +94,26 @@ pub fn gauss_newton_step(
     (c, h, w): (usize, usize, usize),
     params: GnParams,
 ) -> (Vec<f32>, GnStats) {
+    let hwc = super::warp::channels_last(f_src, warps.len(), c, h * w);
+    let sources: Vec<&[f32]> = hwc.chunks(h * w * c).collect();
+    gauss_newton_step_channels_last(depth, f_ref, &sources, warps, (c, h, w), params)
+}
+
+/// `gauss_newton_step` with each source channels-last (H, W, C), as the variance cost reads them: a tap's
+/// channels share a cache line. The same arithmetic in the same order, so the same depths.
+pub fn gauss_newton_step_channels_last(
+    depth: &[f32],
+    f_ref: &[f32],
+    f_src: &[&[f32]],
+    warps: &[ViewWarp],
+    (c, h, w): (usize, usize, usize),
+    params: GnParams,
+) -> (Vec<f32>, GnStats) {
     let hw = h * w;
+    assert!(
+        f_src.len() == warps.len() && f_src.iter().all(|f| f.len() == hw * c),
+        "Gauss-Newton: source features"
+    );
     let rows: Vec<(Vec<f32>, usize, usize)> = (0..h)
         .into_par_iter()
         .map(|y| {
@@ -121,11 +146,12 @@ pub fn gauss_newton_step(
                         bilinear_taps(u, v + 1.0, h, w),
                         bilinear_taps(u, v - 1.0, h, w),
                     );
+                    let source = f_src[k];
+                    let at = |ch: usize, taps| sample_channel(source, c, ch, taps);
                     for ch in 0..c {
-                        let plane = &f_src[(k * c + ch) * hw..(k * c + ch + 1) * hw];
-                        let r = (sample(plane, &t0) - f_ref[ch * hw + p]) as f64;
-                        let gu = 0.5 * (sample(plane, &tup) - sample(plane, &tum)) as f64;
-                        let gv = 0.5 * (sample(plane, &tvp) - sample(plane, &tvm)) as f64;
+                        let r = (at(ch, &t0) - f_ref[ch * hw + p]) as f64;
+                        let gu = 0.5 * (at(ch, &tup) - at(ch, &tum)) as f64;
+                        let gv = 0.5 * (at(ch, &tvp) - at(ch, &tvm)) as f64;
                         let j = gu * du + gv * dv;
                         a_sum += j * r;
                         b_sum += j * j;
@@ -252,7 +278,13 @@ pub fn gauss_newton_step_tensor(
     let d1_host = d1.detach().flatten_all()?.to_vec1::<f32>()?;
     let e0_host = e0.detach().flatten_all()?.to_vec1::<f32>()?;
     let f_ref_host = f_ref.detach().flatten_all()?.to_vec1::<f32>()?;
-    let f_src_host = f_src.detach().flatten_all()?.to_vec1::<f32>()?;
+    let f_src_hwc = super::warp::channels_last(
+        &f_src.detach().flatten_all()?.to_vec1::<f32>()?,
+        warps.len(),
+        c,
+        hw,
+    );
+    let f_src_host: Vec<&[f32]> = f_src_hwc.chunks(hw * c).collect();
     let masks: Vec<Vec<f32>> = per_source
         .iter()
         .map(|(_, m, _)| m.flatten_all()?.to_vec1::<f32>())
@@ -284,4 +316,38 @@ pub fn gauss_newton_step_tensor(
         .collect();
     let accept = Tensor::from_vec(accept, (1, hw), dev)?;
     accept.where_cond(&d1, &d)?.reshape((h, w))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sampling::sample;
+    use rand::{Rng, SeedableRng};
+
+    /// The channels-last sample is the planar one bit for bit (the refinement read (C, H, W) planes before), at
+    /// random points inside, across the borders and outside, at an odd size.
+    #[test]
+    fn channels_last_samples_are_the_planar_ones() {
+        let (c, h, w) = (5, 7, 11);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let planar: Vec<f32> = (0..c * h * w)
+            .map(|_| rng.random_range(-2.0..2.0))
+            .collect();
+        let hwc = super::super::warp::channels_last(&planar, 1, c, h * w);
+        for _ in 0..2000 {
+            let (u, v) = (
+                rng.random_range(-2.0..w as f64 + 1.0),
+                rng.random_range(-2.0..h as f64 + 1.0),
+            );
+            let taps = bilinear_taps(u, v, h, w);
+            for ch in 0..c {
+                let want = sample(&planar[ch * h * w..(ch + 1) * h * w], &taps);
+                assert_eq!(
+                    sample_channel(&hwc, c, ch, &taps).to_bits(),
+                    want.to_bits(),
+                    "({u}, {v}) channel {ch}"
+                );
+            }
+        }
+    }
 }

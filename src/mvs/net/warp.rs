@@ -8,6 +8,7 @@ use crate::camera::ViewWarp;
 use crate::sampling::{bilinear_taps, sample, sample_grad};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
+use std::sync::Arc;
 
 fn slice_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
     let data = s.as_slice::<f32>()?;
@@ -199,6 +200,18 @@ pub fn channels_last(fs: &[f32], s: usize, c: usize, hw: usize) -> Vec<f32> {
     out
 }
 
+/// The inverse of `channels_last` for one view: (H, W, C) -> (C, H, W).
+pub fn planar(hwc: &[f32], c: usize, hw: usize) -> Vec<f32> {
+    assert_eq!(hwc.len(), c * hw, "features: size");
+    let mut out = vec![0f32; c * hw];
+    out.par_chunks_mut(hw).enumerate().for_each(|(ch, plane)| {
+        for (p, o) in plane.iter_mut().enumerate() {
+            *o = hwc[p * c + ch];
+        }
+    });
+    out
+}
+
 /// The variance cost on the host: reference (C, H, W), channels-last sources (S, H, W, C), hypotheses (D, H, W)
 /// -> (D, C, H, W). One task per (plane, row), so that a chunk of one plane still uses every core. The
 /// network's channel counts get kernels whose per-pixel accumulators live in registers.
@@ -209,8 +222,28 @@ pub fn variance_host(
     warps: &[ViewWarp],
     (c, h, w, d): (usize, usize, usize, usize),
 ) -> Vec<f32> {
+    assert_eq!(
+        fs_hwc.len(),
+        warps.len() * h * w * c,
+        "variance cost: sources"
+    );
+    let sources: Vec<&[f32]> = fs_hwc.chunks(h * w * c).collect();
+    variance_host_views(fr, &sources, hyp, warps, (c, h, w, d))
+}
+
+/// `variance_host` with each source's channels-last features (H, W, C) on its own.
+pub fn variance_host_views(
+    fr: &[f32],
+    fs_hwc: &[&[f32]],
+    hyp: &[f32],
+    warps: &[ViewWarp],
+    (c, h, w, d): (usize, usize, usize, usize),
+) -> Vec<f32> {
     let hw = h * w;
-    assert_eq!(fs_hwc.len(), warps.len() * hw * c, "variance cost: sources");
+    assert!(
+        fs_hwc.len() == warps.len() && fs_hwc.iter().all(|f| f.len() == hw * c),
+        "variance cost: sources"
+    );
     assert_eq!(hyp.len(), d * hw, "variance cost: hypotheses");
     assert!(
         c <= MAX_COST_CHANNELS,
@@ -256,7 +289,7 @@ pub const MAX_COST_CHANNELS: usize = 64;
 
 type VarianceArgs<'a> = (
     &'a [f32],
-    &'a [f32],
+    &'a [&'a [f32]],
     &'a [f32],
     &'a [ViewWarp],
     (usize, usize),
@@ -291,7 +324,7 @@ fn variance_row<const N: usize>(
             // `sampling::sample` adds them.
             let mut f = [0f32; N];
             for (idx, wt) in bilinear_taps(u, v, h, w) {
-                let tap = &fs_hwc[(k * hw + idx) * c..(k * hw + idx + 1) * c];
+                let tap = &fs_hwc[k][idx * c..(idx + 1) * c];
                 for ch in 0..c {
                     f[ch] += tap[ch] * wt;
                 }
@@ -311,18 +344,34 @@ fn variance_row<const N: usize>(
     }
 }
 
-/// Source features made channels-last once per stage, for the plane chunks of inference.
+/// Source features channels-last (H, W, C), one buffer per source, for the plane chunks of inference: made once
+/// per stage from a tensor, or shared with the per-view maps a run keeps (no copy).
 pub struct SourceFeatures {
-    hwc: Vec<f32>,
+    hwc: Vec<Arc<Vec<f32>>>,
 }
 
 impl SourceFeatures {
     /// From source features (S, C, H, W).
     pub fn new(sources: &Tensor) -> candle_core::Result<Self> {
         let (s, c, h, w) = sources.dims4()?;
-        Ok(SourceFeatures {
-            hwc: super::with_host_values(sources, |fs| channels_last(fs, s, c, h * w))?,
-        })
+        let hw = h * w;
+        let hwc = super::with_host_values(sources, |fs| {
+            fs.chunks(c * hw)
+                .take(s)
+                .map(|f| Arc::new(channels_last(f, 1, c, hw)))
+                .collect()
+        })?;
+        Ok(SourceFeatures { hwc })
+    }
+
+    /// From each source's channels-last features (H, W, C).
+    pub fn from_views(views: Vec<Arc<Vec<f32>>>) -> Self {
+        SourceFeatures { hwc: views }
+    }
+
+    /// Each source's features (H, W, C), row-major.
+    pub fn channels_last(&self) -> Vec<&[f32]> {
+        self.hwc.iter().map(|f| &f[..]).collect()
     }
 }
 
@@ -336,7 +385,10 @@ pub fn variance_cost_inference(
     let dev = reference.device().clone();
     let (c, h, w) = reference.dims3()?;
     let (d, h2, w2) = hypotheses.dims3()?;
-    if (h2, w2) != (h, w) || sources.hwc.len() != warps.len() * h * w * c {
+    if (h2, w2) != (h, w)
+        || sources.hwc.len() != warps.len()
+        || sources.hwc.iter().any(|f| f.len() != h * w * c)
+    {
         candle_core::bail!(
             "variance cost: reference {:?}, hypotheses {:?} and {} sources disagree",
             reference.dims(),
@@ -346,7 +398,7 @@ pub fn variance_cost_inference(
     }
     let out = super::with_host_values(reference, |fr| {
         super::with_host_values(hypotheses, |hyp| {
-            variance_host(fr, &sources.hwc, hyp, warps, (c, h, w, d))
+            variance_host_views(fr, &sources.channels_last(), hyp, warps, (c, h, w, d))
         })
     })??;
     Tensor::from_vec(out, (d, c, h, w), &dev)
