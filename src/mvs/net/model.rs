@@ -152,6 +152,15 @@ pub fn image_tensor(img: &image::RgbImage, device: &Device) -> candle_core::Resu
     Tensor::from_vec(data, (3, h, w), device)
 }
 
+/// Floats of cost volume the regulariser takes at once (its activations are a few times that).
+const REGULARISER_CHUNK_FLOATS: usize = 8 << 20;
+
+/// Floats of cost volume one variance pass makes (rounded down to whole regulariser chunks): 256 MB, four of
+/// stage 2's planes at 1600x1200. Measured there (`msder bench infer`, dtu_scan65, 5 views): the stage-2 cost
+/// took 1.3-1.5 s instead of 2.7 s (one plane per pass), the stage-1 cost 0.67-0.73 s instead of 0.83-0.85, for
+/// a peak of 1.42 GB instead of 1.19; 128 MB gained less (1.5-2.0 s).
+const COST_CHUNK_FLOATS: usize = 64 << 20;
+
 /// Planes per chunk so that a chunk of the cost volume holds about `budget` floats (inference only).
 fn plane_chunk(planes: usize, per_plane: usize, budget: usize) -> usize {
     (budget / per_plane.max(1)).clamp(1, planes)
@@ -200,7 +209,11 @@ impl MsderNet {
             };
             reg.forward(&variance_cost(f_ref, f_src, hyps, warps)?)?
         } else {
-            let chunk = plane_chunk(d, c * h * w, 8 << 20);
+            // The cost is made several regulariser chunks at a time: one pass over a pixel's planes finds their
+            // source taps in cache (they are a pixel or so apart), where a pass per plane fetched them again.
+            let reg_chunk = plane_chunk(d, c * h * w, REGULARISER_CHUNK_FLOATS);
+            let chunk =
+                (plane_chunk(d, c * h * w, COST_CHUNK_FLOATS) / reg_chunk).max(1) * reg_chunk;
             let built;
             let sources = match f_src {
                 Sources::Tensor(t) => {
@@ -216,9 +229,19 @@ impl MsderNet {
                 let cost = timed(cost_part, || {
                     variance_cost_inference(f_ref, &sources, &hyps.narrow(0, start, n)?, warps)
                 })?;
-                let (s, r) = timed(reg_part, || reg.planes_forward(&cost))?;
-                sp.push(s);
-                red.push(r);
+                let mut k = 0;
+                while k < n {
+                    let m = reg_chunk.min(n - k);
+                    let part = if m == n {
+                        cost.clone()
+                    } else {
+                        cost.narrow(0, k, m)?
+                    };
+                    let (s, r) = timed(reg_part, || reg.planes_forward(&part))?;
+                    sp.push(s);
+                    red.push(r);
+                    k += m;
+                }
                 start += n;
             }
             timed(reg_part, || {

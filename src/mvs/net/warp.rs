@@ -295,7 +295,7 @@ type VarianceArgs<'a> = (
     (usize, usize),
 );
 
-/// Row `t % h` of plane `t / h` of the variance cost, `c` <= N channels.
+/// Row `t / d` of plane `t % d` of the variance cost (d planes), `c` <= N channels.
 #[inline(always)]
 fn variance_row<const N: usize>(
     c: usize,
@@ -305,7 +305,9 @@ fn variance_row<const N: usize>(
 ) {
     let hw = h * w;
     let n = (warps.len() + 1) as f32;
-    let (plane, y) = (t / h, t % h);
+    // Row-major over (row, plane): a row's planes one after the other, while its source taps are in cache.
+    let d = hyp.len() / hw;
+    let (y, plane) = (t / d, t % d);
     for x in 0..w {
         let p = y * w + x;
         let z = hyp[plane * hw + p] as f64;
