@@ -227,7 +227,7 @@ impl MsderNet {
             while start < d {
                 let n = chunk.min(d - start);
                 let cost = timed(cost_part, || {
-                    variance_cost_inference(f_ref, &sources, &hyps.narrow(0, start, n)?, warps)
+                    variance_cost_inference(f_ref, sources, &hyps.narrow(0, start, n)?, warps)
                 })?;
                 let mut k = 0;
                 while k < n {
