@@ -12,6 +12,7 @@ use crate::profile::{timed, Part};
 use crate::scene::Scene;
 use candle_core::{Device, Tensor};
 use std::path::{Path, PathBuf};
+use rayon::prelude::*;
 use std::sync::Arc;
 
 /// Size a view is processed at: its own size, scaled down so the longer side is at most `max_dim` (0 = no limit).
@@ -79,41 +80,51 @@ fn prepare_batch_with(
         .collect();
     let pw = sizes.iter().map(|s| s.0).max().unwrap_or(8).div_ceil(8) * 8;
     let ph = sizes.iter().map(|s| s.1).max().unwrap_or(8).div_ceil(8) * 8;
-    let mut tensors = Vec::with_capacity(views.len());
     let mut cached = Vec::with_capacity(views.len());
     let mut cams: Vec<Camera> = Vec::with_capacity(views.len());
+    let mut tensors: Vec<Option<Tensor>> = Vec::with_capacity(views.len());
     for (&v, &(w, h)) in views.iter().zip(&sizes) {
-        let view = &scene.views[v];
-        let mut cam = view.camera.scaled(w, h);
+        let mut cam = scene.views[v].camera.scaled(w, h);
         cam.width = pw;
         cam.height = ph;
         cams.push(cam);
-        if let Some((t, f)) = cache.get(v, ((w, h), (pw, ph))) {
-            tensors.push(t);
-            cached.push(Some(f));
-            continue;
-        }
-        let img = scene.load_image(v)?;
-        if (img.width(), img.height()) != (view.camera.width, view.camera.height) {
-            return Err(Error::format(
-                &view.image_path,
-                "image size changed since the scene was loaded",
-            ));
-        }
-        let img = if (w, h) != (img.width(), img.height()) {
-            image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle)
-        } else {
-            img
-        };
-        let t = image_tensor(&img, device).map_err(|e| Error::Other(e.to_string()))?;
-        // Zero padding (the normalised mean) at the right and bottom keeps the intrinsics unchanged.
-        let t = t
-            .pad_with_zeros(2, 0, (pw - w) as usize)
-            .and_then(|t| t.pad_with_zeros(1, 0, (ph - h) as usize))
-            .map_err(|e| Error::Other(e.to_string()))?;
-        tensors.push(t);
-        cached.push(None);
+        let hit = cache.get(v, ((w, h), (pw, ph)));
+        tensors.push(hit.as_ref().map(|(t, _)| t.clone()));
+        cached.push(hit.map(|(_, f)| f));
     }
+    // The views not kept are decoded side by side (one image's decoding is serial).
+    let decoded: Vec<(usize, Tensor)> = (0..views.len())
+        .filter(|&i| tensors[i].is_none())
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .map(|i| {
+            let (v, (w, h)) = (views[i], sizes[i]);
+            let view = &scene.views[v];
+            let img = scene.load_image(v)?;
+            if (img.width(), img.height()) != (view.camera.width, view.camera.height) {
+                return Err(Error::format(
+                    &view.image_path,
+                    "image size changed since the scene was loaded",
+                ));
+            }
+            let img = if (w, h) != (img.width(), img.height()) {
+                image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle)
+            } else {
+                img
+            };
+            let t = image_tensor(&img, device).map_err(|e| Error::Other(e.to_string()))?;
+            // Zero padding (the normalised mean) at the right and bottom keeps the intrinsics unchanged.
+            let t = t
+                .pad_with_zeros(2, 0, (pw - w) as usize)
+                .and_then(|t| t.pad_with_zeros(1, 0, (ph - h) as usize))
+                .map_err(|e| Error::Other(e.to_string()))?;
+            Ok((i, t))
+        })
+        .collect::<Result<_>>()?;
+    for (i, t) in decoded {
+        tensors[i] = Some(t);
+    }
+    let tensors: Vec<Tensor> = tensors.into_iter().flatten().collect();
     let images = Tensor::stack(&tensors, 0).map_err(|e| Error::Other(e.to_string()))?;
     Ok((
         ViewBatch {
