@@ -312,13 +312,7 @@ pub fn reconstruct(
     } else {
         range.clone()
     };
-    let sources_of = |v: usize| -> Vec<usize> {
-        pairs
-            .iter()
-            .find(|p| p.reference == v)
-            .map(|p| p.sources.iter().map(|s| s.0).collect())
-            .unwrap_or_default()
-    };
+    let sources_of = |v: usize| crate::scene::source_views(&pairs, v);
     let to_infer: Vec<usize> = infer_range
         .clone()
         .filter(|&v| opts.force || !view_done(&opts.out, v, &stamp))

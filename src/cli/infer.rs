@@ -131,13 +131,7 @@ pub fn run(args: InferArgs) -> Result<()> {
     let net = weights.network(&device)?;
     let bar = progress_bar(range.len() as u64, "infer");
     let start = std::time::Instant::now();
-    let sources_of = |v: usize| -> Vec<usize> {
-        pairs
-            .iter()
-            .find(|p| p.reference == v)
-            .map(|p| p.sources.iter().map(|s| s.0).collect())
-            .unwrap_or_default()
-    };
+    let sources_of = |v: usize| msder::scene::source_views(&pairs, v);
     let mut cache = ViewCache::new(
         cfg.depth.view_cache_mb,
         range

@@ -11,8 +11,8 @@ use crate::io::{write_pfm, FloatImage};
 use crate::profile::{timed, Part};
 use crate::scene::Scene;
 use candle_core::{Device, Tensor};
-use std::path::{Path, PathBuf};
 use rayon::prelude::*;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// Size a view is processed at: its own size, scaled down so the longer side is at most `max_dim` (0 = no limit).
@@ -376,15 +376,24 @@ fn write_view_files(out: &Path, scene: &Scene, r: &ViewDepth) -> Result<()> {
     let p = run_paths(out, r.view);
     let depth = FloatImage::from_vec(r.width, r.height, r.depth.clone());
     let conf = FloatImage::from_vec(r.width, r.height, r.confidence.clone());
-    write_pfm(&p.stage1, &r.stage1)?;
     let (lo, hi) = scene.views[r.view]
         .depth_range
         .as_ref()
         .map(|d| (d.min, d.max))
         .unwrap_or((0.0, 1.0));
-    write_preview(&p.depth_preview, &depth, lo, hi, ColorMap::Turbo)?;
-    write_preview(&p.confidence_preview, &conf, 0.0, 1.0, ColorMap::Viridis)?;
-    write_pfm(&p.confidence, &conf)?;
+    // Two at a time (a PNG's encoding is serial); each file is written atomically.
+    let (a, b) = rayon::join(
+        || {
+            write_pfm(&p.stage1, &r.stage1)?;
+            write_preview(&p.depth_preview, &depth, lo, hi, ColorMap::Turbo)
+        },
+        || {
+            write_preview(&p.confidence_preview, &conf, 0.0, 1.0, ColorMap::Viridis)?;
+            write_pfm(&p.confidence, &conf)
+        },
+    );
+    a?;
+    b?;
     // The depth map last: its presence marks the view as done.
     write_pfm(&p.depth, &depth)
 }

@@ -57,6 +57,15 @@ pub struct ViewPairs {
     pub sources: Vec<(usize, f64)>,
 }
 
+/// Every source view of `r` in `pairs`, best first (none when `r` has no entry).
+pub fn source_views(pairs: &[ViewPairs], r: usize) -> Vec<usize> {
+    pairs
+        .iter()
+        .find(|p| p.reference == r)
+        .map(|p| p.sources.iter().map(|s| s.0).collect())
+        .unwrap_or_default()
+}
+
 /// The best `count` sources of view `r` in `pairs` that are other views of a scene of `n` views (none when `r` has no
 /// entry).
 pub fn best_sources(pairs: &[ViewPairs], r: usize, n: usize, count: usize) -> Vec<usize> {

@@ -6,7 +6,7 @@ use super::aggregate::{semi_global_logits_tensor, Aggregation};
 use super::census;
 use super::features::FeatureNet;
 use super::refine::{gauss_newton_step_channels_last, gauss_newton_step_tensor, GnParams};
-use super::regress::{confidence, expected_depth, probabilities};
+use super::regress::{confidence, expected_depth, probabilities, probabilities_and_depth_host};
 use super::regularize::CostRegularizer;
 use super::upsample::upsample4;
 use super::warp::{channels_last, variance_cost, variance_cost_inference, SourceFeatures};
@@ -259,9 +259,19 @@ impl MsderNet {
             None => logits,
         };
         timed(Part::Regression, || {
-            let prob = probabilities(&logits)?;
-            let depth = expected_depth(&prob, hyps)?;
-            Ok((prob, depth))
+            if train {
+                let prob = probabilities(&logits)?;
+                let depth = expected_depth(&prob, hyps)?;
+                return Ok((prob, depth));
+            }
+            let (prob, depth) = with_host_values(&logits, |l| {
+                with_host_values(hyps, |hy| probabilities_and_depth_host(l, hy, d))
+            })??;
+            let dev = logits.device();
+            Ok((
+                Tensor::from_vec(prob, (d, h, w), dev)?,
+                Tensor::from_vec(depth, (h, w), dev)?,
+            ))
         })
     }
 
@@ -402,15 +412,19 @@ impl MsderNet {
         })?;
         let sources2 =
             SourceFeatures::from_views(views[1..].iter().map(|f| f.level2.1.clone()).collect());
-        let codes = match views
-            .iter()
-            .map(|f| f.codes.clone())
-            .collect::<Option<Vec<_>>>()
-        {
-            Some(codes) if census_on(cfg) => {
-                Some(census::CensusCodes::from_views(codes, c, (hh, ww)))
-            }
-            _ => None,
+        let codes = if census_on(cfg) {
+            let Some(codes) = views
+                .iter()
+                .map(|f| f.codes.clone())
+                .collect::<Option<Vec<_>>>()
+            else {
+                candle_core::bail!(
+                    "the census parts are on, but a view's features have no census codes"
+                );
+            };
+            Some(census::CensusCodes::from_views(codes, c, (hh, ww)))
+        } else {
+            None
         };
         // The maps are copied now: what no cache holds goes before the stages.
         drop(views);

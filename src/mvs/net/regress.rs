@@ -14,6 +14,72 @@ pub fn expected_depth(prob: &Tensor, hypotheses: &Tensor) -> Result<Tensor> {
     prob.mul(hypotheses)?.sum(0)
 }
 
+/// `probabilities` and `expected_depth` on the host for inference (no gradient), spread over threads in blocks
+/// of pixels: logits and hypotheses (D, n) -> probabilities (D, n) and depth (n). candle's ops run on one thread;
+/// this does their arithmetic in their order (max over the planes, exp of the difference, a sum from 0 in plane
+/// order, a division; then the products summed from 0 in plane order), so the results are the same bits.
+pub fn probabilities_and_depth_host(
+    logits: &[f32],
+    hyps: &[f32],
+    d: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    assert!(
+        d > 0 && logits.len().is_multiple_of(d) && hyps.len() == logits.len(),
+        "regression: shapes"
+    );
+    let n = logits.len() / d;
+    const BLOCK: usize = 2048;
+    let mut prob = vec![0f32; d * n];
+    let mut depth = vec![0f32; n];
+    let prob_ptr = super::conv::SharedMut(prob.as_mut_ptr());
+    depth
+        .par_chunks_mut(BLOCK)
+        .enumerate()
+        .for_each(|(b, out)| {
+            let p0 = b * BLOCK;
+            let m = out.len();
+            // SAFETY: block b alone writes columns p0..p0 + m of every plane.
+            let plane = |k: usize| unsafe {
+                std::slice::from_raw_parts_mut(prob_ptr.get().add(k * n + p0), m)
+            };
+            let mut max = logits[p0..p0 + m].to_vec();
+            for k in 1..d {
+                for (mx, &l) in max.iter_mut().zip(&logits[k * n + p0..k * n + p0 + m]) {
+                    if l > *mx {
+                        *mx = l;
+                    }
+                }
+            }
+            let mut sum = vec![0f32; m];
+            for k in 0..d {
+                let row = plane(k);
+                for (((o, &l), &mx), s) in row
+                    .iter_mut()
+                    .zip(&logits[k * n + p0..])
+                    .zip(&max)
+                    .zip(sum.iter_mut())
+                {
+                    *o = (l - mx).exp();
+                    *s += *o;
+                }
+            }
+            out.iter_mut().for_each(|v| *v = 0.0);
+            for k in 0..d {
+                let row = plane(k);
+                for (((o, &s), &hy), dep) in row
+                    .iter_mut()
+                    .zip(&sum)
+                    .zip(&hyps[k * n + p0..])
+                    .zip(out.iter_mut())
+                {
+                    *o /= s;
+                    *dep += *o * hy;
+                }
+            }
+        });
+    (prob, depth)
+}
+
 /// Confidence = probability mass of the 4 planes around the expected plane index (as MVSNet), per pixel.
 /// `prob` is (D, h*w) flattened on the host.
 pub fn confidence(prob: &[f32], planes: usize, pixels: usize) -> Vec<f32> {
@@ -34,6 +100,45 @@ pub fn confidence(prob: &[f32], planes: usize, pixels: usize) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The host regression is candle's softmax and expected depth bit for bit (planes 8 and 48, a pixel count that
+    /// is not a multiple of the block, logits far apart, equal maxima).
+    #[test]
+    fn host_regression_is_candles_bit_for_bit() {
+        use candle_core::{Device, Tensor};
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for (d, n) in [(8, 5000), (48, 2049), (1, 7)] {
+            let mut logits: Vec<f32> = (0..d * n).map(|_| rng.random_range(-30.0..30.0)).collect();
+            // Ties at the maximum.
+            if d > 1 {
+                logits[n + 3] = logits[3].max(logits[n + 3]);
+                logits[3] = logits[n + 3];
+            }
+            let hyps: Vec<f32> = (0..d * n).map(|_| rng.random_range(400.0..900.0)).collect();
+            let lt = Tensor::from_vec(logits.clone(), (d, 1, n), &Device::Cpu).unwrap();
+            let ht = Tensor::from_vec(hyps.clone(), (d, 1, n), &Device::Cpu).unwrap();
+            let prob = probabilities(&lt).unwrap();
+            let depth = expected_depth(&prob, &ht).unwrap();
+            let want_p = prob.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let want_d = depth.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let (got_p, got_d) = probabilities_and_depth_host(&logits, &hyps, d);
+            assert!(
+                got_p
+                    .iter()
+                    .zip(&want_p)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "probabilities, d = {d}"
+            );
+            assert!(
+                got_d
+                    .iter()
+                    .zip(&want_d)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "depth, d = {d}"
+            );
+        }
+    }
 
     #[test]
     fn confidence_of_a_peaked_distribution_is_high() {
