@@ -313,10 +313,16 @@ pub fn reconstruct(
         range.clone()
     };
     let sources_of = |v: usize| crate::scene::source_views(&pairs, v);
+    // Each view's state read once: the cache's schedule and the loop below both need it.
+    let done: Vec<bool> = infer_range
+        .clone()
+        .map(|v| !opts.force && view_done(&opts.out, v, &stamp))
+        .collect();
     let to_infer: Vec<usize> = infer_range
         .clone()
-        .filter(|&v| opts.force || !view_done(&opts.out, v, &stamp))
-        .filter(|&v| !sources_of(v).is_empty())
+        .zip(&done)
+        .filter(|&(v, &d)| !d && !sources_of(v).is_empty())
+        .map(|(v, _)| v)
         .collect();
     let mut cache = ViewCache::new(
         opts.config.depth.view_cache_mb,
@@ -326,7 +332,7 @@ pub fn reconstruct(
             .collect(),
     );
     for (k, v) in infer_range.enumerate() {
-        if !opts.force && view_done(&opts.out, v, &stamp) {
+        if done[k] {
             reused.push(v);
         } else {
             let sources = sources_of(v);

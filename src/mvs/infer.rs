@@ -52,19 +52,22 @@ pub fn prepare_batch(
     Ok((batch, size))
 }
 
-/// `prepare_batch` taking the views `cache` holds from it (not decoded again); per view, its padded image (its
-/// own storage, so that a cache may keep it without the batch) and the cached features.
+/// One view of a batch as `prepare_batch_with` leaves it: its padded image (its own storage, so that a cache may
+/// keep it without the batch), its cache key, and its features when the cache had them.
+struct PreparedView {
+    key: ((u32, u32), (u32, u32)),
+    image: Tensor,
+    cached: Option<Arc<ViewFeatures>>,
+}
+
+/// `prepare_batch` taking the views `cache` holds from it (not decoded again).
 fn prepare_batch_with(
     scene: &Scene,
     views: &[usize],
     max_dim: u32,
     device: &Device,
     cache: &mut ViewCache,
-) -> Result<(
-    ViewBatch,
-    (u32, u32),
-    Vec<(Tensor, Option<Arc<ViewFeatures>>)>,
-)> {
+) -> Result<(ViewBatch, (u32, u32), Vec<PreparedView>)> {
     let reference = &scene.views[views[0]];
     let range = reference
         .depth_range
@@ -134,7 +137,16 @@ fn prepare_batch_with(
             depth_max: range.max,
         },
         sizes[0],
-        tensors.into_iter().zip(cached).collect(),
+        tensors
+            .into_iter()
+            .zip(cached)
+            .zip(&sizes)
+            .map(|((image, cached), &size)| PreparedView {
+                key: (size, (pw, ph)),
+                image,
+                cached,
+            })
+            .collect(),
     ))
 }
 
@@ -211,9 +223,9 @@ impl ViewCache {
         found
     }
 
-    /// After a batch of `views`: keeps its views that fit in the budget, and advances the schedule when the batch
-    /// is its next one.
-    fn keep(&mut self, views: &[usize], kept: Vec<CachedView>, batch: &[usize]) {
+    /// After `batch`: keeps the views it computed (`kept`) that fit in the budget, and advances the schedule when
+    /// the batch is its next one.
+    fn keep(&mut self, kept: Vec<(usize, CachedView)>, batch: &[usize]) {
         if self.schedule.get(self.done).is_some_and(|b| b == batch) {
             self.done += 1;
         }
@@ -221,9 +233,7 @@ impl ViewCache {
             self.entries.clear();
             return;
         }
-        for (&v, e) in views.iter().zip(kept) {
-            self.entries.insert(v, e);
-        }
+        self.entries.extend(kept);
         // Views no later batch uses go first, then the one needed furthest ahead.
         let next_use = |v: usize| {
             self.schedule[self.done.min(self.schedule.len())..]
@@ -284,37 +294,24 @@ pub fn infer_view_cached(
     let err = |e: candle_core::Error| Error::Other(format!("view {v}: {e}"));
     let mut features = Vec::with_capacity(views.len());
     let mut kept = Vec::new();
-    for (i, (image, c)) in cached.into_iter().enumerate() {
-        features.push(match c {
+    for (&view, p) in views.iter().zip(cached) {
+        features.push(match p.cached {
             Some(f) => f,
             None => {
-                let f = Arc::new(net.view_features(&image, cfg).map_err(err)?);
-                kept.push((views[i], image, f.clone()));
+                let f = Arc::new(net.view_features(&p.image, cfg).map_err(err)?);
+                kept.push((
+                    view,
+                    CachedView {
+                        key: p.key,
+                        image: p.image,
+                        features: f.clone(),
+                    },
+                ));
                 f
             }
         });
     }
-    let key = |view: usize| {
-        let c = &scene.views[view].camera;
-        (
-            working_size(c.width, c.height, cfg.max_dim),
-            (batch.cameras[0].width, batch.cameras[0].height),
-        )
-    };
-    let (kept_views, kept): (Vec<usize>, Vec<CachedView>) = kept
-        .into_iter()
-        .map(|(view, image, features)| {
-            (
-                view,
-                CachedView {
-                    key: key(view),
-                    image,
-                    features,
-                },
-            )
-        })
-        .unzip();
-    cache.keep(&kept_views, kept, &views);
+    cache.keep(kept, &views);
     let out = net.forward_inference(&batch, cfg, features).map_err(err)?;
     let full = out
         .refined
@@ -417,6 +414,10 @@ mod tests {
         }
     }
 
+    fn entries(views: &[usize]) -> Vec<(usize, CachedView)> {
+        views.iter().map(|&v| (v, entry())).collect()
+    }
+
     fn held(cache: &ViewCache) -> Vec<usize> {
         let mut v: Vec<usize> = cache.entries.keys().copied().collect();
         v.sort_unstable();
@@ -428,7 +429,7 @@ mod tests {
         let schedule = vec![vec![0, 1, 2], vec![0, 3, 4], vec![1, 5, 6], vec![3, 0]];
         // Room for two entries, not three.
         let mut cache = ViewCache::new(3, schedule.clone());
-        cache.keep(&[0, 1, 2], vec![entry(), entry(), entry()], &schedule[0]);
+        cache.keep(entries(&[0, 1, 2]), &schedule[0]);
         // View 2 is never used again; 0 and 1 fit.
         assert_eq!(held(&cache), [0, 1]);
         assert!(cache.get(0, ((8, 8), (8, 8))).is_some());
@@ -436,12 +437,12 @@ mod tests {
             cache.get(0, ((8, 8), (16, 8))).is_none(),
             "another padded size"
         );
-        cache.keep(&[3, 4], vec![entry(), entry()], &schedule[1]);
+        cache.keep(entries(&[3, 4]), &schedule[1]);
         // Next: [1, 5, 6] then [3, 0]. 4 is never used again; of 0 and 3 (both needed two batches ahead) one goes;
         // 1, needed next, stays.
         assert_eq!(held(&cache), [0, 1]);
         assert_eq!((cache.hits, cache.misses), (1, 1));
-        cache.keep(&[5, 6], vec![entry(), entry()], &schedule[2]);
+        cache.keep(entries(&[5, 6]), &schedule[2]);
         // Only [3, 0] is left: everything else goes, whatever the room.
         assert_eq!(held(&cache), [0]);
     }
@@ -450,7 +451,7 @@ mod tests {
     fn a_cache_of_no_bytes_keeps_nothing() {
         let schedule = vec![vec![0, 1], vec![1, 0]];
         let mut cache = ViewCache::new(0, schedule.clone());
-        cache.keep(&[0, 1], vec![entry(), entry()], &schedule[0]);
+        cache.keep(entries(&[0, 1]), &schedule[0]);
         assert!(cache.entries.is_empty());
     }
 }

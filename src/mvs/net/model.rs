@@ -232,12 +232,7 @@ impl MsderNet {
                 let mut k = 0;
                 while k < n {
                     let m = reg_chunk.min(n - k);
-                    let part = if m == n {
-                        cost.clone()
-                    } else {
-                        cost.narrow(0, k, m)?
-                    };
-                    let (s, r) = timed(reg_part, || reg.planes_forward(&part))?;
+                    let (s, r) = timed(reg_part, || reg.planes_forward(&cost.narrow(0, k, m)?))?;
                     sp.push(s);
                     red.push(r);
                     k += m;

@@ -123,20 +123,10 @@ mod tests {
             let want_p = prob.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             let want_d = depth.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             let (got_p, got_d) = probabilities_and_depth_host(&logits, &hyps, d);
-            assert!(
-                got_p
-                    .iter()
-                    .zip(&want_p)
-                    .all(|(a, b)| a.to_bits() == b.to_bits()),
-                "probabilities, d = {d}"
-            );
-            assert!(
-                got_d
-                    .iter()
-                    .zip(&want_d)
-                    .all(|(a, b)| a.to_bits() == b.to_bits()),
-                "depth, d = {d}"
-            );
+            let same =
+                |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+            assert!(same(&got_p, &want_p), "probabilities, d = {d}");
+            assert!(same(&got_d, &want_d), "depth, d = {d}");
         }
     }
 
