@@ -7,11 +7,23 @@
 //! `set_stock_conv(true)` (or `MSDER_STOCK_CONV=1`) switches the network back to candle's conv2d, for checking and
 //! for devices other than the CPU.
 
-use super::with_host_values;
+use super::{direct_conv, with_host_values};
 use candle_core::{CpuStorage, CustomOp2, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU8, Ordering};
+
+/// Whether the forward pass keeps to im2col + gemm where the direct kernel would apply (tests compare the two).
+static GEMM_CONV: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Makes the tiled convolution use im2col + gemm for every shape (true), or the direct kernel where it applies.
+pub fn set_gemm_conv(gemm: bool) {
+    GEMM_CONV.store(gemm, Ordering::Relaxed);
+}
+
+fn gemm_conv() -> bool {
+    GEMM_CONV.load(Ordering::Relaxed)
+}
 
 /// 0 = not decided yet (read the environment), 1 = ours, 2 = stock candle.
 static CONV_IMPL: AtomicU8 = AtomicU8::new(0);
@@ -79,11 +91,15 @@ impl TiledConv {
         &self,
         (xs, xl): (&CpuStorage, &Layout),
         (ws, wl): (&CpuStorage, &Layout),
-        epilogue: Option<(&[f32], bool)>,
+        epilogue: Epilogue,
     ) -> Result<(CpuStorage, Shape)> {
         let (b, c, h, w) = xl.shape().dims4()?;
         let (o, wc, k, k2) = wl.shape().dims4()?;
-        let biases = epilogue.map_or(o, |(bias, _)| bias.len());
+        let biases = epilogue.bias.map_or(o, |bias| bias.len());
+        let (ho, wo) = self.out_size(h, w);
+        if epilogue.skip.is_some_and(|skip| skip.len() != b * o * ho * wo) {
+            candle_core::bail!("conv: the added tensor is not the output's shape {:?}", (b, o, ho, wo));
+        }
         if wc != c || k != self.k || k2 != self.k || biases != o {
             candle_core::bail!(
                 "conv: weight {:?} ({biases} biases) does not fit input {:?}",
@@ -93,20 +109,21 @@ impl TiledConv {
         }
         let x = slice_of(xs, xl, "input")?;
         let wt = slice_of(ws, wl, "weight")?;
-        let y = self.forward_tiles(x, wt, (b, c, h, w), o, epilogue);
-        let (ho, wo) = self.out_size(h, w);
+        let y = self.forward_tiles(x, wt, (b, c, h, w), o, epilogue, !gemm_conv());
         Ok((CpuStorage::F32(y), Shape::from((b, o, ho, wo))))
     }
 
     /// The forward pass over tiles: input (b, c, h, w), weight (o, c, k, k) -> (b, o, ho, wo); `epilogue` adds a
-    /// bias per output channel (and applies a ReLU) to each tile after its gemm.
+    /// bias per output channel and a tensor (and applies a ReLU) to each tile after its gemm. With `allow_direct`, the
+    /// shapes `direct_conv` covers go through it instead of im2col + gemm (the same bits).
     fn forward_tiles(
         &self,
         x: &[f32],
         wt: &[f32],
         (b, c, h, w): (usize, usize, usize, usize),
         o: usize,
-        epilogue: Option<(&[f32], bool)>,
+        epilogue: Epilogue,
+        allow_direct: bool,
     ) -> Vec<f32> {
         let (ho, wo) = self.out_size(h, w);
         let (ckk, hw) = (c * self.k * self.k, ho * wo);
@@ -118,10 +135,32 @@ impl TiledConv {
             y.set_len(b * o * hw)
         };
         let yp = SharedMut(y.as_mut_ptr());
+        let direct = (allow_direct && direct_conv::applies(o, ckk, self.stride, self.k))
+            .then(|| direct_conv::taps_major(wt, o, ckk));
         self.tiles(b, ho, wo, ckk)
             .into_par_iter()
             .for_each(|(bi, r0, r1)| {
                 let t = (r1 - r0) * wo;
+                if let Some(taps) = &direct {
+                    let conv = direct_conv::DirectConv {
+                        x: &x[bi * c * h * w..(bi + 1) * c * h * w],
+                        taps,
+                        c,
+                        h,
+                        w,
+                        o,
+                        k: self.k,
+                        stride: self.stride,
+                        padding: self.padding,
+                        epilogue: Epilogue {
+                            skip: epilogue.skip.map(|s| &s[bi * o * hw..(bi + 1) * o * hw]),
+                            ..epilogue
+                        },
+                    };
+                    // SAFETY: `applies` checked the CPU; tiles write disjoint rows of `y`.
+                    unsafe { conv.rows((r0, r1), yp.get().add(bi * o * hw)) };
+                    return;
+                }
                 if o == 1 && self.stride == 1 {
                     // One output channel: a gemm with one column wastes most of its microkernel, so each output
                     // row is accumulated directly, one shifted input row per tap.
@@ -168,21 +207,20 @@ impl TiledConv {
                         }
                     });
                 }
-                if let Some((bias, relu)) = epilogue {
-                    // Bias (and ReLU) on the tile while it is in cache: the same `y + b` and `max(0)` as
-                    // candle's broadcast_add and relu, without a pass over the whole output for each.
-                    for (oc, &bo) in bias.iter().enumerate() {
-                        let row = unsafe {
-                            std::slice::from_raw_parts_mut(
-                                yp.get().add(bi * o * hw + oc * hw + r0 * wo),
-                                t,
-                            )
-                        };
-                        for v in row.iter_mut() {
-                            *v += bo;
-                            if relu {
-                                *v = v.max(0f32);
-                            }
+                if !epilogue.is_identity() {
+                    // Bias, added tensor and ReLU on the tile while it is in cache: the same `y + b`, `+ s` and
+                    // `max(0)` as candle's broadcast_add, add and relu, without a pass over the whole output for each.
+                    for oc in 0..o {
+                        let at = bi * o * hw + oc * hw + r0 * wo;
+                        let row = unsafe { std::slice::from_raw_parts_mut(yp.get().add(at), t) };
+                        if let Some(bias) = epilogue.bias {
+                            row.iter_mut().for_each(|v| *v += bias[oc]);
+                        }
+                        if let Some(skip) = epilogue.skip {
+                            row.iter_mut().zip(&skip[at..at + t]).for_each(|(v, s)| *v += s);
+                        }
+                        if epilogue.relu {
+                            row.iter_mut().for_each(|v| *v = v.max(0f32));
                         }
                     }
                 }
@@ -454,7 +492,7 @@ impl CustomOp2 for TiledConv {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        self.cpu_forward((xs, xl), (ws, wl), None)
+        self.cpu_forward((xs, xl), (ws, wl), Epilogue::default())
     }
 
     fn bwd(
@@ -593,11 +631,27 @@ impl CustomOp2 for TiledConv {
     }
 }
 
-/// Inference-only convolution with the bias and an optional ReLU applied tile by tile (no gradient: used only
-/// when neither input nor weight is tracked).
+/// What is done to each output of a convolution after its multiply-adds, in this order: `+ bias` (per output
+/// channel), `+ skip` (a tensor of the output's shape), `max(0)`.
+#[derive(Clone, Copy, Default)]
+pub(super) struct Epilogue<'a> {
+    pub bias: Option<&'a [f32]>,
+    pub skip: Option<&'a [f32]>,
+    pub relu: bool,
+}
+
+impl Epilogue<'_> {
+    fn is_identity(&self) -> bool {
+        self.bias.is_none() && self.skip.is_none() && !self.relu
+    }
+}
+
+/// Inference-only convolution with the bias, an optional added tensor and an optional ReLU applied tile by tile
+/// (no gradient: used only when nothing is tracked).
 struct FusedConv {
     conv: TiledConv,
     bias: Vec<f32>,
+    skip: Option<Tensor>,
     relu: bool,
 }
 
@@ -613,8 +667,21 @@ impl CustomOp2 for FusedConv {
         ws: &CpuStorage,
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        self.conv
-            .cpu_forward((xs, xl), (ws, wl), Some((&self.bias, self.relu)))
+        let epilogue = Epilogue {
+            bias: Some(&self.bias),
+            skip: None,
+            relu: self.relu,
+        };
+        match &self.skip {
+            None => self.conv.cpu_forward((xs, xl), (ws, wl), epilogue),
+            Some(skip) => with_host_values(&skip.contiguous()?, |sk| {
+                let epilogue = Epilogue {
+                    skip: Some(sk),
+                    ..epilogue
+                };
+                self.conv.cpu_forward((xs, xl), (ws, wl), epilogue)
+            })?,
+        }
     }
 }
 
@@ -674,7 +741,7 @@ impl Conv2d {
     /// `relu(conv(x))`: with the bias and the ReLU fused into the tiles at inference (same values as the
     /// separate ops).
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        match self.forward_fused(x, true)? {
+        match self.forward_fused(x, None, true)? {
             Some(y) => {
                 count_flops(x, &self.weight, self.stride, self.padding)?;
                 Ok(y)
@@ -683,8 +750,25 @@ impl Conv2d {
         }
     }
 
+    /// `relu(conv(x) + skip)`: at inference the addition and the ReLU are done as each tile is written (same
+    /// values as the separate ops), which saves two passes over a full-resolution tensor.
+    pub fn forward_add_relu(&self, x: &Tensor, skip: &Tensor) -> Result<Tensor> {
+        match self.forward_fused(x, Some(skip), true)? {
+            Some(y) => {
+                count_flops(x, &self.weight, self.stride, self.padding)?;
+                Ok(y)
+            }
+            None => (self.forward(x)? + skip)?.relu(),
+        }
+    }
+
     /// The fused path, when it applies: our conv on the CPU, a bias, and nothing to differentiate.
-    fn forward_fused(&self, x: &Tensor, relu: bool) -> Result<Option<Tensor>> {
+    fn forward_fused(
+        &self,
+        x: &Tensor,
+        skip: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Option<Tensor>> {
         let Some(bias) = &self.bias else {
             return Ok(None);
         };
@@ -693,12 +777,14 @@ impl Conv2d {
             || x.track_op()
             || self.weight.track_op()
             || bias.track_op()
+            || skip.is_some_and(|s| s.track_op() || !s.device().is_cpu())
         {
             return Ok(None);
         }
         let op = FusedConv {
             conv: self.geometry()?,
             bias: bias.flatten_all()?.to_vec1::<f32>()?,
+            skip: skip.cloned(),
             relu,
         };
         Ok(Some(
@@ -831,7 +917,7 @@ impl Module for Conv2d {
         if stock_conv() || !x.device().is_cpu() {
             return self.stock.forward(x);
         }
-        if let Some(y) = self.forward_fused(x, false)? {
+        if let Some(y) = self.forward_fused(x, None, false)? {
             return Ok(y);
         }
         let op = self.geometry()?;
@@ -928,6 +1014,59 @@ mod tests {
                 bits(&plain.relu().unwrap()),
                 "bias + relu, {b}x{c}x{h}x{w} k{k} s{stride}"
             );
+        }
+    }
+
+    #[test]
+    fn the_direct_kernel_equals_im2col_and_gemm_bit_for_bit() {
+        if !direct_conv::applies(8, 72, 1, 3) {
+            eprintln!("skipped: the direct convolution needs AVX-512 F, which this CPU lacks");
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
+        // (batch, in, out, height, width, kernel, padding): the network's shapes (3 -> 16, 8 -> 8, 16 -> 16,
+        // 32 -> 32, 48 -> 48 planes, 1x1 transitions, the folded 2x2 upsampling conv with 32 outputs) at odd sizes:
+        // rows narrower than one 16-lane vector, widths off the 48-pixel block, several tiles, a 2x1 image.
+        for &(b, c, o, h, w, k, padding) in &[
+            (1, 3, 16, 9, 7, 3, 1),
+            (2, 8, 8, 50, 90, 3, 1),
+            (1, 16, 16, 13, 49, 3, 1),
+            (1, 32, 32, 21, 47, 3, 1),
+            (1, 48, 48, 17, 33, 3, 1),
+            (1, 32, 8, 11, 61, 1, 0),
+            (2, 16, 32, 9, 17, 2, 1),
+            // Two pixels (a one-pixel output is not compared: there the gemm crate switches to its gemv, which
+            // sums in another order).
+            (1, 8, 16, 2, 1, 3, 1),
+            (1, 4, 8, 3, 200, 3, 1),
+            (1, 2, 8, 130, 70, 3, 1),
+        ] {
+            for stride in [1, 2] {
+                if stride == 2 && k != 3 {
+                    continue;
+                }
+                let x = rand_vec(b * c * h * w, &mut rng);
+                let mut wt = rand_vec(o * c * k * k, &mut rng);
+                // Exact zeros among the inputs' products (as after a ReLU) and a zero weight.
+                wt[0] = 0.0;
+                let x: Vec<f32> = x.iter().map(|&v| if v < -0.8 { 0.0 } else { v }).collect();
+                let bias = rand_vec(o, &mut rng);
+                let op = TiledConv { k, stride, padding };
+                if op.out_size(h, w) == (1, 1) {
+                    continue; // the gemm's gemv (above)
+                }
+                for epilogue in [None, Some((&bias[..], false)), Some((&bias[..], true))] {
+                    let gemm = op.forward_tiles(&x, &wt, (b, c, h, w), o, epilogue, false);
+                    let direct = op.forward_tiles(&x, &wt, (b, c, h, w), o, epilogue, true);
+                    let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(
+                        bits(&direct),
+                        bits(&gemm),
+                        "{b}x{c}x{h}x{w} -> {o}, k{k} s{stride} p{padding}, epilogue {:?}",
+                        epilogue.map(|e| e.1)
+                    );
+                }
+            }
         }
     }
 

@@ -3,9 +3,11 @@
 //! (nearest + 3x3 conv) and fused with the detail branch into FPN level 2 (stage-2 features).
 
 use super::conv::Conv2d;
+use super::with_host_values;
 use super::model::Architecture;
 use candle_core::{Result, Tensor};
 use candle_nn::{Module, VarBuilder};
+use rayon::prelude::*;
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, vb: VarBuilder) -> Result<Conv2d> {
     Conv2d::load(cin, cout, k, stride, vb)
@@ -51,10 +53,59 @@ impl FeatureNet {
             s = c.forward_relu(&s)?;
         }
         let level1 = self.level1_out.forward(&s)?;
-        let t = self.transition.forward(&s)?.upsample_nearest2d(h, w)?;
-        let t = self.up_conv.forward(&t)?;
+        let t = upsample_nearest(&self.transition.forward(&s)?, h, w)?;
         let d = self.detail[1].forward_relu(&self.detail[0].forward_relu(x)?)?;
-        let level2 = self.fuse.forward(&(t + d)?.relu()?)?;
+        // relu(up_conv(t) + d), the sum and the ReLU done as up_conv's tiles are written.
+        let level2 = self.fuse.forward(&self.up_conv.forward_add_relu(&t, &d)?)?;
         Ok((level1, level2))
+    }
+}
+
+/// Nearest upsampling of (B, C, h, w) to (B, C, H, W) by whole factors, on the host at inference (candle's
+/// `upsample_nearest2d` took 4.6 ms of a 640x512 view's 40 ms of features, for a copy); candle's op otherwise
+/// (training needs its gradient). The same values as candle's (tested).
+fn upsample_nearest(t: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+    let (b, c, hl, wl) = t.dims4()?;
+    if t.track_op()
+        || !t.device().is_cpu()
+        || hl == 0
+        || wl == 0
+        || !h.is_multiple_of(hl)
+        || !w.is_multiple_of(wl)
+    {
+        return t.upsample_nearest2d(h, w);
+    }
+    let (fy, fx) = (h / hl, w / wl);
+    let mut out = vec![0f32; b * c * h * w];
+    with_host_values(&t.contiguous()?, |src| {
+        out.par_chunks_mut(w).enumerate().for_each(|(row, dst)| {
+            let (plane, oy) = (row / h, row % h);
+            let src_row = &src[(plane * hl + oy / fy) * wl..(plane * hl + oy / fy + 1) * wl];
+            for (d, v) in dst.chunks_exact_mut(fx).zip(src_row) {
+                d.fill(*v);
+            }
+        })
+    })?;
+    Tensor::from_vec(out, (b, c, h, w), t.device())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn host_nearest_upsampling_is_candles() {
+        for (b, c, hl, wl, f) in [(1, 8, 4, 5, 4), (2, 3, 7, 3, 2), (1, 1, 1, 1, 4)] {
+            let n = b * c * hl * wl;
+            let v: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin()).collect();
+            let t = Tensor::from_vec(v, (b, c, hl, wl), &Device::Cpu).unwrap();
+            let ours = upsample_nearest(&t, f * hl, f * wl).unwrap();
+            let theirs = t.upsample_nearest2d(f * hl, f * wl).unwrap();
+            assert_eq!(
+                ours.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                theirs.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            );
+        }
     }
 }

@@ -7,6 +7,7 @@
 pub mod aggregate;
 pub mod census;
 pub mod conv;
+mod direct_conv;
 pub mod features;
 pub mod model;
 pub mod refine;
