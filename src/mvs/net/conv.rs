@@ -965,7 +965,10 @@ mod tests {
         // The generic strided path (the network uses strides 1 and 2 only).
         (1, 2, 3, 10, 13, 3, 3),
         (1, 2, 3, 9, 700, 3, 1),
-        // One output channel (the direct path), 3x3 over several tiles and 1x1.
+        // Outputs in blocks of 8 (the direct kernel on AVX-512), stride 1 and 2.
+        (2, 5, 8, 19, 23, 3, 1),
+        (1, 6, 16, 21, 37, 3, 2),
+        // One output channel (the row path), 3x3 over several tiles and 1x1.
         (2, 8, 1, 50, 90, 3, 1),
         (1, 3, 1, 9, 7, 1, 1),
     ];
@@ -1001,8 +1004,15 @@ mod tests {
                     .collect::<Vec<_>>()
             };
             assert!(
-                conv.forward_fused(&x, false).unwrap().is_some(),
+                conv.forward_fused(&x, None, false).unwrap().is_some(),
                 "the fused path applies"
+            );
+            let skip = Tensor::from_vec(rand_vec(plain.elem_count(), &mut rng), plain.dims(), &dev)
+                .unwrap();
+            assert_eq!(
+                bits(&conv.forward_add_relu(&x, &skip).unwrap()),
+                bits(&(&plain + &skip).unwrap().relu().unwrap()),
+                "bias + skip + relu, {b}x{c}x{h}x{w} k{k} s{stride}"
             );
             assert_eq!(
                 bits(&conv.forward(&x).unwrap()),
@@ -1055,15 +1065,26 @@ mod tests {
                 if op.out_size(h, w) == (1, 1) {
                     continue; // the gemm's gemv (above)
                 }
-                for epilogue in [None, Some((&bias[..], false)), Some((&bias[..], true))] {
+                let (ho, wo) = op.out_size(h, w);
+                let skip = rand_vec(b * o * ho * wo, &mut rng);
+                let with = |add_bias: bool, skip, relu| Epilogue {
+                    bias: add_bias.then_some(&bias[..]),
+                    skip,
+                    relu,
+                };
+                for (name, epilogue) in [
+                    ("none", with(false, None, false)),
+                    ("bias", with(true, None, false)),
+                    ("bias, relu", with(true, None, true)),
+                    ("bias, skip, relu", with(true, Some(&skip), true)),
+                ] {
                     let gemm = op.forward_tiles(&x, &wt, (b, c, h, w), o, epilogue, false);
                     let direct = op.forward_tiles(&x, &wt, (b, c, h, w), o, epilogue, true);
                     let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
                     assert_eq!(
                         bits(&direct),
                         bits(&gemm),
-                        "{b}x{c}x{h}x{w} -> {o}, k{k} s{stride} p{padding}, epilogue {:?}",
-                        epilogue.map(|e| e.1)
+                        "{b}x{c}x{h}x{w} -> {o}, k{k} s{stride} p{padding}, epilogue {name}"
                     );
                 }
             }
