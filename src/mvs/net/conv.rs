@@ -97,8 +97,14 @@ impl TiledConv {
         let (o, wc, k, k2) = wl.shape().dims4()?;
         let biases = epilogue.bias.map_or(o, |bias| bias.len());
         let (ho, wo) = self.out_size(h, w);
-        if epilogue.skip.is_some_and(|skip| skip.len() != b * o * ho * wo) {
-            candle_core::bail!("conv: the added tensor is not the output's shape {:?}", (b, o, ho, wo));
+        if epilogue
+            .skip
+            .is_some_and(|skip| skip.len() != b * o * ho * wo)
+        {
+            candle_core::bail!(
+                "conv: the added tensor is not the output's shape {:?}",
+                (b, o, ho, wo)
+            );
         }
         if wc != c || k != self.k || k2 != self.k || biases != o {
             candle_core::bail!(
@@ -135,6 +141,7 @@ impl TiledConv {
             y.set_len(b * o * hw)
         };
         let yp = SharedMut(y.as_mut_ptr());
+        let single_direct = allow_direct && o == 1 && direct_conv::applies(8, ckk, 1, self.k);
         let direct = (allow_direct && direct_conv::applies(o, ckk, self.stride, self.k))
             .then(|| direct_conv::taps_major(wt, o, ckk));
         self.tiles(b, ho, wo, ckk)
@@ -169,6 +176,24 @@ impl TiledConv {
                         std::slice::from_raw_parts_mut(yp.get().add(bi * hw + r0 * wo), t)
                     };
                     let image = &x[bi * c * h * w..(bi + 1) * c * h * w];
+                    if single_direct {
+                        let conv = direct_conv::SingleOutputConv {
+                            x: image,
+                            wt,
+                            c,
+                            h,
+                            w,
+                            k: self.k,
+                            padding: self.padding,
+                            epilogue: Epilogue {
+                                skip: epilogue.skip.map(|s| &s[bi * hw..(bi + 1) * hw]),
+                                ..epilogue
+                            },
+                        };
+                        // SAFETY: `single_direct` checked the CPU.
+                        unsafe { conv.rows((r0, r1), rows) };
+                        return;
+                    }
                     self.single_output_rows((image, wt, (c, h, w), (r0, r1)), rows);
                 } else {
                     with_scratch(ckk * t, 0, |cols, _| {
@@ -217,7 +242,9 @@ impl TiledConv {
                             row.iter_mut().for_each(|v| *v += bias[oc]);
                         }
                         if let Some(skip) = epilogue.skip {
-                            row.iter_mut().zip(&skip[at..at + t]).for_each(|(v, s)| *v += s);
+                            row.iter_mut()
+                                .zip(&skip[at..at + t])
+                                .for_each(|(v, s)| *v += s);
                         }
                         if epilogue.relu {
                             row.iter_mut().for_each(|v| *v = v.max(0f32));
@@ -879,7 +906,12 @@ impl Conv2d {
         // phases (B, 4 O, h + 1, w + 1): phase 2a + b's output (i, j) is at (i + a, j + b).
         let phases = x.contiguous()?.apply_op2(&folded, geometry)?;
         let (hp, wp) = (hl + 1, wl + 1);
-        let mut y = vec![0f32; b * o * h * w];
+        // Every element is written below.
+        let mut y: Vec<f32> = Vec::with_capacity(b * o * h * w);
+        #[allow(clippy::uninit_vec)]
+        unsafe {
+            y.set_len(b * o * h * w)
+        };
         with_host_values(&phases, |ph| {
             with_host_values(&skip.contiguous()?, |sk| {
                 y.par_chunks_mut(w)
@@ -894,15 +926,7 @@ impl Conv2d {
                             &ph[p * wp..(p + 1) * wp]
                         };
                         let (even, odd) = (&phase_row(0)[..wl], &phase_row(1)[1..]);
-                        let bo = bias[oc];
-                        for (j, (d, s)) in dst
-                            .chunks_exact_mut(2)
-                            .zip(skip_row.chunks_exact(2))
-                            .enumerate()
-                        {
-                            d[0] = (even[j] + bo).max(0.0) + s[0];
-                            d[1] = (odd[j] + bo).max(0.0) + s[1];
-                        }
+                        direct_conv::interleave_relu_add(even, odd, bias[oc], skip_row, dst);
                     });
                 Ok::<(), candle_core::Error>(())
             })?
@@ -1050,6 +1074,10 @@ mod tests {
             (1, 8, 16, 2, 1, 3, 1),
             (1, 4, 8, 3, 200, 3, 1),
             (1, 2, 8, 130, 70, 3, 1),
+            // One output (the regulariser's last conv and its 1x1 reduction).
+            (2, 8, 1, 50, 90, 3, 1),
+            (1, 8, 1, 9, 300, 1, 0),
+            (1, 3, 1, 5, 7, 3, 1),
         ] {
             for stride in [1, 2] {
                 if stride == 2 && k != 3 {

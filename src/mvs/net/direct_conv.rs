@@ -132,6 +132,13 @@ impl DirectConv<'_> {
                     }
                     let at = (ci * k + ky) * s * phase_len;
                     let dst = &mut split[at..at + s * phase_len];
+                    if s == 2 {
+                        let (even, odd) = dst.split_at_mut(phase_len);
+                        deinterleave_avx512(src, even, odd);
+                        rows.push(even.as_ptr());
+                        rows.push(odd.as_ptr());
+                        continue;
+                    }
                     for q in 0..s {
                         let phase = &mut dst[q * phase_len..(q + 1) * phase_len];
                         for (d, v) in phase.iter_mut().zip(src.iter().skip(q).step_by(s)) {
@@ -214,6 +221,220 @@ impl DirectConv<'_> {
                 }
                 ox0 += block;
             }
+        }
+    }
+}
+
+/// Splits `src` into its even and odd columns (`even[i] = src[2i]`, `odd[i] = src[2i + 1]`), 32 at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn deinterleave_avx512(src: &[f32], even: &mut [f32], odd: &mut [f32]) {
+    let pick_even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let pick_odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    let mut i = 0;
+    while i + 2 * LANES <= src.len() {
+        let lo = _mm512_loadu_ps(src.as_ptr().add(i));
+        let hi = _mm512_loadu_ps(src.as_ptr().add(i + LANES));
+        _mm512_storeu_ps(
+            even.as_mut_ptr().add(i / 2),
+            _mm512_permutex2var_ps(lo, pick_even, hi),
+        );
+        _mm512_storeu_ps(
+            odd.as_mut_ptr().add(i / 2),
+            _mm512_permutex2var_ps(lo, pick_odd, hi),
+        );
+        i += 2 * LANES;
+    }
+    for (j, v) in src.iter().enumerate().skip(i) {
+        if j % 2 == 0 {
+            even[j / 2] = *v;
+        } else {
+            odd[j / 2] = *v;
+        }
+    }
+}
+
+/// Pixel vectors per block of the one-output kernel: 8 accumulators of 16 lanes.
+const SINGLE_VECTORS: usize = 8;
+
+/// A one-output, stride-1 convolution of one image: the arithmetic of `TiledConv::single_output_rows` (per
+/// output, from 0, each tap inside the image adds `weight * input`, a rounded product then a rounded sum, in
+/// (c, ky, kx) order; taps outside add nothing), 128 pixels per block in registers instead of a pass over the
+/// output row per tap.
+pub(super) struct SingleOutputConv<'a> {
+    pub x: &'a [f32],
+    /// The weight (1, C, k, k).
+    pub wt: &'a [f32],
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub k: usize,
+    pub padding: usize,
+    pub epilogue: Epilogue<'a>,
+}
+
+impl SingleOutputConv<'_> {
+    /// Writes output rows `r0..r1` into `out` ((r1 - r0) x Wo).
+    ///
+    /// # Safety
+    /// AVX-512 F must be present (`applies`).
+    pub(super) unsafe fn rows(&self, (r0, r1): (usize, usize), out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        self.rows_avx512((r0, r1), out);
+        #[cfg(not(target_arch = "x86_64"))]
+        unreachable!(
+            "the direct convolution needs x86-64 ({r0}..{r1}, {})",
+            out.len()
+        );
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn rows_avx512(&self, (r0, r1): (usize, usize), out: &mut [f32]) {
+        let (k, p, w, h) = (self.k, self.padding as isize, self.w, self.h);
+        let (ho, wo) = (h + 2 * self.padding + 1 - k, w + 2 * self.padding + 1 - k);
+        let block = SINGLE_VECTORS * LANES;
+        let lanes_in = |start: isize, len: isize| -> __mmask16 {
+            let lo = (-start).clamp(0, LANES as isize);
+            let hi = (len - start).clamp(0, LANES as isize);
+            if hi <= lo {
+                0
+            } else {
+                (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as __mmask16
+            }
+        };
+        for (oy, dst) in (r0..r1).zip(out.chunks_exact_mut(wo)) {
+            let mut ox0 = 0;
+            while ox0 < wo {
+                let mut acc = [_mm512_setzero_ps(); SINGLE_VECTORS];
+                // Lanes of output columns that exist.
+                let stores: [__mmask16; SINGLE_VECTORS] =
+                    std::array::from_fn(|v| lanes_in((ox0 + v * LANES) as isize, wo as isize));
+                for ci in 0..self.c {
+                    for ky in 0..k {
+                        let iy = oy as isize + ky as isize - p;
+                        if iy < 0 || iy >= h as isize {
+                            continue;
+                        }
+                        let row = self.x.as_ptr().add((ci * h + iy as usize) * w);
+                        for kx in 0..k {
+                            let wv = _mm512_set1_ps(self.wt[(ci * k + ky) * k + kx]);
+                            let start = (ox0 + kx) as isize - p;
+                            for (v, a) in acc.iter_mut().enumerate() {
+                                let at = start + (v * LANES) as isize;
+                                // Output lanes whose input column is inside: the others add nothing.
+                                let m = stores[v] & lanes_in(at, w as isize);
+                                let xv = _mm512_maskz_loadu_ps(m, row.wrapping_offset(at));
+                                *a = _mm512_mask_add_ps(*a, m, *a, _mm512_mul_ps(wv, xv));
+                            }
+                        }
+                    }
+                }
+                let ep = self.epilogue;
+                for (v, a) in acc.iter().enumerate() {
+                    if stores[v] == 0 {
+                        break;
+                    }
+                    let at = ox0 + v * LANES;
+                    let mut val = *a;
+                    if let Some(b) = ep.bias {
+                        val = _mm512_add_ps(val, _mm512_set1_ps(b[0]));
+                    }
+                    if let Some(skip) = ep.skip {
+                        let sv = _mm512_maskz_loadu_ps(stores[v], skip.as_ptr().add(oy * wo + at));
+                        val = _mm512_add_ps(val, sv);
+                    }
+                    if ep.relu {
+                        val = _mm512_max_ps(val, _mm512_setzero_ps());
+                    }
+                    _mm512_mask_storeu_ps(dst.as_mut_ptr().add(at), stores[v], val);
+                }
+                ox0 += block;
+            }
+        }
+        let _ = ho;
+    }
+}
+
+/// One output row of the upsampled convolution from its two column phases: `dst[2j] = max(even[j] + bias, 0) +
+/// skip[2j]`, `dst[2j + 1] = max(odd[j] + bias, 0) + skip[2j + 1]` (16 pairs at a time with AVX-512; the same
+/// operations either way).
+pub(super) fn interleave_relu_add(
+    even: &[f32],
+    odd: &[f32],
+    bias: f32,
+    skip: &[f32],
+    dst: &mut [f32],
+) {
+    let pairs = dst.len() / 2;
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if avx512() {
+        // SAFETY: AVX-512 F is present.
+        done =
+            unsafe { interleave_relu_add_avx512(&even[..pairs], &odd[..pairs], bias, skip, dst) };
+    }
+    for j in done..pairs {
+        dst[2 * j] = (even[j] + bias).max(0.0) + skip[2 * j];
+        dst[2 * j + 1] = (odd[j] + bias).max(0.0) + skip[2 * j + 1];
+    }
+}
+
+/// The whole 16-pair groups of `interleave_relu_add`; returns how many pairs it wrote.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn interleave_relu_add_avx512(
+    even: &[f32],
+    odd: &[f32],
+    bias: f32,
+    skip: &[f32],
+    dst: &mut [f32],
+) -> usize {
+    let low = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+    let high = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+    let (b, zero) = (_mm512_set1_ps(bias), _mm512_setzero_ps());
+    let mut j = 0;
+    while j + LANES <= even.len() {
+        let e = _mm512_max_ps(
+            _mm512_add_ps(_mm512_loadu_ps(even.as_ptr().add(j)), b),
+            zero,
+        );
+        let o = _mm512_max_ps(_mm512_add_ps(_mm512_loadu_ps(odd.as_ptr().add(j)), b), zero);
+        for (half, pick) in [(0, low), (LANES, high)] {
+            let at = 2 * j + half;
+            let v = _mm512_add_ps(
+                _mm512_permutex2var_ps(e, pick, o),
+                _mm512_loadu_ps(skip.as_ptr().add(at)),
+            );
+            _mm512_storeu_ps(dst.as_mut_ptr().add(at), v);
+        }
+        j += LANES;
+    }
+    j
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vector_interleave_is_the_scalar_one() {
+        for pairs in [0, 1, 15, 16, 17, 40, 161] {
+            let v = |n: usize, s: f32| {
+                (0..n)
+                    .map(|i| ((i as f32 + s) * 0.77).sin())
+                    .collect::<Vec<_>>()
+            };
+            let (even, odd, skip) = (v(pairs + 1, 0.0), v(pairs + 1, 3.0), v(2 * pairs, 7.0));
+            let mut fast = vec![0f32; 2 * pairs];
+            interleave_relu_add(&even, &odd, -0.1, &skip, &mut fast);
+            let plain: Vec<f32> = (0..2 * pairs)
+                .map(|i| {
+                    let p = if i % 2 == 0 { even[i / 2] } else { odd[i / 2] };
+                    (p - 0.1).max(0.0) + skip[i]
+                })
+                .collect();
+            assert_eq!(fast, plain, "{pairs} pairs");
         }
     }
 }

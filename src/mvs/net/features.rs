@@ -3,8 +3,8 @@
 //! (nearest + 3x3 conv) and fused with the detail branch into FPN level 2 (stage-2 features).
 
 use super::conv::Conv2d;
-use super::with_host_values;
 use super::model::Architecture;
+use super::with_host_values;
 use candle_core::{Result, Tensor};
 use candle_nn::{Module, VarBuilder};
 use rayon::prelude::*;
