@@ -15,10 +15,9 @@ use super::conv::Epilogue;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
-/// Output channels per register block.
+/// Output channels per register block; with 2 or 3 pixel vectors of 16 lanes, 8 x 3 accumulators + 3 inputs fit
+/// the 32 zmm registers.
 pub(super) const CHANNEL_BLOCK: usize = 8;
-/// Pixel vectors (16 lanes each) per register block: 8 x 3 accumulators + 3 inputs fit the 32 zmm registers.
-const PIXEL_VECTORS: usize = 3;
 const LANES: usize = 16;
 
 /// Whether the direct kernel can run a convolution with `o` outputs and `c x k x k` taps on this CPU.
@@ -73,8 +72,16 @@ impl DirectConv<'_> {
     /// `applies` must hold (AVX-512 F present), and `y` must point to O x Ho x Wo floats of which this call's
     /// rows are written by no one else meanwhile.
     pub(super) unsafe fn rows(&self, (r0, r1): (usize, usize), y: *mut f32) {
+        // Blocks of 2 or 3 vectors, whichever leaves fewer unused lanes in the row's last block (3 on a tie:
+        // fewer loads per multiply-add).
+        let wo = self.out_size().1;
+        let unused = |pb: usize| wo.div_ceil(pb * LANES) * pb * LANES - wo;
         #[cfg(target_arch = "x86_64")]
-        self.rows_avx512((r0, r1), y);
+        if unused(2) < unused(3) {
+            self.rows_avx512::<2>((r0, r1), y);
+        } else {
+            self.rows_avx512::<3>((r0, r1), y);
+        }
         #[cfg(not(target_arch = "x86_64"))]
         unreachable!("the direct convolution needs x86-64 ({r0}..{r1}, {y:?})");
     }
@@ -86,7 +93,11 @@ impl DirectConv<'_> {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn rows_avx512(&self, (r0, r1): (usize, usize), y: *mut f32) {
+    unsafe fn rows_avx512<const PIXEL_VECTORS: usize>(
+        &self,
+        (r0, r1): (usize, usize),
+        y: *mut f32,
+    ) {
         let (k, s, p, w, h) = (self.k, self.stride, self.padding as isize, self.w, self.h);
         let (ho, wo) = self.out_size();
         let block = PIXEL_VECTORS * LANES;

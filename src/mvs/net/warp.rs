@@ -249,30 +249,206 @@ pub fn variance_host_views(
         c <= MAX_COST_CHANNELS,
         "variance cost: {c} channels (at most {MAX_COST_CHANNELS})"
     );
-    let mut out = vec![0f32; d * c * hw];
+    // Every element is written by exactly one (plane, row) task.
+    let mut out: Vec<f32> = Vec::with_capacity(d * c * hw);
+    #[allow(clippy::uninit_vec)]
+    unsafe {
+        out.set_len(d * c * hw)
+    };
     let dst = SharedMut(out.as_mut_ptr());
     let args = (fr, fs_hwc, hyp, warps, (h, w));
     #[cfg(target_arch = "x86_64")]
     let avx2 = std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(target_arch = "x86_64")]
+    let avx512 = std::arch::is_x86_feature_detected!("avx512f") && matches!(c, 8 | 16);
     (0..d * h).into_par_iter().for_each(|t| {
+        #[cfg(target_arch = "x86_64")]
+        if avx512 {
+            // SAFETY: this CPU has AVX-512 F (and so AVX2).
+            return unsafe {
+                match c {
+                    8 => variance_row_avx512::<1>(args, t, dst),
+                    _ => variance_row_avx512::<2>(args, t, dst),
+                }
+            };
+        }
         #[cfg(target_arch = "x86_64")]
         if avx2 {
             // SAFETY: this CPU has AVX2.
             return unsafe { variance_row_any_avx2(c, args, t, dst) };
         }
-        variance_row_any(c, args, t, dst)
+        variance_row_any(c, args, t, dst, 0)
     });
     out
 }
 
+/// `variance_row` for 8 x `V` channels, eight pixels at a time: their projections into each source in 8-lane
+/// f64 vectors (the same operations as `ViewWarp::ray` / `project`, and as `bilinear_taps` for the taps and their
+/// weights), then per pixel its channels in 8-lane f32 vectors (a tap's channels are one load), with the
+/// reference read and the cost written through 8 x 8 transposes. Every value is computed by the same operations
+/// in the same order as `variance_row`, so the cost is the same bits (tested); the row's last `w % 8` pixels go
+/// through `variance_row`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2")]
+unsafe fn variance_row_avx512<const V: usize>(args: VarianceArgs, t: usize, dst: SharedMut) {
+    use std::arch::x86_64::*;
+    let (fr, fs_hwc, hyp, warps, (h, w)) = args;
+    let c = 8 * V;
+    let hw = h * w;
+    let n = _mm256_set1_ps((warps.len() + 1) as f32);
+    let d = hyp.len() / hw;
+    let (y, plane) = (t / d, t % d);
+    let groups = w / 8;
+    let lane = _mm512_setr_pd(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+    let (one, zero) = (_mm256_set1_ps(1.0), _mm256_setzero_ps());
+    let (wi, hi) = (_mm256_set1_epi32(w as i32), _mm256_set1_epi32(h as i32));
+    for g in 0..groups {
+        let x0 = g * 8;
+        let p0 = y * w + x0;
+        // Per pixel and channel block: the running sum and sum of squares, from the reference's features.
+        let mut sum = [[zero; V]; 8];
+        let mut sq = [[zero; V]; 8];
+        for vb in 0..V {
+            let rows: [__m256; 8] =
+                std::array::from_fn(|r| _mm256_loadu_ps(fr.as_ptr().add((vb * 8 + r) * hw + p0)));
+            let px = transpose8(rows);
+            for i in 0..8 {
+                sum[i][vb] = px[i];
+                sq[i][vb] = _mm256_mul_ps(px[i], px[i]);
+            }
+        }
+        let z = _mm512_cvtps_pd(_mm256_loadu_ps(hyp.as_ptr().add(plane * hw + p0)));
+        let u = _mm512_add_pd(_mm512_set1_pd(x0 as f64), lane);
+        let v = _mm512_set1_pd(y as f64);
+        for (k, wp) in warps.iter().enumerate() {
+            let m = |i: usize| _mm512_set1_pd(wp.m[i]);
+            let b = |i: usize| _mm512_set1_pd(wp.b[i]);
+            let ray = |r: usize| {
+                _mm512_add_pd(
+                    _mm512_add_pd(_mm512_mul_pd(m(3 * r), u), _mm512_mul_pd(m(3 * r + 1), v)),
+                    m(3 * r + 2),
+                )
+            };
+            let (a0, a1, a2) = (ray(0), ray(1), ray(2));
+            let x2 = _mm512_add_pd(_mm512_mul_pd(a2, z), b(2));
+            // `project` returns None where x2 <= 1e-9 (not-less-or-equal keeps NaN, as the scalar test does).
+            let seen = _mm512_cmp_pd_mask::<_CMP_NLE_UQ>(x2, _mm512_set1_pd(1e-9));
+            if seen == 0 {
+                continue;
+            }
+            let su = _mm512_div_pd(_mm512_add_pd(_mm512_mul_pd(a0, z), b(0)), x2);
+            let sv = _mm512_div_pd(_mm512_add_pd(_mm512_mul_pd(a1, z), b(1)), x2);
+            let fu = _mm512_roundscale_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(su);
+            let fv = _mm512_roundscale_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(sv);
+            let fx = _mm512_cvtpd_ps(_mm512_sub_pd(su, fu));
+            let fy = _mm512_cvtpd_ps(_mm512_sub_pd(sv, fv));
+            // Whole coordinates in i32: outside +-2^31 they become i32::MIN, outside the image as they were.
+            let (ix, iy) = (_mm512_cvttpd_epi32(fu), _mm512_cvttpd_epi32(fv));
+            let (gx, gy) = (_mm256_sub_ps(one, fx), _mm256_sub_ps(one, fy));
+            let mut idx = [[0i32; 8]; 4];
+            let mut wt = [[0f32; 8]; 4];
+            for (tap, (dx, dy, weight)) in [
+                (0, 0, _mm256_mul_ps(gx, gy)),
+                (1, 0, _mm256_mul_ps(fx, gy)),
+                (0, 1, _mm256_mul_ps(gx, fy)),
+                (1, 1, _mm256_mul_ps(fx, fy)),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let tx = _mm256_add_epi32(ix, _mm256_set1_epi32(dx));
+                let ty = _mm256_add_epi32(iy, _mm256_set1_epi32(dy));
+                let minus = _mm256_set1_epi32(-1);
+                let inside = _mm256_and_si256(
+                    _mm256_and_si256(_mm256_cmpgt_epi32(tx, minus), _mm256_cmpgt_epi32(ty, minus)),
+                    _mm256_and_si256(_mm256_cmpgt_epi32(wi, tx), _mm256_cmpgt_epi32(hi, ty)),
+                );
+                let at = _mm256_add_epi32(_mm256_mullo_epi32(ty, wi), tx);
+                _mm256_storeu_si256(
+                    idx[tap].as_mut_ptr() as *mut __m256i,
+                    _mm256_and_si256(at, inside),
+                );
+                _mm256_storeu_ps(
+                    wt[tap].as_mut_ptr(),
+                    _mm256_and_ps(weight, _mm256_castsi256_ps(inside)),
+                );
+            }
+            let src = fs_hwc[k].as_ptr();
+            for i in 0..8 {
+                if seen & (1 << i) == 0 {
+                    continue;
+                }
+                for vb in 0..V {
+                    let mut f = zero;
+                    for tap in 0..4 {
+                        let at = idx[tap][i] as usize * c + vb * 8;
+                        let tv = _mm256_loadu_ps(src.add(at));
+                        f = _mm256_add_ps(f, _mm256_mul_ps(tv, _mm256_set1_ps(wt[tap][i])));
+                    }
+                    sum[i][vb] = _mm256_add_ps(sum[i][vb], f);
+                    sq[i][vb] = _mm256_add_ps(sq[i][vb], _mm256_mul_ps(f, f));
+                }
+            }
+        }
+        for vb in 0..V {
+            let var: [__m256; 8] = std::array::from_fn(|i| {
+                let mean = _mm256_div_ps(sum[i][vb], n);
+                _mm256_max_ps(
+                    _mm256_sub_ps(_mm256_div_ps(sq[i][vb], n), _mm256_mul_ps(mean, mean)),
+                    zero,
+                )
+            });
+            let rows = transpose8(var);
+            for (r, row) in rows.iter().enumerate() {
+                // SAFETY: task (plane, y) alone writes row y of every channel of this plane.
+                _mm256_storeu_ps(dst.get().add((plane * c + vb * 8 + r) * hw + p0), *row);
+            }
+        }
+    }
+    variance_row_any(c, args, t, dst, groups * 8);
+}
+
+/// The 8 x 8 transpose of eight 8-lane vectors (row r lane i -> row i lane r).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn transpose8(r: [std::arch::x86_64::__m256; 8]) -> [std::arch::x86_64::__m256; 8] {
+    use std::arch::x86_64::*;
+    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+    let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+    let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+    let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+    let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+    let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+    let s5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+    let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+    let s7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+    [
+        _mm256_permute2f128_ps::<0x20>(s0, s4),
+        _mm256_permute2f128_ps::<0x20>(s1, s5),
+        _mm256_permute2f128_ps::<0x20>(s2, s6),
+        _mm256_permute2f128_ps::<0x20>(s3, s7),
+        _mm256_permute2f128_ps::<0x31>(s0, s4),
+        _mm256_permute2f128_ps::<0x31>(s1, s5),
+        _mm256_permute2f128_ps::<0x31>(s2, s6),
+        _mm256_permute2f128_ps::<0x31>(s3, s7),
+    ]
+}
+
 /// `variance_row` for `c` channels, with per-pixel accumulators sized for the network's channel counts.
 #[inline(always)]
-fn variance_row_any(c: usize, args: VarianceArgs, t: usize, dst: SharedMut) {
+fn variance_row_any(c: usize, args: VarianceArgs, t: usize, dst: SharedMut, x_from: usize) {
     match c {
-        8 => variance_row::<8>(8, args, t, dst),
-        16 => variance_row::<16>(16, args, t, dst),
-        32 => variance_row::<32>(32, args, t, dst),
-        _ => variance_row::<MAX_COST_CHANNELS>(c, args, t, dst),
+        8 => variance_row::<8>(8, args, t, dst, x_from),
+        16 => variance_row::<16>(16, args, t, dst, x_from),
+        32 => variance_row::<32>(32, args, t, dst, x_from),
+        _ => variance_row::<MAX_COST_CHANNELS>(c, args, t, dst, x_from),
     }
 }
 
@@ -281,7 +457,7 @@ fn variance_row_any(c: usize, args: VarianceArgs, t: usize, dst: SharedMut) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn variance_row_any_avx2(c: usize, args: VarianceArgs, t: usize, dst: SharedMut) {
-    variance_row_any(c, args, t, dst)
+    variance_row_any(c, args, t, dst, 0)
 }
 
 /// Feature channels the variance cost takes (`DepthConfig::validate` holds the architecture to it).
@@ -295,20 +471,21 @@ type VarianceArgs<'a> = (
     (usize, usize),
 );
 
-/// Row `t / d` of plane `t % d` of the variance cost (d planes), `c` <= N channels.
+/// Row `t / d` of plane `t % d` of the variance cost (d planes), `c` <= N channels, from column `x_from` on.
 #[inline(always)]
 fn variance_row<const N: usize>(
     c: usize,
     (fr, fs_hwc, hyp, warps, (h, w)): VarianceArgs,
     t: usize,
     dst: SharedMut,
+    x_from: usize,
 ) {
     let hw = h * w;
     let n = (warps.len() + 1) as f32;
     // Row-major over (row, plane): a row's planes one after the other, while its source taps are in cache.
     let d = hyp.len() / hw;
     let (y, plane) = (t / d, t % d);
-    for x in 0..w {
+    for x in x_from..w {
         let p = y * w + x;
         let z = hyp[plane * hw + p] as f64;
         let (mut sum, mut sq) = ([0f32; N], [0f32; N]);
@@ -711,7 +888,15 @@ mod tests {
         let back =
             nalgebra::Rotation3::from_euler_angles(0.0, std::f64::consts::PI, 0.0).into_inner();
         let k = cams[0].k;
-        for (c, h, w, d) in [(3, 6, 7, 4), (16, 9, 13, 3), (1, 1, 5, 2), (8, 11, 1, 5)] {
+        // 8 and 16 channels over several 8-pixel groups and a tail (the AVX-512 kernel).
+        for (c, h, w, d) in [
+            (3, 6, 7, 4),
+            (16, 9, 13, 3),
+            (1, 1, 5, 2),
+            (8, 11, 1, 5),
+            (8, 10, 37, 3),
+            (16, 5, 24, 2),
+        ] {
             cams.truncate(3);
             let resized: Vec<Camera> = cams
                 .iter()
