@@ -156,42 +156,79 @@ impl CensusCodes {
         let (hh, ww) = self.size;
         assert_eq!((hh, ww), (4 * h, 4 * w), "census: stage-1 size");
         let mut up = upsample4(stage1, h, w);
-        up.par_chunks_mut(ww).enumerate().for_each(|(y, row)| {
-            let (y0, y1, _) = upsample4_taps(y, h);
-            for (x, out) in row.iter_mut().enumerate() {
-                let (x0, x1, _) = upsample4_taps(x, w);
-                let cand = [
-                    stage1[y0 * w + x0],
-                    stage1[y0 * w + x1],
-                    stage1[y1 * w + x0],
-                    stage1[y1 * w + x1],
-                ];
-                let lo = cand.iter().copied().fold(f32::INFINITY, f32::min);
-                let hi = cand.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                if !(hi - lo > tolerance) {
-                    continue;
-                }
-                let mut best = (f64::INFINITY, *out);
-                for &z in &cand {
-                    let (mut sum, mut n) = (0u64, 0u64);
-                    for wy in y.saturating_sub(1)..(y + 2).min(hh) {
-                        for wx in x.saturating_sub(1)..(x + 2).min(ww) {
-                            for (s, warp) in warps.iter().enumerate() {
-                                let a = warp.ray(wx as f64, wy as f64);
-                                if let Some(d) = self.hamming(s, warp, &a, (wx, wy), z as f64) {
-                                    sum += d as u64;
-                                    n += 1;
+        // Pixels 2i, 2i + 1 of a row (and rows 2j, 2j + 1) blend the same two stage-1 neighbours, so each 2x2
+        // group of pixels has one candidate set. Its four windows cover a 4x4 patch: the costs (integer sums)
+        // of each patch pixel are computed once per distinct candidate and summed per window, the same sums as
+        // nine lookups per pixel and candidate, at 16 lookups per group and candidate instead of 36.
+        up.par_chunks_mut(2 * ww)
+            .enumerate()
+            .for_each(|(pair, rows)| {
+                let y = 2 * pair;
+                let (y0, y1, _) = upsample4_taps(y, h);
+                let py = rows.len() / ww;
+                for x in (0..ww).step_by(2) {
+                    let (x0, x1, _) = upsample4_taps(x, w);
+                    let cand = [
+                        stage1[y0 * w + x0],
+                        stage1[y0 * w + x1],
+                        stage1[y1 * w + x0],
+                        stage1[y1 * w + x1],
+                    ];
+                    let lo = cand.iter().copied().fold(f32::INFINITY, f32::min);
+                    let hi = cand.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    if !(hi - lo > tolerance) {
+                        continue;
+                    }
+                    let px = 2.min(ww - x);
+                    // The patch's rows and columns: y - 1 ..= y + py, x - 1 ..= x + px, inside the image.
+                    let (wy0, wy1) = (y.saturating_sub(1), (y + py + 1).min(hh));
+                    let (wx0, wx1) = (x.saturating_sub(1), (x + px + 1).min(ww));
+                    let pw = wx1 - wx0;
+                    // Per candidate: each patch pixel's (sum of differing bits, sources that see it).
+                    let mut costs = [[(0u64, 0u64); 16]; 4];
+                    for (c, &z) in cand.iter().enumerate() {
+                        if let Some(same) =
+                            cand[..c].iter().position(|&e| e.to_bits() == z.to_bits())
+                        {
+                            costs[c] = costs[same];
+                            continue;
+                        }
+                        for wy in wy0..wy1 {
+                            for wx in wx0..wx1 {
+                                let cell = &mut costs[c][(wy - wy0) * pw + wx - wx0];
+                                for (s, warp) in warps.iter().enumerate() {
+                                    let a = warp.ray(wx as f64, wy as f64);
+                                    if let Some(d) = self.hamming(s, warp, &a, (wx, wy), z as f64) {
+                                        cell.0 += d as u64;
+                                        cell.1 += 1;
+                                    }
                                 }
                             }
                         }
                     }
-                    if n > 0 && (sum as f64 / n as f64) < best.0 {
-                        best = (sum as f64 / n as f64, z);
+                    for dy in 0..py {
+                        for dx in 0..px {
+                            let (cx, cy) = (x + dx, y + dy);
+                            let out = &mut rows[dy * ww + cx];
+                            let mut best = (f64::INFINITY, *out);
+                            for (c, &z) in cand.iter().enumerate() {
+                                let (mut sum, mut n) = (0u64, 0u64);
+                                for wy in cy.saturating_sub(1)..(cy + 2).min(hh) {
+                                    for wx in cx.saturating_sub(1)..(cx + 2).min(ww) {
+                                        let cell = costs[c][(wy - wy0) * pw + wx - wx0];
+                                        sum += cell.0;
+                                        n += cell.1;
+                                    }
+                                }
+                                if n > 0 && (sum as f64 / n as f64) < best.0 {
+                                    best = (sum as f64 / n as f64, z);
+                                }
+                            }
+                            *out = best.1;
+                        }
                     }
                 }
-                *out = best.1;
-            }
-        });
+            });
         up
     }
 
@@ -1164,6 +1201,91 @@ mod tests {
             }
         }
         assert!(checked > 50);
+    }
+
+    /// `edge_aware_upsample` as it was, pixel by pixel: nine lookups per pixel, candidate and source.
+    fn edge_aware_per_pixel(
+        codes: &CensusCodes,
+        stage1: &[f32],
+        (h, w): (usize, usize),
+        warps: &[ViewWarp],
+        tolerance: f32,
+    ) -> Vec<f32> {
+        let (hh, ww) = codes.size;
+        let mut up = upsample4(stage1, h, w);
+        for y in 0..hh {
+            let (y0, y1, _) = upsample4_taps(y, h);
+            for x in 0..ww {
+                let (x0, x1, _) = upsample4_taps(x, w);
+                let cand = [
+                    stage1[y0 * w + x0],
+                    stage1[y0 * w + x1],
+                    stage1[y1 * w + x0],
+                    stage1[y1 * w + x1],
+                ];
+                let lo = cand.iter().copied().fold(f32::INFINITY, f32::min);
+                let hi = cand.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                if !(hi - lo > tolerance) {
+                    continue;
+                }
+                let mut best = (f64::INFINITY, up[y * ww + x]);
+                for &z in &cand {
+                    let (mut sum, mut n) = (0u64, 0u64);
+                    for wy in y.saturating_sub(1)..(y + 2).min(hh) {
+                        for wx in x.saturating_sub(1)..(x + 2).min(ww) {
+                            for (s, warp) in warps.iter().enumerate() {
+                                let a = warp.ray(wx as f64, wy as f64);
+                                if let Some(d) = codes.hamming(s, warp, &a, (wx, wy), z as f64) {
+                                    sum += d as u64;
+                                    n += 1;
+                                }
+                            }
+                        }
+                    }
+                    if n > 0 && (sum as f64 / n as f64) < best.0 {
+                        best = (sum as f64 / n as f64, z);
+                    }
+                }
+                up[y * ww + x] = best.1;
+            }
+        }
+        up
+    }
+
+    #[test]
+    fn grouped_edge_aware_upsampling_is_the_per_pixel_one() {
+        // Random stage-1 depths (many edges, repeated candidates from a few levels), two sources, one of them
+        // seeing only part of the reference; sizes down to one stage-1 pixel.
+        for (h, w, seed) in [(6usize, 9usize, 1u64), (1, 1, 2), (3, 2, 3), (8, 16, 4)] {
+            let (hh, ww) = (4 * h, 4 * w);
+            let images = [
+                texture(hh, ww, seed),
+                texture(hh, ww, seed + 10),
+                texture(hh, ww, seed + 20),
+            ];
+            let codes = CensusCodes::new(
+                &[
+                    vec![&images[0][..]],
+                    vec![&images[1][..]],
+                    vec![&images[2][..]],
+                ],
+                (hh, ww),
+            );
+            let c0 = camera(0.0, ww as u32, hh as u32);
+            let warps = [
+                ViewWarp::new(&c0, &camera(0.3, ww as u32, hh as u32)),
+                ViewWarp::new(&c0, &camera(-2.5, ww as u32, hh as u32)),
+            ];
+            let levels = [1.5f32, 2.0, 2.5, 4.0];
+            let stage1: Vec<f32> = texture(h, w, seed + 30)
+                .iter()
+                .map(|v| levels[*v as usize % 4])
+                .collect();
+            let grouped = codes.edge_aware_upsample(&stage1, (h, w), &warps, 0.3);
+            let reference = edge_aware_per_pixel(&codes, &stage1, (h, w), &warps, 0.3);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&grouped), bits(&reference), "{h}x{w}");
+        }
     }
 
     #[test]
