@@ -119,6 +119,56 @@ impl TiledConv {
         Ok((CpuStorage::F32(y), Shape::from((b, o, ho, wo))))
     }
 
+    /// The direct kernel over tiles: input (b, c, h, w) (stored at 1 / `upsample` of that size, nearest-upsampled
+    /// as it is read), weight (o, c, k, k) -> (b, o, ho, wo), or (b, ho, wo, o) with `channels_last`.
+    /// `direct_conv::applies` must hold.
+    fn direct_tiles(
+        &self,
+        x: &[f32],
+        wt: &[f32],
+        (b, c, h, w): (usize, usize, usize, usize),
+        o: usize,
+        epilogue: Epilogue,
+        (upsample, channels_last): (usize, bool),
+    ) -> Vec<f32> {
+        let (ho, wo) = self.out_size(h, w);
+        let (ckk, hw) = (c * self.k * self.k, ho * wo);
+        let image = c * (h / upsample) * (w / upsample);
+        assert_eq!(x.len(), b * image, "conv: input size");
+        let taps = direct_conv::taps_major(wt, o, ckk);
+        // Every element is written by exactly one tile.
+        let mut y: Vec<f32> = Vec::with_capacity(b * o * hw);
+        #[allow(clippy::uninit_vec)]
+        unsafe {
+            y.set_len(b * o * hw)
+        };
+        let yp = SharedMut(y.as_mut_ptr());
+        self.tiles(b, ho, wo, ckk)
+            .into_par_iter()
+            .for_each(|(bi, r0, r1)| {
+                let conv = direct_conv::DirectConv {
+                    x: &x[bi * image..(bi + 1) * image],
+                    taps: &taps,
+                    c,
+                    h,
+                    w,
+                    o,
+                    k: self.k,
+                    stride: self.stride,
+                    padding: self.padding,
+                    epilogue: Epilogue {
+                        skip: epilogue.skip.map(|s| &s[bi * o * hw..(bi + 1) * o * hw]),
+                        ..epilogue
+                    },
+                    upsample,
+                    channels_last,
+                };
+                // SAFETY: the caller checked `applies` (the CPU); tiles write disjoint rows of `y`.
+                unsafe { conv.rows((r0, r1), yp.get().add(bi * o * hw)) };
+            });
+        y
+    }
+
     /// The forward pass over tiles: input (b, c, h, w), weight (o, c, k, k) -> (b, o, ho, wo); `epilogue` adds a
     /// bias per output channel and a tensor (and applies a ReLU) to each tile after its gemm. With `allow_direct`, the
     /// shapes `direct_conv` covers go through it instead of im2col + gemm (the same bits).
@@ -133,6 +183,9 @@ impl TiledConv {
     ) -> Vec<f32> {
         let (ho, wo) = self.out_size(h, w);
         let (ckk, hw) = (c * self.k * self.k, ho * wo);
+        if allow_direct && direct_conv::applies(o, ckk, self.stride, self.k) {
+            return self.direct_tiles(x, wt, (b, c, h, w), o, epilogue, (1, false));
+        }
         // Every element is written by exactly one tile's gemm (which does not read its destination), so the
         // buffer needs no zeroing first.
         let mut y: Vec<f32> = Vec::with_capacity(b * o * hw);
@@ -142,32 +195,10 @@ impl TiledConv {
         };
         let yp = SharedMut(y.as_mut_ptr());
         let single_direct = allow_direct && o == 1 && direct_conv::applies(8, ckk, 1, self.k);
-        let direct = (allow_direct && direct_conv::applies(o, ckk, self.stride, self.k))
-            .then(|| direct_conv::taps_major(wt, o, ckk));
         self.tiles(b, ho, wo, ckk)
             .into_par_iter()
             .for_each(|(bi, r0, r1)| {
                 let t = (r1 - r0) * wo;
-                if let Some(taps) = &direct {
-                    let conv = direct_conv::DirectConv {
-                        x: &x[bi * c * h * w..(bi + 1) * c * h * w],
-                        taps,
-                        c,
-                        h,
-                        w,
-                        o,
-                        k: self.k,
-                        stride: self.stride,
-                        padding: self.padding,
-                        epilogue: Epilogue {
-                            skip: epilogue.skip.map(|s| &s[bi * o * hw..(bi + 1) * o * hw]),
-                            ..epilogue
-                        },
-                    };
-                    // SAFETY: `applies` checked the CPU; tiles write disjoint rows of `y`.
-                    unsafe { conv.rows((r0, r1), yp.get().add(bi * o * hw)) };
-                    return;
-                }
                 if o == 1 && self.stride == 1 {
                     // One output channel: a gemm with one column wastes most of its microkernel, so each output
                     // row is accumulated directly, one shifted input row per tap.
@@ -789,6 +820,71 @@ impl Conv2d {
         }
     }
 
+    /// Inference through the direct kernel on host values, where it applies (else None: the caller runs the
+    /// tensor ops): `relu(conv(up(x)) + skip)` with `up` a nearest upsampling of x (B, C, h, w) by `upsample`
+    /// (1: none), the output (B, O, Ho, Wo), or (B, Ho, Wo, O) with `channels_last`. Saves the passes over
+    /// full-resolution tensors that the upsampling and a channels-last copy make.
+    pub fn forward_direct(
+        &self,
+        x: &Tensor,
+        (upsample, skip, relu): (usize, Option<&Tensor>, bool),
+        channels_last: bool,
+    ) -> Result<Option<(Vec<f32>, (usize, usize, usize, usize))>> {
+        let (b, c, hl, wl) = x.dims4()?;
+        let (o, wc, k, _) = self.weight.dims4()?;
+        let Some(bias) = &self.bias else {
+            return Ok(None);
+        };
+        let (h, w) = (hl * upsample.max(1), wl * upsample.max(1));
+        let geometry = self.geometry()?;
+        let (ho, wo) = geometry.out_size(h, w);
+        if stock_conv()
+            || gemm_conv()
+            || wc != c
+            || !x.device().is_cpu()
+            || x.track_op()
+            || self.weight.track_op()
+            || bias.track_op()
+            || (upsample > 1 && self.stride != 1)
+            || (channels_last && skip.is_some())
+            || skip.is_some_and(|s| s.track_op() || s.dims() != [b, o, ho, wo])
+            || !direct_conv::applies(o, c * k * k, self.stride, k)
+        {
+            return Ok(None);
+        }
+        crate::profile::add_flops(2 * (b * o * c * k * k * ho * wo) as u64);
+        let bias = bias.flatten_all()?.to_vec1::<f32>()?;
+        let run = |sk: Option<&[f32]>| {
+            with_host_values(&x.contiguous()?, |xv| {
+                with_host_values(&self.weight.contiguous()?, |wv| {
+                    let epilogue = Epilogue {
+                        bias: Some(&bias),
+                        skip: sk,
+                        relu,
+                    };
+                    geometry.direct_tiles(
+                        xv,
+                        wv,
+                        (b, c, h, w),
+                        o,
+                        epilogue,
+                        (upsample.max(1), channels_last),
+                    )
+                })
+            })?
+        };
+        let y = match skip {
+            Some(s) => with_host_values(&s.contiguous()?, |sk| run(Some(sk)))??,
+            None => run(None)?,
+        };
+        let dims = if channels_last {
+            (b, ho, wo, o)
+        } else {
+            (b, o, ho, wo)
+        };
+        Ok(Some((y, dims)))
+    }
+
     /// The fused path, when it applies: our conv on the CPU, a bias, and nothing to differentiate.
     fn forward_fused(
         &self,
@@ -1116,6 +1212,60 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn direct_host_paths_equal_the_tensor_ops_bit_for_bit() {
+        if !direct_conv::applies(8, 72, 1, 3) {
+            eprintln!("skipped: the direct convolution needs AVX-512 F, which this CPU lacks");
+            return;
+        }
+        let dev = Device::Cpu;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(29);
+        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        // (batch, in, out, low-resolution height, width, factor): up_conv's shape (x4), odd low-resolution sizes.
+        for (b, c, o, hl, wl, f) in [(1, 8, 8, 5, 7, 4), (2, 3, 16, 3, 9, 4), (1, 4, 8, 4, 3, 2)] {
+            let (h, w) = (f * hl, f * wl);
+            let x = Tensor::from_vec(rand_vec(b * c * hl * wl, &mut rng), (b, c, hl, wl), &dev)
+                .unwrap();
+            let wt = Tensor::from_vec(rand_vec(o * c * 9, &mut rng), (o, c, 3, 3), &dev).unwrap();
+            let bias = Tensor::from_vec(rand_vec(o, &mut rng), o, &dev).unwrap();
+            let conv = Conv2d::new(wt, Some(bias), 1, 1);
+            let skip =
+                Tensor::from_vec(rand_vec(b * o * h * w, &mut rng), (b, o, h, w), &dev).unwrap();
+            let up = x.upsample_nearest2d(h, w).unwrap();
+            let (fast, dims) = conv
+                .forward_direct(&x, (f, Some(&skip), true), false)
+                .unwrap()
+                .expect("the direct kernel applies");
+            assert_eq!(dims, (b, o, h, w));
+            let plain = conv.forward_add_relu(&up, &skip).unwrap();
+            let plain = plain.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(
+                bits(&fast),
+                bits(&plain),
+                "upsampled x{f}, {b}x{c}x{hl}x{wl}"
+            );
+            // Channels-last output: the planar output transposed.
+            let (last, dims) = conv
+                .forward_direct(&up, (1, None, false), true)
+                .unwrap()
+                .expect("the direct kernel applies");
+            assert_eq!(dims, (b, h, w, o));
+            let planar = conv
+                .forward(&up)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let transposed = crate::mvs::net::warp::channels_last(&planar, b, o, h * w);
+            assert_eq!(
+                bits(&last),
+                bits(&transposed),
+                "channels-last, {b}x{c}x{h}x{w}"
+            );
         }
     }
 

@@ -63,6 +63,11 @@ pub(super) struct DirectConv<'a> {
     pub stride: usize,
     pub padding: usize,
     pub epilogue: Epilogue<'a>,
+    /// 1, or the whole factor by which `x` (C, h / f, w / f) is nearest-upsampled to the (C, h, w) input
+    /// (stride 1): each input row the kernel reads is made from its low-resolution row as it is needed.
+    pub upsample: usize,
+    /// Write the output channels-last (Ho, Wo, O) instead of (O, Ho, Wo); not with an added tensor.
+    pub channels_last: bool,
 }
 
 impl DirectConv<'_> {
@@ -123,6 +128,11 @@ impl DirectConv<'_> {
                 (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as __mmask16
             }
         };
+        let f = self.upsample.max(1);
+        debug_assert!(f == 1 || (s == 1 && h.is_multiple_of(f) && w.is_multiple_of(f)));
+        debug_assert!(!self.channels_last || self.epilogue.skip.is_none());
+        let (hl, wl) = (h / f, w / f);
+        let mut expanded = vec![0f32; if f > 1 { self.c * k * w } else { 0 }];
         let mut rows: Vec<*const f32> = Vec::with_capacity(self.c * k * s);
         for oy in r0..r1 {
             // The phases of this output row's input rows, in (c, ky, phase) order; zeros above or below the image.
@@ -131,11 +141,16 @@ impl DirectConv<'_> {
                 for ky in 0..k {
                     let iy = (oy * s + ky) as isize - p;
                     let inside = iy >= 0 && (iy as usize) < h;
-                    let src = if inside {
+                    let src = if !inside {
+                        &zero_row[..w]
+                    } else if f > 1 {
+                        let start = (ci * hl + iy as usize / f) * wl;
+                        let dst = &mut expanded[(ci * k + ky) * w..(ci * k + ky + 1) * w];
+                        upsample_row_avx512(&self.x[start..start + wl], f, dst);
+                        dst
+                    } else {
                         let start = (ci * h + iy as usize) * w;
                         &self.x[start..start + w]
-                    } else {
-                        &zero_row[..w]
                     };
                     if s == 1 {
                         rows.push(src.as_ptr());
@@ -204,6 +219,43 @@ impl DirectConv<'_> {
                         }
                     }
                     let ep = self.epilogue;
+                    if self.channels_last {
+                        // Per pixel its 8 channels of this block, one 8-lane store, through 8 x 8 transposes.
+                        for v in 0..PIXEL_VECTORS {
+                            if stores[v] == 0 {
+                                break;
+                            }
+                            let vals: [__m512; CHANNEL_BLOCK] = std::array::from_fn(|j| {
+                                let mut val = acc[j][v];
+                                if let Some(b) = ep.bias {
+                                    val = _mm512_add_ps(val, _mm512_set1_ps(b[ob + j]));
+                                }
+                                if ep.relu {
+                                    val = _mm512_max_ps(val, _mm512_setzero_ps());
+                                }
+                                val
+                            });
+                            for half in 0..2 {
+                                let part: [__m256; 8] = std::array::from_fn(|j| {
+                                    if half == 0 {
+                                        _mm512_castps512_ps256(vals[j])
+                                    } else {
+                                        _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(
+                                            _mm512_castps_pd(vals[j]),
+                                        ))
+                                    }
+                                });
+                                let pixels = crate::mvs::net::warp::transpose8(part);
+                                for (i, px) in pixels.iter().enumerate() {
+                                    let ox = ox0 + v * LANES + half * 8 + i;
+                                    if ox < wo {
+                                        _mm256_storeu_ps(y.add((oy * wo + ox) * self.o + ob), *px);
+                                    }
+                                }
+                            }
+                        }
+                        continue;
+                    }
                     for (j, accj) in acc.iter().enumerate() {
                         let oc = ob + j;
                         let at = (oc * ho + oy) * wo + ox0;
@@ -233,6 +285,27 @@ impl DirectConv<'_> {
                 ox0 += block;
             }
         }
+    }
+}
+
+/// `dst[i] = low[i / f]`: one row of a nearest upsampling by `f` (16 outputs per store for f = 4).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn upsample_row_avx512(low: &[f32], f: usize, dst: &mut [f32]) {
+    let mut i = 0;
+    if f == 4 {
+        let spread = _mm512_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3);
+        while i + 4 <= low.len() {
+            let four = _mm512_castps128_ps512(_mm_loadu_ps(low.as_ptr().add(i)));
+            _mm512_storeu_ps(
+                dst.as_mut_ptr().add(4 * i),
+                _mm512_permutexvar_ps(spread, four),
+            );
+            i += 4;
+        }
+    }
+    for (j, v) in low.iter().enumerate().skip(i) {
+        dst[j * f..(j + 1) * f].fill(*v);
     }
 }
 

@@ -47,17 +47,52 @@ impl FeatureNet {
 
     /// Images (B, 3, H, W) with H, W multiples of 8 -> (level 1 (B, C1, H/4, W/4), level 2 (B, C2, H, W)).
     pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (level1, fused) = self.level1_and_fused(x)?;
+        Ok((level1, self.fuse.forward(&fused)?))
+    }
+
+    /// `forward` at inference with level 2 channels-last on the host ((C2, H, W) and the values (B, H, W, C2)),
+    /// as the cost volumes read it: written so by the last conv where the direct kernel runs, instead of copied.
+    pub fn forward_channels_last(
+        &self,
+        x: &Tensor,
+    ) -> Result<(Tensor, ((usize, usize, usize), Vec<f32>))> {
+        let (level1, fused) = self.level1_and_fused(x)?;
+        if let Some((v, (_, h, w, c))) = self.fuse.forward_direct(&fused, (1, None, false), true)? {
+            return Ok((level1, ((c, h, w), v)));
+        }
+        let level2 = self.fuse.forward(&fused)?;
+        let (b, c, h, w) = level2.dims4()?;
+        let v = with_host_values(&level2, |l| {
+            crate::mvs::net::warp::channels_last(l, b, c, h * w)
+        })?;
+        Ok((level1, ((c, h, w), v)))
+    }
+
+    /// Level 1 and the input of the last conv, relu(up_conv(up(transition)) + detail).
+    fn level1_and_fused(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let (_, _, h, w) = x.dims4()?;
         let mut s = x.clone();
         for c in &self.semantic {
             s = c.forward_relu(&s)?;
         }
         let level1 = self.level1_out.forward(&s)?;
-        let t = upsample_nearest(&self.transition.forward(&s)?, h, w)?;
+        let t = self.transition.forward(&s)?;
         let d = self.detail[1].forward_relu(&self.detail[0].forward_relu(x)?)?;
+        let (_, _, th, tw) = t.dims4()?;
+        // The direct kernel reads the upsampled rows as it needs them, and adds d and the ReLU as it writes.
+        let factor = h / th.max(1);
+        if th > 0 && (th * factor, tw * factor) == (h, w) {
+            if let Some((v, dims)) =
+                self.up_conv
+                    .forward_direct(&t, (factor, Some(&d), true), false)?
+            {
+                return Ok((level1, Tensor::from_vec(v, dims, x.device())?));
+            }
+        }
+        let t = upsample_nearest(&t, h, w)?;
         // relu(up_conv(t) + d), the sum and the ReLU done as up_conv's tiles are written.
-        let level2 = self.fuse.forward(&self.up_conv.forward_add_relu(&t, &d)?)?;
-        Ok((level1, level2))
+        Ok((level1, self.up_conv.forward_add_relu(&t, &d)?))
     }
 }
 

@@ -9,7 +9,7 @@ use super::refine::{gauss_newton_step_channels_last, gauss_newton_step_tensor, G
 use super::regress::{confidence, expected_depth, probabilities, probabilities_and_depth_host};
 use super::regularize::CostRegularizer;
 use super::upsample::upsample4;
-use super::warp::{channels_last, variance_cost, variance_cost_inference, SourceFeatures};
+use super::warp::{variance_cost, variance_cost_inference, SourceFeatures};
 use super::with_host_values;
 use crate::camera::{Camera, ViewWarp};
 use crate::mvs::config::DepthConfig;
@@ -333,15 +333,12 @@ impl MsderNet {
     ) -> candle_core::Result<ViewFeatures> {
         let (c, hh, ww) = image.dims3()?;
         let (level1, level2) = timed(Part::Features, || {
-            let (a, b) = self.features.forward(&image.unsqueeze(0)?)?;
+            let (a, (level2_dims, level2)) =
+                self.features.forward_channels_last(&image.unsqueeze(0)?)?;
             let (_, c1, h1, w1) = a.dims4()?;
-            let (_, c2, h2, w2) = b.dims4()?;
             Ok::<_, candle_core::Error>((
                 ((c1, h1, w1), with_host_values(&a, |x| x.to_vec())?),
-                (
-                    (c2, h2, w2),
-                    Arc::new(with_host_values(&b, |x| channels_last(x, 1, c2, h2 * w2))?),
-                ),
+                (level2_dims, Arc::new(level2)),
             ))
         })?;
         let codes = timed(Part::CensusCodes, || {
