@@ -2,7 +2,7 @@
 //! process's peak resident memory. Speed is measured here, never asserted in tests.
 
 use crate::error::{Error, Result};
-use crate::mvs::net::conv::{set_stock_conv, Conv2d};
+use crate::mvs::net::conv::{set_gemm_conv, set_stock_conv, Conv2d};
 use candle_core::{Device, Module, Tensor, Var};
 use std::time::Instant;
 
@@ -52,7 +52,8 @@ fn ce(e: candle_core::Error) -> Error {
 /// One conv shape: (batch, in, out, h, w, k, stride).
 pub type ConvShape = (usize, usize, usize, usize, usize, usize, usize);
 
-/// Forward and forward+backward of candle's conv2d and ours, and a plain matmul of the same FLOPs.
+/// Forward and forward+backward of candle's conv2d and ours (the direct kernel where it applies, and im2col + gemm),
+/// and a plain matmul of the same FLOPs.
 pub fn bench_conv(shape: ConvShape, runs: usize) -> Result<serde_json::Value> {
     let (b, c, o, h, w, k, stride) = shape;
     let dev = Device::Cpu;
@@ -89,9 +90,18 @@ pub fn bench_conv(shape: ConvShape, runs: usize) -> Result<serde_json::Value> {
             &mut || forward_backward(true),
             &mut || forward_backward(false),
             &mut || a.matmul(&m).map(|_| ()).map_err(ce),
+            &mut || {
+                set_gemm_conv(true);
+                let r = forward(false);
+                set_gemm_conv(false);
+                r
+            },
         ],
     )?;
     set_stock_conv(false);
+    // Ours through im2col + gemm, where the direct kernel would run (the same bits).
+    row["ours_gemm_forward_ms"] = (times[5] * 1e3).into();
+    row["ours_gemm_forward_gflops"] = (flops / times[5] / 1e9).into();
     for (label, fwd, fb) in [("stock", times[0], times[2]), ("ours", times[1], times[3])] {
         row[format!("{label}_forward_ms")] = (fwd * 1e3).into();
         row[format!("{label}_forward_gflops")] = (flops / fwd / 1e9).into();

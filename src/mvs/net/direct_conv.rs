@@ -196,28 +196,24 @@ impl DirectConv<'_> {
                     ((1u32 << left) - 1) as __mmask16
                 });
                 for ob in (0..self.o).step_by(CHANNEL_BLOCK) {
-                    let mut acc = [[_mm512_setzero_ps(); PIXEL_VECTORS]; CHANNEL_BLOCK];
-                    for r in 0..self.c * k {
-                        for kx in 0..k {
-                            let base = rows[r * s + phases[kx]];
-                            let xv: [__m512; PIXEL_VECTORS] = std::array::from_fn(|v| {
-                                let at = starts[kx] + (v * LANES) as isize;
-                                if interior {
-                                    _mm512_loadu_ps(base.offset(at))
-                                } else {
-                                    // Masked-off lanes are not read (AVX-512 masked loads do not fault).
-                                    _mm512_maskz_loadu_ps(masks[kx][v], base.wrapping_offset(at))
-                                }
-                            });
-                            let wrow = self.taps.as_ptr().add((r * k + kx) * self.o + ob);
-                            for (j, accj) in acc.iter_mut().enumerate() {
-                                let wv = _mm512_set1_ps(*wrow.add(j));
-                                for (a, x) in accj.iter_mut().zip(&xv) {
-                                    *a = _mm512_fmadd_ps(*x, wv, *a);
-                                }
-                            }
-                        }
-                    }
+                    // The tap loop twice, with plain and with masked loads, so that neither tests per load.
+                    let args = (rows.as_ptr(), s, self.c * k, k);
+                    let taps = self.taps.as_ptr().add(ob);
+                    let acc = if interior {
+                        block_sums::<PIXEL_VECTORS, false>(
+                            args,
+                            (&phases, &starts, &masks),
+                            taps,
+                            self.o,
+                        )
+                    } else {
+                        block_sums::<PIXEL_VECTORS, true>(
+                            args,
+                            (&phases, &starts, &masks),
+                            taps,
+                            self.o,
+                        )
+                    };
                     let ep = self.epilogue;
                     if self.channels_last {
                         // Per pixel its 8 channels of this block, one 8-lane store, through 8 x 8 transposes.
@@ -286,6 +282,46 @@ impl DirectConv<'_> {
             }
         }
     }
+}
+
+/// The accumulators of one block (8 output channels x `PB` pixel vectors): every tap (row r of `rows`' (c, ky)
+/// rows, kx) adds its input lanes times its 8 weights (`taps`: the block's first channel of the taps-major weights,
+/// `o` apart per tap). A function of its own so that the accumulators stay in registers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::type_complexity)]
+unsafe fn block_sums<const PB: usize, const MASKED: bool>(
+    (rows, s, ck, k): (*const *const f32, usize, usize, usize),
+    (phases, starts, masks): (&[usize; MAX_K], &[isize; MAX_K], &[[__mmask16; PB]; MAX_K]),
+    taps: *const f32,
+    o: usize,
+) -> [[__m512; PB]; CHANNEL_BLOCK] {
+    let mut acc = [[_mm512_setzero_ps(); PB]; CHANNEL_BLOCK];
+    for r in 0..ck {
+        let row_phases = rows.add(r * s);
+        for kx in 0..k {
+            let base = *row_phases.add(phases[kx]);
+            let start = starts[kx];
+            let mut xv = [_mm512_setzero_ps(); PB];
+            for (v, x) in xv.iter_mut().enumerate() {
+                let at = start + (v * LANES) as isize;
+                *x = if MASKED {
+                    // Masked-off lanes are not read (AVX-512 masked loads do not fault).
+                    _mm512_maskz_loadu_ps(masks[kx][v], base.wrapping_offset(at))
+                } else {
+                    _mm512_loadu_ps(base.offset(at))
+                };
+            }
+            let wrow = taps.add((r * k + kx) * o);
+            for (j, accj) in acc.iter_mut().enumerate() {
+                let wv = _mm512_set1_ps(*wrow.add(j));
+                for (a, x) in accj.iter_mut().zip(&xv) {
+                    *a = _mm512_fmadd_ps(*x, wv, *a);
+                }
+            }
+        }
+    }
+    acc
 }
 
 /// `dst[i] = low[i / f]`: one row of a nearest upsampling by `f` (16 outputs per store for f = 4).
