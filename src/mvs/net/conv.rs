@@ -194,7 +194,7 @@ impl TiledConv {
             y.set_len(b * o * hw)
         };
         let yp = SharedMut(y.as_mut_ptr());
-        let single_direct = allow_direct && o == 1 && direct_conv::applies(8, ckk, 1, self.k);
+        let single_direct = allow_direct && o == 1 && direct_conv::available();
         self.tiles(b, ho, wo, ckk)
             .into_par_iter()
             .for_each(|(bi, r0, r1)| {
@@ -208,21 +208,25 @@ impl TiledConv {
                     };
                     let image = &x[bi * c * h * w..(bi + 1) * c * h * w];
                     if single_direct {
-                        let conv = direct_conv::SingleOutputConv {
+                        let conv = direct_conv::DirectConv {
                             x: image,
-                            wt,
+                            taps: wt,
                             c,
                             h,
                             w,
+                            o: 1,
                             k: self.k,
+                            stride: 1,
                             padding: self.padding,
                             epilogue: Epilogue {
                                 skip: epilogue.skip.map(|s| &s[bi * hw..(bi + 1) * hw]),
                                 ..epilogue
                             },
+                            upsample: 1,
+                            channels_last: false,
                         };
                         // SAFETY: `single_direct` checked the CPU.
-                        unsafe { conv.rows((r0, r1), rows) };
+                        unsafe { conv.single_output_rows((r0, r1), rows) };
                         return;
                     }
                     self.single_output_rows((image, wt, (c, h, w), (r0, r1)), rows);

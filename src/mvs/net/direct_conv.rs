@@ -33,6 +33,23 @@ pub(super) fn applies(o: usize, ckk: usize, stride: usize, k: usize) -> bool {
 /// The largest kernel the column masks are sized for.
 const MAX_K: usize = 8;
 
+/// Whether this CPU runs the direct kernels at all (AVX-512 F).
+pub(super) fn available() -> bool {
+    avx512()
+}
+
+/// Lanes whose index lies inside 0..len, for a 16-lane vector whose first lane reads index `start`.
+#[cfg(target_arch = "x86_64")]
+fn lane_mask(start: isize, len: usize) -> __mmask16 {
+    let lo = (-start).clamp(0, LANES as isize);
+    let hi = (len as isize - start).clamp(0, LANES as isize);
+    if hi <= lo {
+        0
+    } else {
+        (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as __mmask16
+    }
+}
+
 fn avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     return std::arch::is_x86_feature_detected!("avx512f");
@@ -118,16 +135,6 @@ impl DirectConv<'_> {
         let len_of = |q: usize| if q < w { (w - q).div_ceil(s) } else { 0 };
         let zero_row = vec![0f32; phase_len * s];
         let mut split = vec![0f32; if s > 1 { self.c * k * s * phase_len } else { 0 }];
-        // Lanes whose phase index lies inside 0..len, for a vector whose first lane reads index `start`.
-        let inside_mask = |start: isize, len: usize| -> __mmask16 {
-            let lo = (-start).clamp(0, LANES as isize);
-            let hi = (len as isize - start).clamp(0, LANES as isize);
-            if hi <= lo {
-                0
-            } else {
-                (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as __mmask16
-            }
-        };
         let f = self.upsample.max(1);
         debug_assert!(f == 1 || (s == 1 && h.is_multiple_of(f) && w.is_multiple_of(f)));
         debug_assert!(!self.channels_last || self.epilogue.skip.is_none());
@@ -188,7 +195,7 @@ impl DirectConv<'_> {
                     starts[kx] = start;
                     interior &= start >= 0 && start as usize + block <= len;
                     for (v, m) in masks[kx].iter_mut().enumerate() {
-                        *m = inside_mask(start + (v * LANES) as isize, len);
+                        *m = lane_mask(start + (v * LANES) as isize, len);
                     }
                 }
                 let stores: [__mmask16; PIXEL_VECTORS] = std::array::from_fn(|v| {
@@ -377,30 +384,19 @@ unsafe fn deinterleave_avx512(src: &[f32], even: &mut [f32], odd: &mut [f32]) {
 /// Pixel vectors per block of the one-output kernel: 8 accumulators of 16 lanes.
 const SINGLE_VECTORS: usize = 8;
 
-/// A one-output, stride-1 convolution of one image: the arithmetic of `TiledConv::single_output_rows` (per
-/// output, from 0, each tap inside the image adds `weight * input`, a rounded product then a rounded sum, in
-/// (c, ky, kx) order; taps outside add nothing), 128 pixels per block in registers instead of a pass over the
-/// output row per tap.
-pub(super) struct SingleOutputConv<'a> {
-    pub x: &'a [f32],
-    /// The weight (1, C, k, k).
-    pub wt: &'a [f32],
-    pub c: usize,
-    pub h: usize,
-    pub w: usize,
-    pub k: usize,
-    pub padding: usize,
-    pub epilogue: Epilogue<'a>,
-}
-
-impl SingleOutputConv<'_> {
-    /// Writes output rows `r0..r1` into `out` ((r1 - r0) x Wo).
+impl DirectConv<'_> {
+    /// Output rows `r0..r1` of a one-output, stride-1 convolution into `out` ((r1 - r0) x Wo), with the
+    /// arithmetic of `TiledConv::single_output_rows` (per output, from 0, each tap inside the image adds `weight *
+    /// input`, a rounded product then a rounded sum, in (c, ky, kx) order; taps outside add nothing), 128 pixels
+    /// per block in registers instead of a pass over the output row per tap. `taps` is the weight (1, C, k, k)
+    /// (taps-major is the same order for one output).
     ///
     /// # Safety
-    /// AVX-512 F must be present (`applies`).
-    pub(super) unsafe fn rows(&self, (r0, r1): (usize, usize), out: &mut [f32]) {
+    /// AVX-512 F must be present (`available`); `o` 1, stride 1, no upsampling, planar output.
+    pub(super) unsafe fn single_output_rows(&self, (r0, r1): (usize, usize), out: &mut [f32]) {
+        debug_assert!(self.o == 1 && self.stride == 1 && self.upsample <= 1 && !self.channels_last);
         #[cfg(target_arch = "x86_64")]
-        self.rows_avx512((r0, r1), out);
+        self.single_output_rows_avx512((r0, r1), out);
         #[cfg(not(target_arch = "x86_64"))]
         unreachable!(
             "the direct convolution needs x86-64 ({r0}..{r1}, {})",
@@ -410,26 +406,17 @@ impl SingleOutputConv<'_> {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn rows_avx512(&self, (r0, r1): (usize, usize), out: &mut [f32]) {
+    unsafe fn single_output_rows_avx512(&self, (r0, r1): (usize, usize), out: &mut [f32]) {
         let (k, p, w, h) = (self.k, self.padding as isize, self.w, self.h);
-        let (ho, wo) = (h + 2 * self.padding + 1 - k, w + 2 * self.padding + 1 - k);
+        let wo = self.out_size().1;
         let block = SINGLE_VECTORS * LANES;
-        let lanes_in = |start: isize, len: isize| -> __mmask16 {
-            let lo = (-start).clamp(0, LANES as isize);
-            let hi = (len - start).clamp(0, LANES as isize);
-            if hi <= lo {
-                0
-            } else {
-                (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as __mmask16
-            }
-        };
         for (oy, dst) in (r0..r1).zip(out.chunks_exact_mut(wo)) {
             let mut ox0 = 0;
             while ox0 < wo {
                 let mut acc = [_mm512_setzero_ps(); SINGLE_VECTORS];
                 // Lanes of output columns that exist.
                 let stores: [__mmask16; SINGLE_VECTORS] =
-                    std::array::from_fn(|v| lanes_in((ox0 + v * LANES) as isize, wo as isize));
+                    std::array::from_fn(|v| lane_mask((ox0 + v * LANES) as isize, wo));
                 for ci in 0..self.c {
                     for ky in 0..k {
                         let iy = oy as isize + ky as isize - p;
@@ -438,12 +425,12 @@ impl SingleOutputConv<'_> {
                         }
                         let row = self.x.as_ptr().add((ci * h + iy as usize) * w);
                         for kx in 0..k {
-                            let wv = _mm512_set1_ps(self.wt[(ci * k + ky) * k + kx]);
+                            let wv = _mm512_set1_ps(self.taps[(ci * k + ky) * k + kx]);
                             let start = (ox0 + kx) as isize - p;
                             for (v, a) in acc.iter_mut().enumerate() {
                                 let at = start + (v * LANES) as isize;
                                 // Output lanes whose input column is inside: the others add nothing.
-                                let m = stores[v] & lanes_in(at, w as isize);
+                                let m = stores[v] & lane_mask(at, w);
                                 let xv = _mm512_maskz_loadu_ps(m, row.wrapping_offset(at));
                                 *a = _mm512_mask_add_ps(*a, m, *a, _mm512_mul_ps(wv, xv));
                             }
@@ -472,7 +459,6 @@ impl SingleOutputConv<'_> {
                 ox0 += block;
             }
         }
-        let _ = ho;
     }
 }
 
