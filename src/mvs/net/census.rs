@@ -335,9 +335,9 @@ impl CensusCodes {
         let _ = (s, q);
     }
 
-    /// One (source, plane) of row y of `pixel_cost`, eight pixels at a time: the local affine maps and the nine
-    /// window taps' source pixels (the scalar arithmetic compiled for AVX-512, so the same pixels), then per tap
-    /// the source's three channel codes gathered, XORed with the reference's (`sc.planar`: rows r0.., channel-
+    /// One (source, plane) of row y of `pixel_cost`, eight pixels at a time: the local affine maps
+    /// (`local_affine_row_avx512`) and per window tap the eight pixels' source pixels (`affine_taps_avx512`: the
+    /// scalar arithmetic in the same order, so the same pixels), then the source's three channel codes gathered, XORed with the reference's (`sc.planar`: rows r0.., channel-
     /// planar), VPOPCNTQ, summed over the taps per pixel, and added to the pixel's entry at plane k. Integer sums:
     /// the same numbers as the scalar loop.
     ///
@@ -357,37 +357,44 @@ impl CensusCodes {
     ) {
         use std::arch::x86_64::*;
         let (hh, ww) = self.size;
-        local_affine_row(warp, y, zs, &mut sc.affine);
-        sc.tap_sum.iter_mut().for_each(|v| *v = 0);
-        sc.tap_cnt.iter_mut().for_each(|v| *v = 0);
+        local_affine_row_avx512(warp, y, zs, &mut sc.affine);
         let none = _mm512_set1_epi64(NONE as i64);
         let one = _mm512_set1_epi64(1);
         let src = self.codes[s + 1].as_ptr() as *const i64;
-        for dy in -1i64..=1 {
-            let wy = y as i64 + dy;
-            if wy < 0 || wy >= hh as i64 {
+        // Eight pixels at a time through all nine taps, the sums in registers: the taps of neighbouring pixels
+        // read neighbouring source pixels, so their cache lines are still there.
+        for j in (0..ww).step_by(8) {
+            let valid_here = sc.affine.valid_lanes[j / 8];
+            if valid_here == 0 {
                 continue;
             }
-            let row = wy as usize - r0;
-            for dx in -1i64..=1 {
-                window_tap_row(&sc.affine, (dx, dy), (hh, ww), &mut sc.idx);
-                // Window pixels outside the reference are skipped (x + dx in 0..ww).
-                let lo = (-dx).max(0) as usize;
-                let hi = (ww as i64 - dx.max(0)).max(0) as usize;
-                for j in (0..ww).step_by(8) {
-                    // Lanes x = j..j + 8 inside lo..hi.
-                    let mut inside: __mmask8 = 0xff;
-                    if j < lo {
-                        inside &= 0xffu8 << (lo - j).min(8);
+            let (mut sum, mut cnt) = (_mm512_setzero_si512(), _mm512_setzero_si512());
+            for dy in -1i64..=1 {
+                let wy = y as i64 + dy;
+                if wy < 0 || wy >= hh as i64 {
+                    continue;
+                }
+                let row = wy as usize - r0;
+                for dx in -1i64..=1 {
+                    // Lanes x = j..j + 8 whose window pixel x + dx is inside the reference.
+                    let mut valid = valid_here;
+                    if dx < 0 && j == 0 {
+                        valid &= 0xfe;
                     }
-                    if j + 8 > hi {
-                        inside &= 0xffu8.checked_shr((j + 8 - hi) as u32).unwrap_or(0);
+                    if dx > 0 && j + 8 == ww {
+                        valid &= 0x7f;
                     }
-                    // SAFETY: j + 8 <= ww (a multiple of 8), so idx[j..j + 8] is in bounds.
-                    let q = _mm512_cvtepu32_epi64(_mm256_loadu_si256(
-                        sc.idx.as_ptr().add(j) as *const __m256i
+                    if valid == 0 {
+                        continue;
+                    }
+                    let q = _mm512_cvtepu32_epi64(affine_taps_avx512(
+                        &sc.affine,
+                        j,
+                        valid,
+                        (dx, dy),
+                        (hh, ww),
                     ));
-                    let seen = inside & _mm512_cmpneq_epi64_mask(q, none);
+                    let seen = _mm512_cmpneq_epi64_mask(q, none);
                     if seen == 0 {
                         continue;
                     }
@@ -400,21 +407,17 @@ impl CensusCodes {
                             base.wrapping_offset(dx as isize) as *const i64,
                         )
                     });
-                    let bits = _mm512_maskz_mov_epi64(seen, bits);
-                    // SAFETY: j + 8 <= ww = tap_sum.len() = tap_cnt.len().
-                    let ps = sc.tap_sum.as_mut_ptr().add(j) as *mut __m512i;
-                    _mm512_storeu_si512(ps, _mm512_add_epi64(_mm512_loadu_si512(ps), bits));
-                    let pc = sc.tap_cnt.as_mut_ptr().add(j) as *mut __m512i;
-                    _mm512_storeu_si512(
-                        pc,
-                        _mm512_add_epi64(_mm512_loadu_si512(pc), _mm512_maskz_mov_epi64(seen, one)),
-                    );
+                    sum = _mm512_mask_add_epi64(sum, seen, sum, bits);
+                    cnt = _mm512_mask_add_epi64(cnt, seen, cnt, one);
                 }
             }
-        }
-        for x in 0..ww {
-            sc.sum[x * d + k] += sc.tap_sum[x] as u32;
-            sc.cnt[x * d + k] += sc.tap_cnt[x] as u32;
+            let (mut sums, mut cnts) = ([0u64; 8], [0u64; 8]);
+            _mm512_storeu_si512(sums.as_mut_ptr() as *mut __m512i, sum);
+            _mm512_storeu_si512(cnts.as_mut_ptr() as *mut __m512i, cnt);
+            for i in 0..8 {
+                sc.sum[(j + i) * d + k] += sums[i] as u32;
+                sc.cnt[(j + i) * d + k] += cnts[i] as u32;
+            }
         }
     }
 
@@ -651,8 +654,10 @@ fn nearest_row(warp: &ViewWarp, v: usize, z: f64, size: (usize, usize), out: &mu
     }
 }
 
-/// `nearest_row` compiled for AVX-512 (eight projections per vector). Division, rounding and comparisons are exact
-/// IEEE operations, and Rust never fuses a multiply and an add on its own, so the pixels are the same.
+/// `nearest_row` eight pixels at a time (AVX-512): the same IEEE operations in the same order as
+/// `nearest_pixel` and `ViewWarp::ray` (no fused multiply-add), so the same pixels; the last `out.len() % 8` pixels
+/// through `nearest_pixel`. (The compiled scalar loop converted and range-checked each index in scalar code and
+/// spilled its vectors: about 16 cycles per projection.)
 ///
 /// # Safety
 /// The CPU must have AVX-512 F.
@@ -662,19 +667,126 @@ unsafe fn nearest_row_avx512(
     warp: &ViewWarp,
     v: usize,
     z: f64,
-    size: (usize, usize),
+    (hh, ww): (usize, usize),
     out: &mut [u32],
 ) {
-    nearest_row(warp, v, z, size, out)
+    use std::arch::x86_64::*;
+    let (m, b) = (&warp.m, &warp.b);
+    let vf = v as f64;
+    let zv = _mm512_set1_pd(z);
+    // Ray component i at u: m[3i] * u + m[3i + 1] * v + m[3i + 2], left to right.
+    let ray = |i: usize, uf: __m512d| {
+        _mm512_add_pd(
+            _mm512_add_pd(
+                _mm512_mul_pd(_mm512_set1_pd(m[3 * i]), uf),
+                _mm512_set1_pd(m[3 * i + 1] * vf),
+            ),
+            _mm512_set1_pd(m[3 * i + 2]),
+        )
+    };
+    let full = out.len() / 8 * 8;
+    for j in (0..full).step_by(8) {
+        let uf = lane_columns(j);
+        let x2 = _mm512_add_pd(_mm512_mul_pd(ray(2, uf), zv), _mm512_set1_pd(b[2]));
+        let coord = |i: usize| {
+            let n = _mm512_add_pd(_mm512_mul_pd(ray(i, uf), zv), _mm512_set1_pd(b[i]));
+            round_half_away(_mm512_div_pd(n, x2))
+        };
+        let ahead = _mm512_cmp_pd_mask::<_CMP_GT_OQ>(x2, _mm512_set1_pd(1e-9));
+        let idx = pixel_index(coord(0), coord(1), ahead, (hh, ww));
+        // SAFETY: j + 8 <= out.len().
+        _mm256_storeu_si256(out.as_mut_ptr().add(j) as *mut __m256i, idx);
+    }
+    for (u, o) in out.iter_mut().enumerate().skip(full) {
+        *o = nearest_pixel(warp, &warp.ray(u as f64, vf), z, (hh, ww));
+    }
 }
 
-/// Per pixel of a row: its projection `c` and the steps `gx`, `gy` to its right and lower neighbours'
-/// projections at the pixel's own depth (the warp's local affine map), valid where all three projections are.
+/// The columns j..j + 8 as f64 lanes (exact integers).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn lane_columns(j: usize) -> std::arch::x86_64::__m512d {
+    use std::arch::x86_64::*;
+    _mm512_add_pd(
+        _mm512_set1_pd(j as f64),
+        _mm512_set_pd(7.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.0, 0.0),
+    )
+}
+
+/// `f64::round` (half away from zero) of eight lanes, as LLVM lowers it for SSE4.1 and later: truncate
+/// x + copysign(0.5 - 2^-54, x), which rounds every finite x as `round` does and keeps NaN and infinities.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn round_half_away(x: std::arch::x86_64::__m512d) -> std::arch::x86_64::__m512d {
+    use std::arch::x86_64::*;
+    let sign = _mm512_and_si512(_mm512_castpd_si512(x), _mm512_set1_epi64(i64::MIN));
+    let half = _mm512_or_si512(
+        sign,
+        _mm512_castpd_si512(_mm512_set1_pd(0.49999999999999994)),
+    );
+    _mm512_roundscale_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(_mm512_add_pd(
+        x,
+        _mm512_castsi512_pd(half),
+    ))
+}
+
+/// The flat pixel sv * ww + su of rounded coordinates in the lanes of `ok` that fall inside the hh x ww image,
+/// NONE in the others (NaN fails every comparison). The index is formed in f64, exact below 2^53, as the scalar
+/// code's u32 arithmetic forms it below 2^32.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn pixel_index(
+    su: std::arch::x86_64::__m512d,
+    sv: std::arch::x86_64::__m512d,
+    ok: std::arch::x86_64::__mmask8,
+    (hh, ww): (usize, usize),
+) -> std::arch::x86_64::__m256i {
+    use std::arch::x86_64::*;
+    let (zero, wf, hf) = (
+        _mm512_setzero_pd(),
+        _mm512_set1_pd(ww as f64),
+        _mm512_set1_pd(hh as f64),
+    );
+    let inside = ok
+        & _mm512_cmp_pd_mask::<_CMP_GE_OQ>(su, zero)
+        & _mm512_cmp_pd_mask::<_CMP_LT_OQ>(su, wf)
+        & _mm512_cmp_pd_mask::<_CMP_GE_OQ>(sv, zero)
+        & _mm512_cmp_pd_mask::<_CMP_LT_OQ>(sv, hf);
+    let flat = _mm512_add_pd(_mm512_mul_pd(sv, wf), su);
+    _mm512_mask_cvttpd_epu32(_mm256_set1_epi32(NONE as i32), inside, flat)
+}
+
+/// Per pixel of a row: its projection (cu, cv) and the steps (gxu, gxv), (gyu, gyv) to its right and lower
+/// neighbours' projections at the pixel's own depth (the warp's local affine map), valid where all three
+/// projections are. One array per quantity, so that eight pixels load as one vector.
 struct AffineRow {
-    c: Vec<(f64, f64)>,
-    gx: Vec<(f64, f64)>,
-    gy: Vec<(f64, f64)>,
+    cu: Vec<f64>,
+    cv: Vec<f64>,
+    gxu: Vec<f64>,
+    gxv: Vec<f64>,
+    gyu: Vec<f64>,
+    gyv: Vec<f64>,
     valid: Vec<bool>,
+    /// `valid` of pixels 8i..8i + 8 as a lane mask (the wide path's).
+    valid_lanes: Vec<u8>,
+}
+
+impl AffineRow {
+    fn new(ww: usize) -> Self {
+        AffineRow {
+            cu: vec![0.0; ww],
+            cv: vec![0.0; ww],
+            gxu: vec![0.0; ww],
+            gxv: vec![0.0; ww],
+            gyu: vec![0.0; ww],
+            gyv: vec![0.0; ww],
+            valid: vec![false; ww],
+            valid_lanes: vec![0; ww.div_ceil(8)],
+        }
+    }
 }
 
 /// Per-task buffers of `pixel_cost`: the row's local affine maps, one window tap's source pixels, and the
@@ -684,28 +796,18 @@ struct WindowScratch {
     idx: Vec<u32>,
     sum: Vec<u32>,
     cnt: Vec<u32>,
-    /// The wide lookups' buffers: reference rows channel-planar, and one (source, plane)'s per-pixel sums and
-    /// counts over the nine taps.
+    /// The wide lookups' reference rows, channel-planar.
     planar: Vec<u64>,
-    tap_sum: Vec<u64>,
-    tap_cnt: Vec<u64>,
 }
 
 impl WindowScratch {
     fn new(ww: usize, d: usize) -> Self {
         WindowScratch {
-            affine: AffineRow {
-                c: vec![(0.0, 0.0); ww],
-                gx: vec![(0.0, 0.0); ww],
-                gy: vec![(0.0, 0.0); ww],
-                valid: vec![false; ww],
-            },
+            affine: AffineRow::new(ww),
             idx: vec![NONE; ww],
             sum: vec![0; ww * d],
             cnt: vec![0; ww * d],
             planar: Vec::new(),
-            tap_sum: vec![0; ww],
-            tap_cnt: vec![0; ww],
         }
     }
 }
@@ -727,9 +829,9 @@ fn local_affine_row(warp: &ViewWarp, y: usize, zs: &[f32], out: &mut AffineRow) 
         let (cu, cv, ok_c) = project(warp.ray(xf, yf));
         let (eu, ev, ok_e) = project(warp.ray(xf + 1.0, yf));
         let (fu, fv, ok_f) = project(warp.ray(xf, yf + 1.0));
-        out.c[x] = (cu, cv);
-        out.gx[x] = (eu - cu, ev - cv);
-        out.gy[x] = (fu - cu, fv - cv);
+        (out.cu[x], out.cv[x]) = (cu, cv);
+        (out.gxu[x], out.gxv[x]) = (eu - cu, ev - cv);
+        (out.gyu[x], out.gyv[x]) = (fu - cu, fv - cv);
         out.valid[x] = ok_c & ok_e & ok_f;
     }
 }
@@ -739,15 +841,115 @@ fn local_affine_row(warp: &ViewWarp, y: usize, zs: &[f32], out: &mut AffineRow) 
 fn window_tap_row(a: &AffineRow, (dx, dy): (i64, i64), (hh, ww): (usize, usize), out: &mut [u32]) {
     let (fx, fy) = (dx as f64, dy as f64);
     for (x, o) in out.iter_mut().enumerate() {
-        let (c, gx, gy) = (a.c[x], a.gx[x], a.gy[x]);
-        let su = (c.0 + fx * gx.0 + fy * gy.0).round();
-        let sv = (c.1 + fx * gx.1 + fy * gy.1).round();
+        let su = (a.cu[x] + fx * a.gxu[x] + fy * a.gyu[x]).round();
+        let sv = (a.cv[x] + fx * a.gxv[x] + fy * a.gyv[x]).round();
         *o = if a.valid[x] && su >= 0.0 && su < ww as f64 && sv >= 0.0 && sv < hh as f64 {
             sv as u32 * ww as u32 + su as u32
         } else {
             NONE
         };
     }
+}
+
+/// `local_affine_row` eight pixels at a time (AVX-512), with `valid_lanes` filled too: the same operations in
+/// the same order (the scalar row left most of its twelve divisions' neighbours in scalar code).
+///
+/// # Safety
+/// The CPU must have AVX-512 F, and `zs.len()` must be a multiple of 8 no longer than the row's arrays.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn local_affine_row_avx512(warp: &ViewWarp, y: usize, zs: &[f32], out: &mut AffineRow) {
+    use std::arch::x86_64::*;
+    debug_assert!(zs.len().is_multiple_of(8) && zs.len() <= out.cu.len());
+    let (m, b) = (&warp.m, &warp.b);
+    let yf = y as f64;
+    // Ray component i at (u, row): m[3i] * u + m[3i + 1] * row + m[3i + 2], left to right.
+    let ray = |i: usize, uf: __m512d, row: f64| {
+        _mm512_add_pd(
+            _mm512_add_pd(
+                _mm512_mul_pd(_mm512_set1_pd(m[3 * i]), uf),
+                _mm512_set1_pd(m[3 * i + 1] * row),
+            ),
+            _mm512_set1_pd(m[3 * i + 2]),
+        )
+    };
+    let inf = _mm512_set1_pd(f64::INFINITY);
+    let finite = |x: __m512d| {
+        let abs = _mm512_castsi512_pd(_mm512_and_si512(
+            _mm512_castpd_si512(x),
+            _mm512_set1_epi64(i64::MAX),
+        ));
+        _mm512_cmp_pd_mask::<_CMP_LT_OQ>(abs, inf)
+    };
+    for j in (0..zs.len()).step_by(8) {
+        // SAFETY: j + 8 <= zs.len() <= the arrays' length.
+        let z = _mm512_cvtps_pd(_mm256_loadu_ps(zs.as_ptr().add(j)));
+        let project = |uf: __m512d, row: f64| {
+            let x2 = _mm512_add_pd(_mm512_mul_pd(ray(2, uf, row), z), _mm512_set1_pd(b[2]));
+            let u = _mm512_div_pd(
+                _mm512_add_pd(_mm512_mul_pd(ray(0, uf, row), z), _mm512_set1_pd(b[0])),
+                x2,
+            );
+            let v = _mm512_div_pd(
+                _mm512_add_pd(_mm512_mul_pd(ray(1, uf, row), z), _mm512_set1_pd(b[1])),
+                x2,
+            );
+            let ok =
+                _mm512_cmp_pd_mask::<_CMP_GT_OQ>(x2, _mm512_set1_pd(1e-9)) & finite(u) & finite(v);
+            (u, v, ok)
+        };
+        let uf = lane_columns(j);
+        let (cu, cv, ok_c) = project(uf, yf);
+        let (eu, ev, ok_e) = project(_mm512_add_pd(uf, _mm512_set1_pd(1.0)), yf);
+        let (fu, fv, ok_f) = project(uf, yf + 1.0);
+        for (arr, val) in [
+            (&mut out.cu, cu),
+            (&mut out.cv, cv),
+            (&mut out.gxu, _mm512_sub_pd(eu, cu)),
+            (&mut out.gxv, _mm512_sub_pd(ev, cv)),
+            (&mut out.gyu, _mm512_sub_pd(fu, cu)),
+            (&mut out.gyv, _mm512_sub_pd(fv, cv)),
+        ] {
+            _mm512_storeu_pd(arr.as_mut_ptr().add(j), val);
+        }
+        let ok = ok_c & ok_e & ok_f;
+        out.valid_lanes[j / 8] = ok;
+        for (i, v) in out.valid[j..j + 8].iter_mut().enumerate() {
+            *v = ok >> i & 1 == 1;
+        }
+    }
+}
+
+/// `window_tap_row` of pixels j..j + 8 in the lanes of `valid`, in registers: the same arithmetic in the same
+/// order, so the same source pixels (NONE outside `valid` and outside the source).
+///
+/// # Safety
+/// The CPU must have AVX-512 F, and j + 8 must be at most the row's length.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn affine_taps_avx512(
+    a: &AffineRow,
+    j: usize,
+    valid: std::arch::x86_64::__mmask8,
+    (dx, dy): (i64, i64),
+    size: (usize, usize),
+) -> std::arch::x86_64::__m256i {
+    use std::arch::x86_64::*;
+    let (fx, fy) = (_mm512_set1_pd(dx as f64), _mm512_set1_pd(dy as f64));
+    let at = |v: &Vec<f64>| _mm512_loadu_pd(v.as_ptr().add(j));
+    let coord = |c: &Vec<f64>, gx: &Vec<f64>, gy: &Vec<f64>| {
+        round_half_away(_mm512_add_pd(
+            _mm512_add_pd(at(c), _mm512_mul_pd(fx, at(gx))),
+            _mm512_mul_pd(fy, at(gy)),
+        ))
+    };
+    pixel_index(
+        coord(&a.cu, &a.gxu, &a.gyu),
+        coord(&a.cv, &a.gxv, &a.gyv),
+        valid,
+        size,
+    )
 }
 
 /// One stage-1 pixel's costs over its planes from the sums and counts of differing bits: seen planes first, in
@@ -1250,6 +1452,143 @@ mod tests {
             }
         }
         up
+    }
+
+    #[test]
+    fn vector_projections_are_the_scalar_ones() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::*;
+            if !std::arch::is_x86_feature_detected!("avx512f") {
+                eprintln!("skipped: no AVX-512 F on this CPU");
+                return;
+            }
+            // Rounding: halves, their neighbours one ulp either side, signed zeros, large values, NaN, infinities.
+            let mut xs = vec![
+                0.0,
+                -0.0,
+                f64::NAN,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                1e300,
+                -1e300,
+            ];
+            for k in [
+                0.0f64,
+                1.0,
+                2.0,
+                3.0,
+                7.0,
+                1023.0,
+                4096.0,
+                2f64.powi(51),
+                2f64.powi(52),
+            ] {
+                for h in [k + 0.5, -(k + 0.5)] {
+                    xs.extend([
+                        h,
+                        f64::from_bits(h.to_bits() - 1),
+                        f64::from_bits(h.to_bits() + 1),
+                    ]);
+                }
+                xs.extend([k, -k, 0.49999999999999994, -0.49999999999999994]);
+            }
+            while !xs.len().is_multiple_of(8) {
+                xs.push(0.25);
+            }
+            for lanes in xs.chunks_exact(8) {
+                let mut got = [0f64; 8];
+                // SAFETY: AVX-512 F checked above; eight lanes in and out.
+                unsafe {
+                    _mm512_storeu_pd(
+                        got.as_mut_ptr(),
+                        round_half_away(_mm512_loadu_pd(lanes.as_ptr())),
+                    )
+                };
+                for (g, x) in got.iter().zip(lanes) {
+                    assert_eq!(g.to_bits(), x.round().to_bits(), "round({x:e})");
+                }
+            }
+            // Whole rows, with tails, through warps that see, shift and look away.
+            for (hh, ww) in [(9usize, 13usize), (16, 24), (5, 3), (30, 8)] {
+                let warps = three_sources(hh, ww);
+                for warp in &warps {
+                    for (v, z) in [
+                        (0usize, 0.8),
+                        (hh / 2, 1.7),
+                        (hh - 1, 3.1),
+                        (1, -0.5),
+                        (2, 1e-12),
+                    ] {
+                        let (mut want, mut got) = (vec![0u32; ww], vec![1u32; ww]);
+                        nearest_row(warp, v, z, (hh, ww), &mut want);
+                        // SAFETY: AVX-512 F checked above.
+                        unsafe { nearest_row_avx512(warp, v, z, (hh, ww), &mut got) };
+                        assert_eq!(got, want, "nearest row {v} at {z}, {hh}x{ww}");
+                    }
+                    // Local affine maps at depths that project, lie behind, are zero or not finite.
+                    let n8 = ww / 8 * 8;
+                    if n8 == 0 {
+                        continue;
+                    }
+                    let zs: Vec<f32> = (0..n8)
+                        .map(|x| match x % 11 {
+                            3 => -1.0,
+                            5 => 0.0,
+                            7 => f32::NAN,
+                            9 => f32::INFINITY,
+                            _ => 0.7 + 0.13 * x as f32,
+                        })
+                        .collect();
+                    for y in [0, hh / 2, hh - 1] {
+                        let (mut want, mut got) = (AffineRow::new(ww), AffineRow::new(ww));
+                        local_affine_row(warp, y, &zs, &mut want);
+                        // SAFETY: AVX-512 F checked above; zs is a multiple of 8 long, within the rows.
+                        unsafe { local_affine_row_avx512(warp, y, &zs, &mut got) };
+                        let bits =
+                            |v: &[f64]| v[..n8].iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                        for (g, w) in [
+                            (&got.cu, &want.cu),
+                            (&got.cv, &want.cv),
+                            (&got.gxu, &want.gxu),
+                            (&got.gxv, &want.gxv),
+                            (&got.gyu, &want.gyu),
+                            (&got.gyv, &want.gyv),
+                        ] {
+                            assert_eq!(bits(g), bits(w), "affine row {y}, {hh}x{ww}");
+                        }
+                        assert_eq!(got.valid[..n8], want.valid[..n8], "validity, row {y}");
+                        for dy in -1..=1 {
+                            for dx in -1..=1 {
+                                let mut taps = vec![0u32; ww];
+                                window_tap_row(&want, (dx, dy), (hh, ww), &mut taps);
+                                for j in (0..n8).step_by(8) {
+                                    let mut lanes = [0u32; 8];
+                                    // SAFETY: AVX-512 F checked above; j + 8 <= the row's length.
+                                    unsafe {
+                                        _mm256_storeu_si256(
+                                            lanes.as_mut_ptr() as *mut __m256i,
+                                            affine_taps_avx512(
+                                                &got,
+                                                j,
+                                                got.valid_lanes[j / 8],
+                                                (dx, dy),
+                                                (hh, ww),
+                                            ),
+                                        )
+                                    };
+                                    assert_eq!(
+                                        lanes[..],
+                                        taps[j..j + 8],
+                                        "tap ({dx}, {dy}) at {j}"
+                                    );
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]
