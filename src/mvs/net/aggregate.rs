@@ -7,6 +7,7 @@
 //! minimum where it is.
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
+use rayon::prelude::*;
 
 /// SGM penalties in nats of the per-pixel cost: `p1` for a step of one plane between neighbours, `p2` for larger
 /// steps. Both zero turn the aggregation off.
@@ -87,7 +88,7 @@ fn aggregate_pixel_major(
         for &(dx, dy) in paths {
             aggregate_path(cost, &mut path, planes, h, w, dx, dy, agg);
             total
-                .iter_mut()
+                .par_iter_mut()
                 .zip(&path)
                 .for_each(|(t, l)| *t += l * scale);
         }
@@ -95,7 +96,7 @@ fn aggregate_pixel_major(
 }
 
 /// Runs `work` on the first and the second half of the paths in parallel, each adding into its own buffer of
-/// `len` zeros, and returns their sum: two threads, and the same sums in the same order on every run.
+/// `len` zeros, and returns their sum: the same sums in the same order on every run, however many threads.
 fn over_path_halves(
     len: usize,
     work: impl Fn(&[(isize, isize)], &mut Vec<f32>) + Sync,
@@ -113,7 +114,7 @@ fn over_path_halves(
             t
         },
     );
-    first.iter_mut().zip(&second).for_each(|(x, y)| *x += y);
+    first.par_iter_mut().zip(&second).for_each(|(x, y)| *x += y);
     first
 }
 
@@ -172,7 +173,9 @@ fn argmin(v: &[f32]) -> usize {
     k
 }
 
-/// One path's costs L_r, pixel-major.
+/// One path's costs L_r, pixel-major. Spread over threads without changing a value: a horizontal path's rows
+/// are independent paths, and on the other paths each pixel's predecessor is in the row before, so a row's pixels
+/// are independent once that row is done (the rows go in path order).
 #[allow(clippy::too_many_arguments)]
 fn aggregate_path(
     cost: &[f32],
@@ -184,22 +187,79 @@ fn aggregate_path(
     dy: isize,
     agg: &Aggregation,
 ) {
-    let mut prev = vec![0f32; planes];
-    for (x, y) in visiting_order(h, w, dx, dy) {
-        let p = y * w + x;
+    let row_len = w * planes;
+    if row_len == 0 {
+        return;
+    }
+    // L_r of pixel p from its cost and the predecessor q's L_r.
+    let step = |p: usize, q: usize, prev: &[f32], o: &mut [f32]| {
         let c = &cost[p * planes..(p + 1) * planes];
-        let Some(q) = predecessor(x, y, h, w, dx, dy) else {
-            out[p * planes..(p + 1) * planes].copy_from_slice(c);
-            continue;
-        };
-        prev.copy_from_slice(&out[q * planes..(q + 1) * planes]);
-        let kmin = argmin(&prev);
+        let kmin = argmin(prev);
         let min_prev = prev[kmin];
         let (p1, p2) = (agg.pen.p1, agg.p2(p, q, h * w));
-        let o = &mut out[p * planes..(p + 1) * planes];
         for d in 0..planes {
-            o[d] = c[d] + best_predecessor(&prev, d, kmin, p1, p2).1 - min_prev;
+            o[d] = c[d] + best_predecessor(prev, d, kmin, p1, p2).1 - min_prev;
         }
+    };
+    if dy == 0 {
+        out.par_chunks_mut(row_len).enumerate().for_each_init(
+            || vec![0f32; planes],
+            |prev, (y, row)| {
+                for (x, _) in visiting_order(1, w, dx, 0) {
+                    let p = y * w + x;
+                    let o = x * planes;
+                    match predecessor(x, 0, 1, w, dx, 0) {
+                        None => {
+                            row[o..o + planes].copy_from_slice(&cost[p * planes..(p + 1) * planes])
+                        }
+                        Some(qx) => {
+                            prev.copy_from_slice(&row[qx * planes..(qx + 1) * planes]);
+                            step(p, y * w + qx, prev, &mut row[o..o + planes]);
+                        }
+                    }
+                }
+            },
+        );
+        return;
+    }
+    let rows: Vec<usize> = if dy > 0 {
+        (0..h).collect()
+    } else {
+        (0..h).rev().collect()
+    };
+    // Pixels per task: a row of a few hundred pixels is split in a few parts, not one task per pixel.
+    let per_task = 64;
+    for y in rows {
+        let py = y as isize - dy;
+        if py < 0 || py >= h as isize {
+            out[y * row_len..(y + 1) * row_len]
+                .copy_from_slice(&cost[y * row_len..(y + 1) * row_len]);
+            continue;
+        }
+        let py = py as usize;
+        // The row before (immutable) and this row (written), from one buffer.
+        let (prev_row, row) = if py < y {
+            let (a, b) = out.split_at_mut(y * row_len);
+            (&a[py * row_len..(py + 1) * row_len], &mut b[..row_len])
+        } else {
+            let (a, b) = out.split_at_mut(py * row_len);
+            (&b[..row_len], &mut a[y * row_len..(y + 1) * row_len])
+        };
+        row.par_chunks_mut(per_task * planes)
+            .enumerate()
+            .for_each(|(t, chunk)| {
+                for (i, o) in chunk.chunks_exact_mut(planes).enumerate() {
+                    let x = t * per_task + i;
+                    let p = y * w + x;
+                    match predecessor(x, y, h, w, dx, dy) {
+                        None => o.copy_from_slice(&cost[p * planes..(p + 1) * planes]),
+                        Some(q) => {
+                            let qx = q - py * w;
+                            step(p, q, &prev_row[qx * planes..(qx + 1) * planes], o);
+                        }
+                    }
+                }
+            });
     }
 }
 
@@ -255,21 +315,27 @@ pub struct SemiGlobal(pub Aggregation);
 
 fn to_pixel_major(src: &[f32], planes: usize, n: usize) -> Vec<f32> {
     let mut out = vec![0f32; src.len()];
-    for d in 0..planes {
-        for p in 0..n {
-            out[p * planes + d] = src[d * n + p];
-        }
+    if planes == 0 {
+        return out;
     }
+    out.par_chunks_mut(planes).enumerate().for_each(|(p, px)| {
+        for (d, o) in px.iter_mut().enumerate() {
+            *o = src[d * n + p];
+        }
+    });
     out
 }
 
 fn to_plane_major(src: &[f32], planes: usize, n: usize) -> Vec<f32> {
     let mut out = vec![0f32; src.len()];
-    for p in 0..n {
-        for d in 0..planes {
-            out[d * n + p] = src[p * planes + d];
-        }
+    if n == 0 {
+        return out;
     }
+    out.par_chunks_mut(n).enumerate().for_each(|(d, plane)| {
+        for (p, o) in plane.iter_mut().enumerate() {
+            *o = src[p * planes + d];
+        }
+    });
     out
 }
 
