@@ -4,9 +4,6 @@
 use mimalloc as _;
 
 extern "C" {
-    /// mimalloc's collection of this thread's free memory (`force`: purge what is free now).
-    fn mi_collect(force: bool);
-    fn mi_option_get(option: std::ffi::c_int) -> std::ffi::c_long;
     /// From the mimalloc library the `mimalloc` crate links (its Rust binding sits behind a feature).
     fn mi_option_set(option: std::ffi::c_int, value: std::ffi::c_long);
 }
@@ -47,16 +44,4 @@ pub fn disable_transparent_huge_pages() -> bool {
     }
     #[cfg(not(target_os = "linux"))]
     false
-}
-
-/// Hands the memory that is free now back to the kernel once, then restores the purge delay it found (inference's
-/// "never", `keep_freed_memory`): inference calls it between its two stages, whose tensors differ in size, so that
-/// stage 1's freed blocks do not stay committed beside stage 2's.
-pub fn release_free_memory_now() {
-    unsafe {
-        let delay = mi_option_get(MI_OPTION_PURGE_DELAY);
-        mi_option_set(MI_OPTION_PURGE_DELAY, 0);
-        mi_collect(true);
-        mi_option_set(MI_OPTION_PURGE_DELAY, delay);
-    }
 }

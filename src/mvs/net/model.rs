@@ -580,11 +580,10 @@ impl MsderNet {
             }
             _ => None,
         };
-        // The census parts are done: the codes (0.23 GB at 1600x1200 x 5 views) go before the learned cost.
+        // The census parts are done: the codes (0.23 GB at 1600x1200 x 5 views) go before the learned cost. Their
+        // memory stays with the process for stage 2's tensors (handing it back to the kernel here made every view
+        // fault its pages in again, at the same peak).
         drop(codes);
-        if !train {
-            crate::alloc::release_free_memory_now();
-        }
         let hyps2 = Tensor::from_vec(hyp2, (d2, hh, ww), dev)?;
         let (prob, depth) = self.stage(
             &self.reg2,
