@@ -1178,6 +1178,8 @@ mod tests {
             (2, 8, 1, 50, 90, 3, 1),
             (1, 8, 1, 9, 300, 1, 0),
             (1, 3, 1, 5, 7, 3, 1),
+            // Rows wide enough for unmasked interior blocks between masked border ones.
+            (1, 8, 1, 7, 400, 3, 1),
         ] {
             for stride in [1, 2] {
                 if stride == 2 && k != 3 {

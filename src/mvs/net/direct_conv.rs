@@ -417,6 +417,11 @@ impl DirectConv<'_> {
                 // Lanes of output columns that exist.
                 let stores: [__mmask16; SINGLE_VECTORS] =
                     std::array::from_fn(|v| lane_mask((ox0 + v * LANES) as isize, wo));
+                // A block whose every tap reads inside the row needs no lane masks: the same sums, in about a
+                // third of the instructions.
+                let interior = ox0 as isize >= p
+                    && (ox0 + block + k - 1) as isize - p <= w as isize
+                    && ox0 + block <= wo;
                 for ci in 0..self.c {
                     for ky in 0..k {
                         let iy = oy as isize + ky as isize - p;
@@ -427,6 +432,15 @@ impl DirectConv<'_> {
                         for kx in 0..k {
                             let wv = _mm512_set1_ps(self.taps[(ci * k + ky) * k + kx]);
                             let start = (ox0 + kx) as isize - p;
+                            if interior {
+                                // SAFETY: start >= 0 and start + block <= w (`interior`).
+                                let base = row.add(start as usize);
+                                for (v, a) in acc.iter_mut().enumerate() {
+                                    let xv = _mm512_loadu_ps(base.add(v * LANES));
+                                    *a = _mm512_add_ps(*a, _mm512_mul_ps(wv, xv));
+                                }
+                                continue;
+                            }
                             for (v, a) in acc.iter_mut().enumerate() {
                                 let at = start + (v * LANES) as isize;
                                 // Output lanes whose input column is inside: the others add nothing.
