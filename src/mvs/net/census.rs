@@ -17,44 +17,50 @@ const RADIUS: i64 = 3;
 const BITS: f32 = ((2 * RADIUS + 1) * (2 * RADIUS + 1) - 1) as f32;
 
 /// Census bits of an h x w image plane: bit i is set when the i-th window neighbour is darker than the centre
-/// (neighbours outside the image repeat the border). Row by row: interior pixels compare whole row segments
-/// against shifted segments (no clamping, vectorisable), the RADIUS columns at each border clamp per tap.
+/// (neighbours outside the image repeat the border).
 pub fn census_transform(gray: &[f32], h: usize, w: usize) -> Vec<u64> {
     assert_eq!(gray.len(), h * w, "census: image size");
     let mut out = vec![0u64; h * w];
-    let r = RADIUS as usize;
-    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let centre = &gray[y * w..(y + 1) * w];
-        let mut i = 0;
-        for dy in -RADIUS..=RADIUS {
-            let yy = (y as i64 + dy).clamp(0, h as i64 - 1) as usize;
-            let other = &gray[yy * w..(yy + 1) * w];
-            for dx in -RADIUS..=RADIUS {
-                if dx == 0 && dy == 0 {
-                    continue;
-                }
-                let bit = 1u64 << i;
-                if w > 2 * r {
-                    // Interior: x + dx stays inside the row.
-                    let lo = r;
-                    let hi = w - r;
-                    let shifted = &other[(lo as i64 + dx) as usize..(hi as i64 + dx) as usize];
-                    for ((o, &c), &n) in row[lo..hi].iter_mut().zip(&centre[lo..hi]).zip(shifted) {
-                        *o |= if n < c { bit } else { 0 };
-                    }
-                }
-                let border = (0..r.min(w)).chain(w.saturating_sub(r).max(r.min(w))..w);
-                for x in border {
-                    let xx = (x as i64 + dx).clamp(0, w as i64 - 1) as usize;
-                    if other[xx] < centre[x] {
-                        row[x] |= bit;
-                    }
-                }
-                i += 1;
-            }
-        }
-    });
+    out.par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each(|(y, row)| census_row(gray, (h, w), y, row));
     out
+}
+
+/// Row y of `census_transform` into `row` (w codes). Interior pixels compare whole row segments against shifted
+/// segments (no clamping, vectorisable), the RADIUS columns at each border clamp per tap.
+fn census_row(gray: &[f32], (h, w): (usize, usize), y: usize, row: &mut [u64]) {
+    let r = RADIUS as usize;
+    row.iter_mut().for_each(|o| *o = 0);
+    let centre = &gray[y * w..(y + 1) * w];
+    let mut i = 0;
+    for dy in -RADIUS..=RADIUS {
+        let yy = (y as i64 + dy).clamp(0, h as i64 - 1) as usize;
+        let other = &gray[yy * w..(yy + 1) * w];
+        for dx in -RADIUS..=RADIUS {
+            if dx == 0 && dy == 0 {
+                continue;
+            }
+            let bit = 1u64 << i;
+            if w > 2 * r {
+                // Interior: x + dx stays inside the row.
+                let lo = r;
+                let hi = w - r;
+                let shifted = &other[(lo as i64 + dx) as usize..(hi as i64 + dx) as usize];
+                for ((o, &c), &n) in row[lo..hi].iter_mut().zip(&centre[lo..hi]).zip(shifted) {
+                    *o |= if n < c { bit } else { 0 };
+                }
+            }
+            let border = (0..r.min(w)).chain(w.saturating_sub(r).max(r.min(w))..w);
+            for x in border {
+                let xx = (x as i64 + dx).clamp(0, w as i64 - 1) as usize;
+                if other[xx] < centre[x] {
+                    row[x] |= bit;
+                }
+            }
+            i += 1;
+        }
+    }
 }
 
 /// The channel planes of view `i` of a normalised (V, C, H, W) batch, host side.
@@ -77,18 +83,25 @@ pub struct CensusCodes {
 /// pixel side by side (one cache line per lookup).
 pub fn view_codes(planes: &[&[f32]], (hh, ww): (usize, usize)) -> Vec<u64> {
     let channels = planes.len();
-    let per: Vec<Vec<u64>> = planes.iter().map(|p| census_transform(p, hh, ww)).collect();
+    for p in planes {
+        assert_eq!(p.len(), hh * ww, "census: image size");
+    }
     let mut codes = vec![0u64; hh * ww * channels];
+    // Each row's channel codes in a scratch row (in cache), then side by side: no whole-image plane per channel.
     codes
-        .par_chunks_mut(ww * channels)
+        .par_chunks_mut((ww * channels).max(1))
         .enumerate()
-        .for_each(|(y, row)| {
-            for (x, px) in row.chunks_exact_mut(channels).enumerate() {
-                for (o, c) in px.iter_mut().zip(&per) {
-                    *o = c[y * ww + x];
+        .for_each_init(
+            || vec![0u64; ww],
+            |scratch, (y, row)| {
+                for (ch, plane) in planes.iter().enumerate() {
+                    census_row(plane, (hh, ww), y, scratch);
+                    for (px, &code) in row.chunks_exact_mut(channels).zip(scratch.iter()) {
+                        px[ch] = code;
+                    }
                 }
-            }
-        });
+            },
+        );
     codes
 }
 
@@ -1234,6 +1247,17 @@ mod tests {
                 census_transform_per_pixel(&img, h, w),
                 "{h}x{w}"
             );
+            // A view's codes: the channels' codes side by side per pixel.
+            let planes: Vec<Vec<f32>> = (0..3).map(|c| texture(h, w, seed * 7 + c)).collect();
+            let refs: Vec<&[f32]> = planes.iter().map(|p| &p[..]).collect();
+            let per: Vec<Vec<u64>> = planes
+                .iter()
+                .map(|p| census_transform_per_pixel(p, h, w))
+                .collect();
+            let want: Vec<u64> = (0..h * w)
+                .flat_map(|i| per.iter().map(move |c| c[i]))
+                .collect();
+            assert_eq!(view_codes(&refs, (h, w)), want, "view codes, {h}x{w}");
         }
     }
 
