@@ -514,9 +514,10 @@ impl CensusCodes {
                     vec![0u32; w * d],
                     vec![NONE; 4 * w],
                     Vec::new(),
+                    vec![0u64; if wide { 2 * ww } else { 0 }],
                 )
             },
-            |(sum, count, idx, planar), (y, row)| {
+            |(sum, count, idx, planar, lanes), (y, row)| {
                 sum.iter_mut().for_each(|v| *v = 0);
                 count.iter_mut().for_each(|v| *v = 0);
                 if wide {
@@ -526,26 +527,32 @@ impl CensusCodes {
                 // second row's lookups find the first row's cache lines.
                 for (s, warp) in warps.iter().enumerate() {
                     for (k, &z) in planes.iter().enumerate() {
-                        for by in 0..4 {
-                            let v = 4 * y + by;
-                            if wide {
+                        if wide {
+                            // Per pixel over the block's four rows, then per block: one sum of four lanes per
+                            // block and plane instead of two vector reductions per eight lookups.
+                            lanes.iter_mut().for_each(|v| *v = 0);
+                            for by in 0..4 {
                                 let reference = &planar[by * 3 * ww..(by + 1) * 3 * ww];
                                 #[cfg(target_arch = "x86_64")]
                                 // SAFETY: `wide_lookups` checked the CPU's AVX-512 F and VPOPCNTDQ, three
                                 // channels and a width that is a multiple of 8; `nearest_row` leaves every
-                                // index in `idx` NONE or a pixel of the source.
+                                // index in `idx` NONE or a pixel of the source; `lanes` is 2 x ww long.
                                 unsafe {
-                                    nearest_row_avx512(warp, v, z as f64, (hh, ww), idx);
-                                    stage1_row_avx512(
-                                        reference,
-                                        &self.codes[s + 1],
-                                        idx,
-                                        (sum, count),
-                                        (d, k),
-                                    )
+                                    nearest_row_avx512(warp, 4 * y + by, z as f64, (hh, ww), idx);
+                                    stage1_row_avx512(reference, &self.codes[s + 1], idx, lanes)
                                 };
-                                continue;
                             }
+                            let (lane_sum, lane_count) = lanes.split_at(ww);
+                            for x in 0..w {
+                                sum[x * d + k] +=
+                                    lane_sum[4 * x..4 * x + 4].iter().sum::<u64>() as u32;
+                                count[x * d + k] +=
+                                    lane_count[4 * x..4 * x + 4].iter().sum::<u64>() as u32;
+                            }
+                            continue;
+                        }
+                        for by in 0..4 {
+                            let v = 4 * y + by;
                             nearest_row(warp, v, z as f64, (hh, ww), idx);
                             for (u, &q) in idx.iter().enumerate() {
                                 self.prefetch(s, idx.get(u + PREFETCH_AHEAD));
@@ -569,31 +576,34 @@ impl CensusCodes {
     }
 }
 
-/// One reference row's stage-1 lookups, eight pixels (two 4x4 blocks) at a time: the source's three channel codes
-/// gathered at `idx` (lanes whose index is NONE masked off), XORed with the reference's (`reference`: the row's
-/// codes channel-planar, 3 x ww), VPOPCNTQ, and each half's sum and count added to its block's entries at plane k
-/// (`sum[x * d + k]`). Integer sums: the same numbers as the scalar loop.
+/// One reference row's stage-1 lookups, eight pixels at a time: the source's three channel codes gathered at
+/// `idx` (lanes whose index is NONE masked off), XORed with the reference's (`reference`: the row's codes
+/// channel-planar, 3 x ww), VPOPCNTQ, and each pixel's differing bits and a count of 1 added to its lane
+/// (`lanes`: ww sums, then ww counts), where it is seen. Integer sums: the same numbers as the scalar loop.
 ///
 /// # Safety
 /// The CPU must have AVX-512 F and VPOPCNTDQ; `idx.len()` must be a multiple of 8 with `reference.len() == 3 *
-/// idx.len()`, and every index must be NONE or below `source.len() / 3`.
+/// idx.len()` and `lanes.len() == 2 * idx.len()`, and every index must be NONE or below `source.len() / 3`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vpopcntdq")]
-unsafe fn stage1_row_avx512(
-    reference: &[u64],
-    source: &[u64],
-    idx: &[u32],
-    (sum, count): (&mut [u32], &mut [u32]),
-    (d, k): (usize, usize),
-) {
+unsafe fn stage1_row_avx512(reference: &[u64], source: &[u64], idx: &[u32], lanes: &mut [u64]) {
     use std::arch::x86_64::*;
     let ww = idx.len();
-    debug_assert!(ww.is_multiple_of(8) && reference.len() == 3 * ww);
+    debug_assert!(ww.is_multiple_of(8) && reference.len() == 3 * ww && lanes.len() == 2 * ww);
     let none = _mm512_set1_epi64(NONE as i64);
+    let one = _mm512_set1_epi64(1);
     let src = source.as_ptr() as *const i64;
     for j in (0..ww).step_by(8) {
-        // SAFETY (all loads): j + 8 <= ww, so idx[j..j + 8] and reference[c * ww + j..][..8] are in bounds;
-        // the gathers read only lanes whose index is a source pixel.
+        // SAFETY (all loads and stores): j + 8 <= ww, so idx[j..j + 8], reference[c * ww + j..][..8] and
+        // lanes[j..][..8], lanes[ww + j..][..8] are in bounds; the gathers read only lanes whose index is a
+        // source pixel.
+        if j + 8 + PREFETCH_AHEAD <= ww {
+            for &q in &idx[j + PREFETCH_AHEAD..j + PREFETCH_AHEAD + 8] {
+                if q != NONE {
+                    _mm_prefetch::<_MM_HINT_T0>(src.wrapping_add(3 * q as usize) as *const i8);
+                }
+            }
+        }
         let q = _mm512_cvtepu32_epi64(_mm256_loadu_si256(idx.as_ptr().add(j) as *const __m256i));
         let seen: __mmask8 = _mm512_cmpneq_epi64_mask(q, none);
         if seen == 0 {
@@ -602,12 +612,16 @@ unsafe fn stage1_row_avx512(
         let bits = differing_bits8(src, q, seen, |c| {
             _mm512_loadu_si512(reference.as_ptr().add(c * ww + j) as *const _)
         });
-        let b = j / 4;
-        let (lo, hi) = (seen & 0x0f, seen & 0xf0);
-        sum[b * d + k] += _mm512_mask_reduce_add_epi64(lo, bits) as u32;
-        count[b * d + k] += lo.count_ones();
-        sum[(b + 1) * d + k] += _mm512_mask_reduce_add_epi64(hi, bits) as u32;
-        count[(b + 1) * d + k] += hi.count_ones();
+        let ps = lanes.as_mut_ptr().add(j) as *mut __m512i;
+        _mm512_storeu_si512(
+            ps,
+            _mm512_mask_add_epi64(_mm512_loadu_si512(ps), seen, _mm512_loadu_si512(ps), bits),
+        );
+        let pc = lanes.as_mut_ptr().add(ww + j) as *mut __m512i;
+        _mm512_storeu_si512(
+            pc,
+            _mm512_mask_add_epi64(_mm512_loadu_si512(pc), seen, _mm512_loadu_si512(pc), one),
+        );
     }
 }
 
