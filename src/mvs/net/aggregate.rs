@@ -538,6 +538,88 @@ mod tests {
         assert!(worst < 2e-3, "largest gradient error {worst}");
     }
 
+    /// The path walk before it was spread over threads: every pixel in visiting order, one at a time.
+    #[allow(clippy::too_many_arguments)]
+    fn aggregate_path_sequential(
+        cost: &[f32],
+        out: &mut [f32],
+        planes: usize,
+        h: usize,
+        w: usize,
+        dx: isize,
+        dy: isize,
+        agg: &Aggregation,
+    ) {
+        let mut prev = vec![0f32; planes];
+        for (x, y) in visiting_order(h, w, dx, dy) {
+            let p = y * w + x;
+            let c = &cost[p * planes..(p + 1) * planes];
+            let Some(q) = predecessor(x, y, h, w, dx, dy) else {
+                out[p * planes..(p + 1) * planes].copy_from_slice(c);
+                continue;
+            };
+            prev.copy_from_slice(&out[q * planes..(q + 1) * planes]);
+            let kmin = argmin(&prev);
+            let min_prev = prev[kmin];
+            let (p1, p2) = (agg.pen.p1, agg.p2(p, q, h * w));
+            let o = &mut out[p * planes..(p + 1) * planes];
+            for d in 0..planes {
+                o[d] = c[d] + best_predecessor(&prev, d, kmin, p1, p2).1 - min_prev;
+            }
+        }
+    }
+
+    #[test]
+    fn parallel_paths_equal_the_sequential_walk_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        // Rows shorter and longer than a task (64 pixels), one row, one column, one pixel.
+        for (planes, h, w) in [
+            (5usize, 7usize, 9usize),
+            (3, 4, 150),
+            (4, 1, 70),
+            (6, 30, 1),
+            (2, 1, 1),
+        ] {
+            let n = h * w;
+            let cost: Vec<f32> = (0..planes * n).map(|_| rng.gen_range(0.0..3.0)).collect();
+            let guide: Vec<f32> = (0..3 * n).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let pen = SgmPenalties {
+                p1: 0.3,
+                p2: 1.7,
+                edge: 0.2,
+            };
+            for agg in [
+                Aggregation::constant(pen),
+                Aggregation::guided(pen, guide, 3),
+            ] {
+                for &(dx, dy) in &PATHS {
+                    let (mut want, mut got) = (vec![0f32; planes * n], vec![1f32; planes * n]);
+                    aggregate_path_sequential(&cost, &mut want, planes, h, w, dx, dy, &agg);
+                    aggregate_path(&cost, &mut got, planes, h, w, dx, dy, &agg);
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(
+                        bits(&got),
+                        bits(&want),
+                        "path ({dx}, {dy}), {planes}x{h}x{w}"
+                    );
+                }
+            }
+            let logits: Vec<f32> = (0..planes * n).map(|_| rng.gen_range(-2.0..2.0)).collect();
+            let pixel_major = to_pixel_major(&logits, planes, n);
+            let want: Vec<f32> = (0..n)
+                .flat_map(|p| (0..planes).map(move |d| (p, d)))
+                .map(|(p, d)| logits[d * n + p])
+                .collect();
+            assert_eq!(pixel_major, want, "to_pixel_major {planes}x{h}x{w}");
+            assert_eq!(
+                to_plane_major(&pixel_major, planes, n),
+                logits,
+                "round trip"
+            );
+        }
+    }
+
     #[test]
     fn guided_p2_is_lower_across_colour_edges() {
         let pen = SgmPenalties {
