@@ -582,8 +582,8 @@ mod tests {
             (2, 1, 1),
         ] {
             let n = h * w;
-            let cost: Vec<f32> = (0..planes * n).map(|_| rng.gen_range(0.0..3.0)).collect();
-            let guide: Vec<f32> = (0..3 * n).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let cost: Vec<f32> = (0..planes * n).map(|_| rng.random_range(0.0..3.0)).collect();
+            let guide: Vec<f32> = (0..3 * n).map(|_| rng.random_range(-1.0..1.0)).collect();
             let pen = SgmPenalties {
                 p1: 0.3,
                 p2: 1.7,
@@ -605,7 +605,7 @@ mod tests {
                     );
                 }
             }
-            let logits: Vec<f32> = (0..planes * n).map(|_| rng.gen_range(-2.0..2.0)).collect();
+            let logits: Vec<f32> = (0..planes * n).map(|_| rng.random_range(-2.0..2.0)).collect();
             let pixel_major = to_pixel_major(&logits, planes, n);
             let want: Vec<f32> = (0..n)
                 .flat_map(|p| (0..planes).map(move |d| (p, d)))
