@@ -582,7 +582,9 @@ mod tests {
             (2, 1, 1),
         ] {
             let n = h * w;
-            let cost: Vec<f32> = (0..planes * n).map(|_| rng.random_range(0.0..3.0)).collect();
+            let cost: Vec<f32> = (0..planes * n)
+                .map(|_| rng.random_range(0.0..3.0))
+                .collect();
             let guide: Vec<f32> = (0..3 * n).map(|_| rng.random_range(-1.0..1.0)).collect();
             let pen = SgmPenalties {
                 p1: 0.3,
@@ -605,7 +607,9 @@ mod tests {
                     );
                 }
             }
-            let logits: Vec<f32> = (0..planes * n).map(|_| rng.random_range(-2.0..2.0)).collect();
+            let logits: Vec<f32> = (0..planes * n)
+                .map(|_| rng.random_range(-2.0..2.0))
+                .collect();
             let pixel_major = to_pixel_major(&logits, planes, n);
             let want: Vec<f32> = (0..n)
                 .flat_map(|p| (0..planes).map(move |d| (p, d)))

@@ -70,13 +70,46 @@ fn residual_energy(
             return None;
         }
         let taps = bilinear_taps(u, v, h, w);
-        let source = f_src[k];
-        for ch in 0..c {
-            let r = sample_channel(source, c, ch, &taps) - f_ref[ch * hw + p];
+        let mut buf = [0f32; MAX_PIXEL_CHANNELS];
+        let samples = sample_pixel(f_src[k], c, &taps, &mut buf);
+        for (ch, &s) in samples.iter().enumerate() {
+            let r = s - f_ref[ch * hw + p];
             e += (r as f64) * (r as f64);
         }
     }
     Some(e)
+}
+
+/// The most channels `sample_pixel` takes (the variance kernels' limit too).
+const MAX_PIXEL_CHANNELS: usize = 64;
+
+/// `sample_channel` of every channel at once, into `buf` (returned as the first `c` values): for the network's
+/// eight-channel level 2 a fixed-size loop that the compiler vectorises across the channels, with each channel's
+/// products and sums in `sample_channel`'s order from the same start (`Sum`'s neutral element), so the same bits.
+#[inline(always)]
+fn sample_pixel<'a>(
+    hwc: &[f32],
+    c: usize,
+    taps: &[(usize, f32); 4],
+    buf: &'a mut [f32; MAX_PIXEL_CHANNELS],
+) -> &'a [f32] {
+    assert!(c <= MAX_PIXEL_CHANNELS, "Gauss-Newton: {c} channels");
+    if c == 8 {
+        let start: f32 = std::iter::empty::<f32>().sum();
+        let mut acc = [start; 8];
+        for &(i, w) in taps {
+            let px: &[f32; 8] = hwc[i * 8..i * 8 + 8].try_into().expect("eight channels");
+            for (a, &x) in acc.iter_mut().zip(px) {
+                *a += x * w;
+            }
+        }
+        buf[..8].copy_from_slice(&acc);
+    } else {
+        for (ch, o) in buf[..c].iter_mut().enumerate() {
+            *o = sample_channel(hwc, c, ch, taps);
+        }
+    }
+    &buf[..c]
 }
 
 /// `sampling::sample` of channel `ch` of channels-last features (H, W, C): the same taps, products and order.
@@ -120,6 +153,7 @@ pub fn gauss_newton_step_channels_last(
             let mut out = depth[y * w..(y + 1) * w].to_vec();
             let (mut acc, mut cons) = (0, 0);
             let mut used = vec![false; warps.len()];
+            let mut samples = [[0f32; MAX_PIXEL_CHANNELS]; 5];
             for x in 0..w {
                 let d = depth[y * w + x] as f64;
                 if d <= 0.0 {
@@ -147,11 +181,21 @@ pub fn gauss_newton_step_channels_last(
                         bilinear_taps(u, v - 1.0, h, w),
                     );
                     let source = f_src[k];
-                    let at = |ch: usize, taps| sample_channel(source, c, ch, taps);
+                    // The five samples of every channel first (vectorised across the channels).
+                    let [b0, b_up, b_um, b_vp, b_vm] = &mut samples;
+                    let s0 = sample_pixel(source, c, &t0, b0);
+                    let (s_up, s_um) = (
+                        sample_pixel(source, c, &tup, b_up),
+                        sample_pixel(source, c, &tum, b_um),
+                    );
+                    let (s_vp, s_vm) = (
+                        sample_pixel(source, c, &tvp, b_vp),
+                        sample_pixel(source, c, &tvm, b_vm),
+                    );
                     for ch in 0..c {
-                        let r = (at(ch, &t0) - f_ref[ch * hw + p]) as f64;
-                        let gu = 0.5 * (at(ch, &tup) - at(ch, &tum)) as f64;
-                        let gv = 0.5 * (at(ch, &tvp) - at(ch, &tvm)) as f64;
+                        let r = (s0[ch] - f_ref[ch * hw + p]) as f64;
+                        let gu = 0.5 * (s_up[ch] - s_um[ch]) as f64;
+                        let gv = 0.5 * (s_vp[ch] - s_vm[ch]) as f64;
                         let j = gu * du + gv * dv;
                         a_sum += j * r;
                         b_sum += j * j;
@@ -328,24 +372,48 @@ mod tests {
     /// random points inside, across the borders and outside, at an odd size.
     #[test]
     fn channels_last_samples_are_the_planar_ones() {
-        let (c, h, w) = (5, 7, 11);
+        for c in [5, 8] {
+            channels_last_samples_are_the_planar_ones_with(c);
+        }
+    }
+
+    fn channels_last_samples_are_the_planar_ones_with(c: usize) {
+        let (h, w) = (7, 11);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        // Signed zeros among the values: a sum of zero products keeps its sign only from the same start.
         let planar: Vec<f32> = (0..c * h * w)
-            .map(|_| rng.random_range(-2.0..2.0))
+            .map(|i| match i % 9 {
+                0 => -0.0,
+                1 => 0.0,
+                _ => rng.random_range(-2.0..2.0),
+            })
             .collect();
         let hwc = super::super::warp::channels_last(&planar, 1, c, h * w);
-        for _ in 0..2000 {
-            let (u, v) = (
-                rng.random_range(-2.0..w as f64 + 1.0),
-                rng.random_range(-2.0..h as f64 + 1.0),
-            );
+        // Integer points too (weights 1 and 0), so some samples are sums of zero products.
+        for i in 0..2000 {
+            let (u, v) = if i % 4 == 0 {
+                (rng.random_range(0..w) as f64, rng.random_range(0..h) as f64)
+            } else {
+                (
+                    rng.random_range(-2.0..w as f64 + 1.0),
+                    rng.random_range(-2.0..h as f64 + 1.0),
+                )
+            };
             let taps = bilinear_taps(u, v, h, w);
+            let mut buf = [0f32; MAX_PIXEL_CHANNELS];
+            let all = sample_pixel(&hwc, c, &taps, &mut buf);
             for ch in 0..c {
                 let want = sample(&planar[ch * h * w..(ch + 1) * h * w], &taps);
                 assert_eq!(
                     sample_channel(&hwc, c, ch, &taps).to_bits(),
                     want.to_bits(),
                     "({u}, {v}) channel {ch}"
+                );
+                // All channels at once (the eight-channel path is vectorised), signed zeros included.
+                assert_eq!(
+                    all[ch].to_bits(),
+                    want.to_bits(),
+                    "({u}, {v}) all channels, {ch}"
                 );
             }
         }
