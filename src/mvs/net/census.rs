@@ -350,9 +350,9 @@ impl CensusCodes {
 
     /// One (source, plane) of row y of `pixel_cost`, eight pixels at a time: the local affine maps
     /// (`local_affine_row_avx512`) and per window tap the eight pixels' source pixels (`affine_taps_avx512`: the
-    /// scalar arithmetic in the same order, so the same pixels), then the source's three channel codes gathered, XORed with the reference's (`sc.planar`: rows r0.., channel-
-    /// planar), VPOPCNTQ, summed over the taps per pixel, and added to the pixel's entry at plane k. Integer sums:
-    /// the same numbers as the scalar loop.
+    /// scalar arithmetic in the same order, so the same pixels), then the source's three channel codes gathered,
+    /// XORed with the reference's (`sc.planar`: rows r0.., channel-planar), VPOPCNTQ, summed over the taps per
+    /// pixel, and added to the pixel's entry at plane k. Integer sums: the same numbers as the scalar loop.
     ///
     /// # Safety
     /// The CPU must have AVX-512 F and VPOPCNTDQ; three channels, a width that is a multiple of 8, and
@@ -612,16 +612,11 @@ unsafe fn stage1_row_avx512(reference: &[u64], source: &[u64], idx: &[u32], lane
         let bits = differing_bits8(src, q, seen, |c| {
             _mm512_loadu_si512(reference.as_ptr().add(c * ww + j) as *const _)
         });
-        let ps = lanes.as_mut_ptr().add(j) as *mut __m512i;
-        _mm512_storeu_si512(
-            ps,
-            _mm512_mask_add_epi64(_mm512_loadu_si512(ps), seen, _mm512_loadu_si512(ps), bits),
-        );
-        let pc = lanes.as_mut_ptr().add(ww + j) as *mut __m512i;
-        _mm512_storeu_si512(
-            pc,
-            _mm512_mask_add_epi64(_mm512_loadu_si512(pc), seen, _mm512_loadu_si512(pc), one),
-        );
+        for (at, add) in [(j, bits), (ww + j, one)] {
+            let p = lanes.as_mut_ptr().add(at) as *mut __m512i;
+            let old = _mm512_loadu_si512(p);
+            _mm512_storeu_si512(p, _mm512_mask_add_epi64(old, seen, old, add));
+        }
     }
 }
 
@@ -698,19 +693,10 @@ unsafe fn nearest_row_avx512(
     out: &mut [u32],
 ) {
     use std::arch::x86_64::*;
-    let (m, b) = (&warp.m, &warp.b);
+    let b = &warp.b;
     let vf = v as f64;
     let zv = _mm512_set1_pd(z);
-    // Ray component i at u: m[3i] * u + m[3i + 1] * v + m[3i + 2], left to right.
-    let ray = |i: usize, uf: __m512d| {
-        _mm512_add_pd(
-            _mm512_add_pd(
-                _mm512_mul_pd(_mm512_set1_pd(m[3 * i]), uf),
-                _mm512_set1_pd(m[3 * i + 1] * vf),
-            ),
-            _mm512_set1_pd(m[3 * i + 2]),
-        )
-    };
+    let ray = |i: usize, uf: __m512d| ray_lanes(warp, i, uf, vf);
     let full = out.len() / 8 * 8;
     for j in (0..full).step_by(8) {
         let uf = lane_columns(j);
@@ -727,6 +713,28 @@ unsafe fn nearest_row_avx512(
     for (u, o) in out.iter_mut().enumerate().skip(full) {
         *o = nearest_pixel(warp, &warp.ray(u as f64, vf), z, (hh, ww));
     }
+}
+
+/// Component i of `ViewWarp::ray` at columns `uf` of row `row`: m[3i] * u + m[3i + 1] * row + m[3i + 2], left to
+/// right, as the scalar code computes it.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn ray_lanes(
+    warp: &ViewWarp,
+    i: usize,
+    uf: std::arch::x86_64::__m512d,
+    row: f64,
+) -> std::arch::x86_64::__m512d {
+    use std::arch::x86_64::*;
+    let m = &warp.m;
+    _mm512_add_pd(
+        _mm512_add_pd(
+            _mm512_mul_pd(_mm512_set1_pd(m[3 * i]), uf),
+            _mm512_set1_pd(m[3 * i + 1] * row),
+        ),
+        _mm512_set1_pd(m[3 * i + 2]),
+    )
 }
 
 /// The columns j..j + 8 as f64 lanes (exact integers).
@@ -878,8 +886,8 @@ fn window_tap_row(a: &AffineRow, (dx, dy): (i64, i64), (hh, ww): (usize, usize),
     }
 }
 
-/// `local_affine_row` eight pixels at a time (AVX-512), with `valid_lanes` filled too: the same operations in
-/// the same order (the scalar row left most of its twelve divisions' neighbours in scalar code).
+/// `local_affine_row` eight pixels at a time (AVX-512): the same operations in the same order, with the validity
+/// as lane masks (`valid_lanes`, the only validity the wide path reads; `valid` is the scalar path's).
 ///
 /// # Safety
 /// The CPU must have AVX-512 F, and `zs.len()` must be a multiple of 8 no longer than the row's arrays.
@@ -888,18 +896,9 @@ fn window_tap_row(a: &AffineRow, (dx, dy): (i64, i64), (hh, ww): (usize, usize),
 unsafe fn local_affine_row_avx512(warp: &ViewWarp, y: usize, zs: &[f32], out: &mut AffineRow) {
     use std::arch::x86_64::*;
     debug_assert!(zs.len().is_multiple_of(8) && zs.len() <= out.cu.len());
-    let (m, b) = (&warp.m, &warp.b);
+    let b = &warp.b;
     let yf = y as f64;
-    // Ray component i at (u, row): m[3i] * u + m[3i + 1] * row + m[3i + 2], left to right.
-    let ray = |i: usize, uf: __m512d, row: f64| {
-        _mm512_add_pd(
-            _mm512_add_pd(
-                _mm512_mul_pd(_mm512_set1_pd(m[3 * i]), uf),
-                _mm512_set1_pd(m[3 * i + 1] * row),
-            ),
-            _mm512_set1_pd(m[3 * i + 2]),
-        )
-    };
+    let ray = |i: usize, uf: __m512d, row: f64| ray_lanes(warp, i, uf, row);
     let inf = _mm512_set1_pd(f64::INFINITY);
     let finite = |x: __m512d| {
         let abs = _mm512_castsi512_pd(_mm512_and_si512(
@@ -939,11 +938,7 @@ unsafe fn local_affine_row_avx512(warp: &ViewWarp, y: usize, zs: &[f32], out: &m
         ] {
             _mm512_storeu_pd(arr.as_mut_ptr().add(j), val);
         }
-        let ok = ok_c & ok_e & ok_f;
-        out.valid_lanes[j / 8] = ok;
-        for (i, v) in out.valid[j..j + 8].iter_mut().enumerate() {
-            *v = ok >> i & 1 == 1;
-        }
+        out.valid_lanes[j / 8] = ok_c & ok_e & ok_f;
     }
 }
 
@@ -1595,7 +1590,10 @@ mod tests {
                         ] {
                             assert_eq!(bits(g), bits(w), "affine row {y}, {hh}x{ww}");
                         }
-                        assert_eq!(got.valid[..n8], want.valid[..n8], "validity, row {y}");
+                        let lanes: Vec<bool> = (0..n8)
+                            .map(|x| got.valid_lanes[x / 8] >> (x % 8) & 1 == 1)
+                            .collect();
+                        assert_eq!(lanes[..], want.valid[..n8], "validity, row {y}");
                         for dy in -1..=1 {
                             for dx in -1..=1 {
                                 let mut taps = vec![0u32; ww];
