@@ -251,15 +251,22 @@ impl CensusCodes {
     /// row: per (source, plane) the projections of a whole row first (vectorisable), then its lookups, which
     /// walk the source along one line instead of jumping between planes.
     pub fn pixel_cost(&self, warps: &[ViewWarp], hyps: &[f32], d: usize) -> Vec<f32> {
-        self.pixel_cost_with(warps, hyps, d, self.wide_lookups())
+        self.pixel_cost_with(warps, hyps, d, self.kernel())
     }
 
-    /// `pixel_cost` with the eight-pixel lookups (`wide`, where `wide_lookups` allows them) or the scalar ones.
-    fn pixel_cost_with(&self, warps: &[ViewWarp], hyps: &[f32], d: usize, wide: bool) -> Vec<f32> {
+    /// `pixel_cost` on the given kernel (one of `kernels`).
+    fn pixel_cost_with(
+        &self,
+        warps: &[ViewWarp],
+        hyps: &[f32],
+        d: usize,
+        kernel: Kernel,
+    ) -> Vec<f32> {
         assert!(
-            !wide || self.wide_lookups(),
-            "census: wide lookups need AVX-512"
+            self.kernels().contains(&kernel),
+            "census: {kernel:?} is not available here"
         );
+        let wide = kernel == Kernel::Avx512;
         let (hh, ww) = self.size;
         let n = hh * ww;
         assert_eq!(hyps.len(), d * n, "census: hypotheses");
@@ -285,6 +292,15 @@ impl CensusCodes {
                             // is a multiple of 8 (`wide_lookups`); the tap indices are NONE or source pixels.
                             unsafe {
                                 self.window_sums_avx512(s, warp, (y, r0), zs, sc, (d, k))
+                            };
+                            continue;
+                        }
+                        if kernel == Kernel::Avx2 {
+                            #[cfg(target_arch = "x86_64")]
+                            // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2; the tap indices are
+                            // NONE or source pixels.
+                            unsafe {
+                                self.window_sums_avx2(s, warp, y, zs, sc, (d, k))
                             };
                             continue;
                         }
@@ -434,18 +450,95 @@ impl CensusCodes {
         }
     }
 
-    /// Whether the lookups can run eight pixels at a time (`stage1_row_avx512`): on a CPU with AVX-512 F and
+    /// One (source, plane) of row y of `pixel_cost`, four pixels at a time (AVX2): the local affine maps
+    /// (`local_affine_row_avx2`) and per window tap the four pixels' source pixels (`affine_taps_avx2`), then
+    /// scalar lookups, summed over the nine taps per pixel before they are added to its entry at plane k. The last
+    /// `ww % 4` pixels take the scalar taps. Integer sums: the same numbers as the scalar loop.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2, and the image must have fewer than 2^31 pixels.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn window_sums_avx2(
+        &self,
+        s: usize,
+        warp: &ViewWarp,
+        y: usize,
+        zs: &[f32],
+        sc: &mut WindowScratch,
+        (d, k): (usize, usize),
+    ) {
+        let (hh, ww) = self.size;
+        local_affine_row_avx2(warp, y, zs, &mut sc.affine);
+        let full = ww / 4 * 4;
+        for j in (0..ww).step_by(4) {
+            let n = 4.min(ww - j);
+            if !sc.affine.valid[j..j + n].iter().any(|&v| v) {
+                continue;
+            }
+            let (mut sum, mut cnt) = ([0u32; 4], [0u32; 4]);
+            for dy in -1i64..=1 {
+                let wy = y as i64 + dy;
+                if wy < 0 || wy >= hh as i64 {
+                    continue;
+                }
+                let wy = wy as usize;
+                for dx in -1i64..=1 {
+                    let q = if j < full {
+                        affine_taps_avx2(&sc.affine, j, (dx, dy), (hh, ww))
+                    } else {
+                        std::array::from_fn(|i| {
+                            if i < n {
+                                window_tap(&sc.affine, j + i, (dx, dy), (hh, ww))
+                            } else {
+                                NONE
+                            }
+                        })
+                    };
+                    for i in 0..n {
+                        // Window pixels outside the reference are skipped (x + dx in 0..ww).
+                        let wx = (j + i) as i64 + dx;
+                        if q[i] == NONE || wx < 0 || wx >= ww as i64 {
+                            continue;
+                        }
+                        sum[i] += self.hamming_at(s, wy * ww + wx as usize, q[i] as usize);
+                        cnt[i] += 1;
+                    }
+                }
+            }
+            for i in 0..n {
+                sc.sum[(j + i) * d + k] += sum[i];
+                sc.cnt[(j + i) * d + k] += cnt[i];
+            }
+        }
+    }
+
+    /// The kernels this CPU can run on these codes, slowest first: always the scalar one; the AVX2 one where the
+    /// CPU has AVX2; the AVX-512 one (`stage1_row_avx512`, eight lookups at a time) on a CPU with AVX-512 F and
     /// VPOPCNTDQ, for three channels and a width that is a multiple of 8 (the padded batches').
-    fn wide_lookups(&self) -> bool {
+    fn kernels(&self) -> Vec<Kernel> {
+        let mut kernels = vec![Kernel::Scalar];
         #[cfg(target_arch = "x86_64")]
         {
-            self.channels == 3
-                && self.size.1.is_multiple_of(8)
+            // The AVX2 kernels convert flat pixel indices through i32.
+            let (hh, ww) = self.size;
+            if std::arch::is_x86_feature_detected!("avx2") && hh * ww < i32::MAX as usize {
+                kernels.push(Kernel::Avx2);
+            }
+            if self.channels == 3
+                && ww.is_multiple_of(8)
                 && std::arch::is_x86_feature_detected!("avx512f")
                 && std::arch::is_x86_feature_detected!("avx512vpopcntdq")
+            {
+                kernels.push(Kernel::Avx512);
+            }
         }
-        #[cfg(not(target_arch = "x86_64"))]
-        false
+        kernels
+    }
+
+    /// The fastest of `kernels`.
+    fn kernel(&self) -> Kernel {
+        *self.kernels().last().expect("the scalar kernel")
     }
 
     /// The reference's codes of rows y0..y0 + n, channel-planar (`planar[(row * 3 + c) * ww + u]`), so that the
@@ -469,6 +562,14 @@ impl CensusCodes {
     #[inline(always)]
     fn hamming_at(&self, s: usize, p: usize, q: usize) -> u32 {
         let c = self.channels;
+        if c == 3 {
+            // Fixed-size reads: three POPCNTs, no loop.
+            let a: &[u64; 3] = self.codes[0][p * 3..p * 3 + 3].try_into().unwrap();
+            let b: &[u64; 3] = self.codes[s + 1][q * 3..q * 3 + 3].try_into().unwrap();
+            return (a[0] ^ b[0]).count_ones()
+                + (a[1] ^ b[1]).count_ones()
+                + (a[2] ^ b[2]).count_ones();
+        }
         self.codes[0][p * c..p * c + c]
             .iter()
             .zip(&self.codes[s + 1][q * c..q * c + c])
@@ -484,15 +585,16 @@ impl CensusCodes {
     /// lookups (consecutive pixels, consecutive source pixels). The sums are integers, so the order in which
     /// they are added does not change them.
     pub fn stage1_cost(&self, warps: &[ViewWarp], planes: &[f32]) -> Vec<f32> {
-        self.stage1_cost_with(warps, planes, self.wide_lookups())
+        self.stage1_cost_with(warps, planes, self.kernel())
     }
 
-    /// `stage1_cost` with the eight-pixel lookups (`wide`, where `wide_lookups` allows them) or the scalar ones.
-    fn stage1_cost_with(&self, warps: &[ViewWarp], planes: &[f32], wide: bool) -> Vec<f32> {
+    /// `stage1_cost` on the given kernel (one of `kernels`).
+    fn stage1_cost_with(&self, warps: &[ViewWarp], planes: &[f32], kernel: Kernel) -> Vec<f32> {
         assert!(
-            !wide || self.wide_lookups(),
-            "census: wide lookups need AVX-512"
+            self.kernels().contains(&kernel),
+            "census: {kernel:?} is not available here"
         );
+        let wide = kernel == Kernel::Avx512;
         assert_eq!(
             self.codes.len(),
             warps.len() + 1,
@@ -534,7 +636,7 @@ impl CensusCodes {
                             for by in 0..4 {
                                 let reference = &planar[by * 3 * ww..(by + 1) * 3 * ww];
                                 #[cfg(target_arch = "x86_64")]
-                                // SAFETY: `wide_lookups` checked the CPU's AVX-512 F and VPOPCNTDQ, three
+                                // SAFETY: `kernels` checked the CPU's AVX-512 F and VPOPCNTDQ, three
                                 // channels and a width that is a multiple of 8; `nearest_row` leaves every
                                 // index in `idx` NONE or a pixel of the source; `lanes` is 2 x ww long.
                                 unsafe {
@@ -553,7 +655,15 @@ impl CensusCodes {
                         }
                         for by in 0..4 {
                             let v = 4 * y + by;
-                            nearest_row(warp, v, z as f64, (hh, ww), idx);
+                            match kernel {
+                                #[cfg(target_arch = "x86_64")]
+                                // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2 and for images of
+                                // fewer than 2^31 pixels.
+                                Kernel::Avx2 => unsafe {
+                                    nearest_row_avx2(warp, v, z as f64, (hh, ww), idx)
+                                },
+                                _ => nearest_row(warp, v, z as f64, (hh, ww), idx),
+                            }
                             for (u, &q) in idx.iter().enumerate() {
                                 self.prefetch(s, idx.get(u + PREFETCH_AHEAD));
                                 if q == NONE {
@@ -645,6 +755,19 @@ unsafe fn differing_bits8(
         bits = _mm512_add_epi64(bits, _mm512_popcnt_epi64(_mm512_xor_si512(reference(c), s)));
     }
     bits
+}
+
+/// The instructions the census costs run on (`CensusCodes::kernels`). Every kernel gives the same costs, bit for
+/// bit: the projections make the scalar code's IEEE operations in its order, and the sums are integers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kernel {
+    /// Portable code.
+    Scalar,
+    /// Projections four pixels at a time (AVX2); the lookups by scalar POPCNT, as AVX2 has no vector popcount
+    /// and its gathers are slow on many of its CPUs.
+    Avx2,
+    /// Projections and lookups eight pixels at a time (AVX-512 F and VPOPCNTDQ).
+    Avx512,
 }
 
 /// How many lookups ahead `CensusCodes::prefetch` asks for.
@@ -852,37 +975,48 @@ impl WindowScratch {
 /// row vectorises (an invalid pixel's map is computed but never used).
 #[inline(always)]
 fn local_affine_row(warp: &ViewWarp, y: usize, zs: &[f32], out: &mut AffineRow) {
-    let yf = y as f64;
-    let b = warp.b;
     for (x, &z) in zs.iter().enumerate() {
-        let (xf, z) = (x as f64, z as f64);
-        let project = |a: [f64; 3]| {
-            let x2 = a[2] * z + b[2];
-            let (u, v) = ((a[0] * z + b[0]) / x2, (a[1] * z + b[1]) / x2);
-            (u, v, x2 > 1e-9 && u.is_finite() && v.is_finite())
-        };
-        let (cu, cv, ok_c) = project(warp.ray(xf, yf));
-        let (eu, ev, ok_e) = project(warp.ray(xf + 1.0, yf));
-        let (fu, fv, ok_f) = project(warp.ray(xf, yf + 1.0));
-        (out.cu[x], out.cv[x]) = (cu, cv);
-        (out.gxu[x], out.gxv[x]) = (eu - cu, ev - cv);
-        (out.gyu[x], out.gyv[x]) = (fu - cu, fv - cv);
-        out.valid[x] = ok_c & ok_e & ok_f;
+        local_affine_pixel(warp, (x, y), z, out);
     }
+}
+
+/// `local_affine_row` of pixel (x, y) alone.
+#[inline(always)]
+fn local_affine_pixel(warp: &ViewWarp, (x, y): (usize, usize), z: f32, out: &mut AffineRow) {
+    let (xf, yf, z) = (x as f64, y as f64, z as f64);
+    let b = warp.b;
+    let project = |a: [f64; 3]| {
+        let x2 = a[2] * z + b[2];
+        let (u, v) = ((a[0] * z + b[0]) / x2, (a[1] * z + b[1]) / x2);
+        (u, v, x2 > 1e-9 && u.is_finite() && v.is_finite())
+    };
+    let (cu, cv, ok_c) = project(warp.ray(xf, yf));
+    let (eu, ev, ok_e) = project(warp.ray(xf + 1.0, yf));
+    let (fu, fv, ok_f) = project(warp.ray(xf, yf + 1.0));
+    (out.cu[x], out.cv[x]) = (cu, cv);
+    (out.gxu[x], out.gxv[x]) = (eu - cu, ev - cv);
+    (out.gyu[x], out.gyv[x]) = (fu - cu, fv - cv);
+    out.valid[x] = ok_c & ok_e & ok_f;
 }
 
 /// The source pixel of window tap (dx, dy) of every pixel of a row through its local affine map, or NONE.
 #[inline(always)]
-fn window_tap_row(a: &AffineRow, (dx, dy): (i64, i64), (hh, ww): (usize, usize), out: &mut [u32]) {
-    let (fx, fy) = (dx as f64, dy as f64);
+fn window_tap_row(a: &AffineRow, tap: (i64, i64), size: (usize, usize), out: &mut [u32]) {
     for (x, o) in out.iter_mut().enumerate() {
-        let su = (a.cu[x] + fx * a.gxu[x] + fy * a.gyu[x]).round();
-        let sv = (a.cv[x] + fx * a.gxv[x] + fy * a.gyv[x]).round();
-        *o = if a.valid[x] && su >= 0.0 && su < ww as f64 && sv >= 0.0 && sv < hh as f64 {
-            sv as u32 * ww as u32 + su as u32
-        } else {
-            NONE
-        };
+        *o = window_tap(a, x, tap, size);
+    }
+}
+
+/// `window_tap_row` of pixel x alone.
+#[inline(always)]
+fn window_tap(a: &AffineRow, x: usize, (dx, dy): (i64, i64), (hh, ww): (usize, usize)) -> u32 {
+    let (fx, fy) = (dx as f64, dy as f64);
+    let su = (a.cu[x] + fx * a.gxu[x] + fy * a.gyu[x]).round();
+    let sv = (a.cv[x] + fx * a.gxv[x] + fy * a.gyv[x]).round();
+    if a.valid[x] && su >= 0.0 && su < ww as f64 && sv >= 0.0 && sv < hh as f64 {
+        sv as u32 * ww as u32 + su as u32
+    } else {
+        NONE
     }
 }
 
@@ -972,6 +1106,219 @@ unsafe fn affine_taps_avx512(
         valid,
         size,
     )
+}
+
+/// `nearest_row` four pixels at a time (AVX2): the same IEEE operations in the same order as `nearest_pixel` and
+/// `ViewWarp::ray` (no fused multiply-add), so the same pixels; the last `out.len() % 4` pixels through
+/// `nearest_pixel`.
+///
+/// # Safety
+/// The CPU must have AVX2, and the image must have fewer than 2^31 pixels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn nearest_row_avx2(
+    warp: &ViewWarp,
+    v: usize,
+    z: f64,
+    (hh, ww): (usize, usize),
+    out: &mut [u32],
+) {
+    use std::arch::x86_64::*;
+    let b = &warp.b;
+    let vf = v as f64;
+    let zv = _mm256_set1_pd(z);
+    let ray = |i: usize, uf: __m256d| ray_lanes4(warp, i, uf, vf);
+    let full = out.len() / 4 * 4;
+    for j in (0..full).step_by(4) {
+        let uf = lane_columns4(j);
+        let x2 = _mm256_add_pd(_mm256_mul_pd(ray(2, uf), zv), _mm256_set1_pd(b[2]));
+        let coord = |i: usize| {
+            let n = _mm256_add_pd(_mm256_mul_pd(ray(i, uf), zv), _mm256_set1_pd(b[i]));
+            round_half_away4(_mm256_div_pd(n, x2))
+        };
+        let ahead = _mm256_cmp_pd::<_CMP_GT_OQ>(x2, _mm256_set1_pd(1e-9));
+        let idx = pixel_index4(coord(0), coord(1), ahead, (hh, ww));
+        // SAFETY: j + 4 <= out.len().
+        _mm_storeu_si128(out.as_mut_ptr().add(j) as *mut __m128i, idx);
+    }
+    for (u, o) in out.iter_mut().enumerate().skip(full) {
+        *o = nearest_pixel(warp, &warp.ray(u as f64, vf), z, (hh, ww));
+    }
+}
+
+/// `ray_lanes` in four lanes (AVX2).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn ray_lanes4(
+    warp: &ViewWarp,
+    i: usize,
+    uf: std::arch::x86_64::__m256d,
+    row: f64,
+) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    let m = &warp.m;
+    _mm256_add_pd(
+        _mm256_add_pd(
+            _mm256_mul_pd(_mm256_set1_pd(m[3 * i]), uf),
+            _mm256_set1_pd(m[3 * i + 1] * row),
+        ),
+        _mm256_set1_pd(m[3 * i + 2]),
+    )
+}
+
+/// The columns j..j + 4 as f64 lanes (exact integers).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn lane_columns4(j: usize) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    _mm256_add_pd(_mm256_set1_pd(j as f64), _mm256_set_pd(3.0, 2.0, 1.0, 0.0))
+}
+
+/// `round_half_away` in four lanes (AVX2).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn round_half_away4(x: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    let sign = _mm256_and_pd(x, _mm256_set1_pd(-0.0));
+    let half = _mm256_or_pd(sign, _mm256_set1_pd(0.49999999999999994));
+    _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(_mm256_add_pd(x, half))
+}
+
+/// `pixel_index` in four lanes (AVX2; `ok` a lane mask of all-ones or zero lanes). The conversion goes through
+/// i32 (the flat index minus 2^31, exact in f64), so the image must have fewer than 2^31 pixels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn pixel_index4(
+    su: std::arch::x86_64::__m256d,
+    sv: std::arch::x86_64::__m256d,
+    ok: std::arch::x86_64::__m256d,
+    (hh, ww): (usize, usize),
+) -> std::arch::x86_64::__m128i {
+    use std::arch::x86_64::*;
+    let (zero, wf, hf) = (
+        _mm256_setzero_pd(),
+        _mm256_set1_pd(ww as f64),
+        _mm256_set1_pd(hh as f64),
+    );
+    let inside = _mm256_and_pd(
+        _mm256_and_pd(
+            _mm256_and_pd(ok, _mm256_cmp_pd::<_CMP_GE_OQ>(su, zero)),
+            _mm256_cmp_pd::<_CMP_LT_OQ>(su, wf),
+        ),
+        _mm256_and_pd(
+            _mm256_cmp_pd::<_CMP_GE_OQ>(sv, zero),
+            _mm256_cmp_pd::<_CMP_LT_OQ>(sv, hf),
+        ),
+    );
+    let flat = _mm256_add_pd(_mm256_mul_pd(sv, wf), su);
+    let chosen = _mm256_blendv_pd(_mm256_set1_pd(NONE as f64), flat, inside);
+    let shifted = _mm256_cvttpd_epi32(_mm256_sub_pd(chosen, _mm256_set1_pd(2147483648.0)));
+    _mm_xor_si128(shifted, _mm_set1_epi32(i32::MIN))
+}
+
+/// `local_affine_row` four pixels at a time (AVX2): the same operations in the same order; the validity as the
+/// scalar path's flags. The last `zs.len() % 4` pixels through `local_affine_pixel`.
+///
+/// # Safety
+/// The CPU must have AVX2, and `zs` must be no longer than the row's arrays.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn local_affine_row_avx2(warp: &ViewWarp, y: usize, zs: &[f32], out: &mut AffineRow) {
+    use std::arch::x86_64::*;
+    assert!(zs.len() <= out.cu.len() && zs.len() <= out.valid.len());
+    let b = &warp.b;
+    let yf = y as f64;
+    let ray = |i: usize, uf: __m256d, row: f64| ray_lanes4(warp, i, uf, row);
+    let inf = _mm256_set1_pd(f64::INFINITY);
+    let finite = |x: __m256d| {
+        let abs = _mm256_andnot_pd(_mm256_set1_pd(-0.0), x);
+        _mm256_cmp_pd::<_CMP_LT_OQ>(abs, inf)
+    };
+    let full = zs.len() / 4 * 4;
+    for j in (0..full).step_by(4) {
+        // SAFETY: j + 4 <= zs.len() <= the arrays' length.
+        let z = _mm256_cvtps_pd(_mm_loadu_ps(zs.as_ptr().add(j)));
+        let project = |uf: __m256d, row: f64| {
+            let x2 = _mm256_add_pd(_mm256_mul_pd(ray(2, uf, row), z), _mm256_set1_pd(b[2]));
+            let u = _mm256_div_pd(
+                _mm256_add_pd(_mm256_mul_pd(ray(0, uf, row), z), _mm256_set1_pd(b[0])),
+                x2,
+            );
+            let v = _mm256_div_pd(
+                _mm256_add_pd(_mm256_mul_pd(ray(1, uf, row), z), _mm256_set1_pd(b[1])),
+                x2,
+            );
+            let ahead = _mm256_cmp_pd::<_CMP_GT_OQ>(x2, _mm256_set1_pd(1e-9));
+            (
+                u,
+                v,
+                _mm256_and_pd(ahead, _mm256_and_pd(finite(u), finite(v))),
+            )
+        };
+        let uf = lane_columns4(j);
+        let (cu, cv, ok_c) = project(uf, yf);
+        let (eu, ev, ok_e) = project(_mm256_add_pd(uf, _mm256_set1_pd(1.0)), yf);
+        let (fu, fv, ok_f) = project(uf, yf + 1.0);
+        for (arr, val) in [
+            (&mut out.cu, cu),
+            (&mut out.cv, cv),
+            (&mut out.gxu, _mm256_sub_pd(eu, cu)),
+            (&mut out.gxv, _mm256_sub_pd(ev, cv)),
+            (&mut out.gyu, _mm256_sub_pd(fu, cu)),
+            (&mut out.gyv, _mm256_sub_pd(fv, cv)),
+        ] {
+            _mm256_storeu_pd(arr.as_mut_ptr().add(j), val);
+        }
+        let ok = _mm256_movemask_pd(_mm256_and_pd(ok_c, _mm256_and_pd(ok_e, ok_f)));
+        for i in 0..4 {
+            out.valid[j + i] = ok >> i & 1 == 1;
+        }
+    }
+    for (x, &z) in zs.iter().enumerate().skip(full) {
+        local_affine_pixel(warp, (x, y), z, out);
+    }
+}
+
+/// `window_tap_row` of pixels j..j + 4 (AVX2), in registers: the same arithmetic in the same order, so the same
+/// source pixels.
+///
+/// # Safety
+/// The CPU must have AVX2, j + 4 must be at most the row's length, and the image must have fewer than 2^31
+/// pixels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn affine_taps_avx2(
+    a: &AffineRow,
+    j: usize,
+    (dx, dy): (i64, i64),
+    size: (usize, usize),
+) -> [u32; 4] {
+    use std::arch::x86_64::*;
+    let (fx, fy) = (_mm256_set1_pd(dx as f64), _mm256_set1_pd(dy as f64));
+    let at = |v: &Vec<f64>| _mm256_loadu_pd(v.as_ptr().add(j));
+    let coord = |c: &Vec<f64>, gx: &Vec<f64>, gy: &Vec<f64>| {
+        round_half_away4(_mm256_add_pd(
+            _mm256_add_pd(at(c), _mm256_mul_pd(fx, at(gx))),
+            _mm256_mul_pd(fy, at(gy)),
+        ))
+    };
+    let valid = &a.valid[j..j + 4];
+    let bit = |i: usize| if valid[i] { -1i64 } else { 0 };
+    let ok = _mm256_castsi256_pd(_mm256_set_epi64x(bit(3), bit(2), bit(1), bit(0)));
+    let idx = pixel_index4(
+        coord(&a.cu, &a.gxu, &a.gyu),
+        coord(&a.cv, &a.gxv, &a.gyv),
+        ok,
+        size,
+    );
+    let mut out = [0u32; 4];
+    _mm_storeu_si128(out.as_mut_ptr() as *mut __m128i, idx);
+    out
 }
 
 /// One stage-1 pixel's costs over its planes from the sums and counts of differing bits: seen planes first, in
@@ -1319,10 +1666,10 @@ mod tests {
             if hh >= 4 && ww >= 4 {
                 let want = codes.stage1_cost_reference(&warps, &planes);
                 assert_eq!(bits(&got), bits(&want), "stage 1, {hh}x{ww}x{channels}");
-                // Both lookup paths where this CPU has the wide one (three channels, width a multiple of 8).
-                for wide in [false, codes.wide_lookups()] {
-                    let got = codes.stage1_cost_with(&warps, &planes, wide);
-                    assert_eq!(bits(&got), bits(&want), "stage 1, wide {wide}, {hh}x{ww}");
+                // Every kernel this CPU has (AVX-512: three channels, width a multiple of 8).
+                for kernel in codes.kernels() {
+                    let got = codes.stage1_cost_with(&warps, &planes, kernel);
+                    assert_eq!(bits(&got), bits(&want), "stage 1, {kernel:?}, {hh}x{ww}");
                 }
             } else {
                 // (The per-pixel kernel panicked here: a zero chunk size.)
@@ -1347,9 +1694,9 @@ mod tests {
             let got = codes.pixel_cost(&warps, &hyps, d);
             let want = codes.pixel_cost_reference(&warps, &hyps, d);
             assert_eq!(bits(&got), bits(&want), "stage 2, {hh}x{ww}x{channels}");
-            for wide in [false, codes.wide_lookups()] {
-                let got = codes.pixel_cost_with(&warps, &hyps, d, wide);
-                assert_eq!(bits(&got), bits(&want), "stage 2, wide {wide}, {hh}x{ww}");
+            for kernel in codes.kernels() {
+                let got = codes.pixel_cost_with(&warps, &hyps, d, kernel);
+                assert_eq!(bits(&got), bits(&want), "stage 2, {kernel:?}, {hh}x{ww}");
             }
             // The sources that see the reference are counted (not the neutral 0.5), the behind-source sees nothing.
             let seen = got.iter().filter(|&&c| c != 0.5).count();
@@ -1360,9 +1707,9 @@ mod tests {
             );
             // (Negative hypotheses lie behind the reference, where the turned-round camera does see them.)
             let ahead: Vec<f32> = hyps.iter().map(|z| z.abs()).collect();
-            for wide in [false, codes.wide_lookups()] {
+            for kernel in codes.kernels() {
                 assert!(codes
-                    .pixel_cost_with(&warps[2..], &ahead, d, wide)
+                    .pixel_cost_with(&warps[2..], &ahead, d, kernel)
                     .iter()
                     .all(|&c| c == 0.5));
             }
