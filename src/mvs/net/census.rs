@@ -1834,6 +1834,142 @@ mod tests {
         up
     }
 
+    /// Rounding cases, a multiple of 8: halves, their neighbours one ulp either side, signed zeros, large values,
+    /// NaN, infinities.
+    fn rounding_cases() -> Vec<f64> {
+        let mut xs = vec![
+            0.0,
+            -0.0,
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            1e300,
+            -1e300,
+        ];
+        for k in [
+            0.0f64,
+            1.0,
+            2.0,
+            3.0,
+            7.0,
+            1023.0,
+            4096.0,
+            2f64.powi(51),
+            2f64.powi(52),
+        ] {
+            for h in [k + 0.5, -(k + 0.5)] {
+                xs.extend([
+                    h,
+                    f64::from_bits(h.to_bits() - 1),
+                    f64::from_bits(h.to_bits() + 1),
+                ]);
+            }
+            xs.extend([k, -k, 0.49999999999999994, -0.49999999999999994]);
+        }
+        while !xs.len().is_multiple_of(8) {
+            xs.push(0.25);
+        }
+        xs
+    }
+
+    /// Depths of a row of n pixels that project, lie behind, are zero or are not finite.
+    fn affine_depths(n: usize) -> Vec<f32> {
+        (0..n)
+            .map(|x| match x % 11 {
+                3 => -1.0,
+                5 => 0.0,
+                7 => f32::NAN,
+                9 => f32::INFINITY,
+                _ => 0.7 + 0.13 * x as f32,
+            })
+            .collect()
+    }
+
+    /// Rows (v, depth) of `nearest_row` checks: the first, middle and last, behind the camera, nearly zero.
+    fn nearest_row_cases(hh: usize) -> [(usize, f64); 5] {
+        [
+            (0usize, 0.8),
+            (hh / 2, 1.7),
+            (hh - 1, 3.1),
+            (1, -0.5),
+            (2, 1e-12),
+        ]
+    }
+
+    #[test]
+    fn avx2_projections_are_the_scalar_ones() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::*;
+            if !std::arch::is_x86_feature_detected!("avx2") {
+                eprintln!("skipped: no AVX2 on this CPU");
+                return;
+            }
+            for lanes in rounding_cases().chunks_exact(4) {
+                let mut got = [0f64; 4];
+                // SAFETY: AVX2 checked above; four lanes in and out.
+                unsafe {
+                    _mm256_storeu_pd(
+                        got.as_mut_ptr(),
+                        round_half_away4(_mm256_loadu_pd(lanes.as_ptr())),
+                    )
+                };
+                for (g, x) in got.iter().zip(lanes) {
+                    assert_eq!(g.to_bits(), x.round().to_bits(), "round({x:e})");
+                }
+            }
+            // Whole rows with tails (widths 3, 13: not a multiple of 4), through warps that see, shift and
+            // look away; the affine maps over the whole row, tail included.
+            for (hh, ww) in [(9usize, 13usize), (16, 24), (5, 3), (30, 8), (7, 1)] {
+                let warps = three_sources(hh, ww);
+                for warp in &warps {
+                    for (v, z) in nearest_row_cases(hh) {
+                        let (mut want, mut got) = (vec![0u32; ww], vec![1u32; ww]);
+                        nearest_row(warp, v.min(hh - 1), z, (hh, ww), &mut want);
+                        // SAFETY: AVX2 checked above; a small image.
+                        unsafe { nearest_row_avx2(warp, v.min(hh - 1), z, (hh, ww), &mut got) };
+                        assert_eq!(got, want, "nearest row {v} at {z}, {hh}x{ww}");
+                    }
+                    let zs = affine_depths(ww);
+                    for y in [0, hh / 2, hh - 1] {
+                        let (mut want, mut got) = (AffineRow::new(ww), AffineRow::new(ww));
+                        local_affine_row(warp, y, &zs, &mut want);
+                        // SAFETY: AVX2 checked above; zs is as long as the rows.
+                        unsafe { local_affine_row_avx2(warp, y, &zs, &mut got) };
+                        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                        for (g, w) in [
+                            (&got.cu, &want.cu),
+                            (&got.cv, &want.cv),
+                            (&got.gxu, &want.gxu),
+                            (&got.gxv, &want.gxv),
+                            (&got.gyu, &want.gyu),
+                            (&got.gyv, &want.gyv),
+                        ] {
+                            assert_eq!(bits(g), bits(w), "affine row {y}, {hh}x{ww}");
+                        }
+                        assert_eq!(got.valid, want.valid, "validity, row {y}");
+                        for dy in -1..=1 {
+                            for dx in -1..=1 {
+                                let mut taps = vec![0u32; ww];
+                                window_tap_row(&want, (dx, dy), (hh, ww), &mut taps);
+                                for j in (0..ww / 4 * 4).step_by(4) {
+                                    // SAFETY: AVX2 checked above; j + 4 <= the row's length.
+                                    let lanes =
+                                        unsafe { affine_taps_avx2(&got, j, (dx, dy), (hh, ww)) };
+                                    assert_eq!(
+                                        lanes[..],
+                                        taps[j..j + 4],
+                                        "tap ({dx}, {dy}) at {j}"
+                                    );
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn vector_projections_are_the_scalar_ones() {
         #[cfg(target_arch = "x86_64")]
@@ -1843,39 +1979,7 @@ mod tests {
                 eprintln!("skipped: no AVX-512 F on this CPU");
                 return;
             }
-            // Rounding: halves, their neighbours one ulp either side, signed zeros, large values, NaN, infinities.
-            let mut xs = vec![
-                0.0,
-                -0.0,
-                f64::NAN,
-                f64::INFINITY,
-                f64::NEG_INFINITY,
-                1e300,
-                -1e300,
-            ];
-            for k in [
-                0.0f64,
-                1.0,
-                2.0,
-                3.0,
-                7.0,
-                1023.0,
-                4096.0,
-                2f64.powi(51),
-                2f64.powi(52),
-            ] {
-                for h in [k + 0.5, -(k + 0.5)] {
-                    xs.extend([
-                        h,
-                        f64::from_bits(h.to_bits() - 1),
-                        f64::from_bits(h.to_bits() + 1),
-                    ]);
-                }
-                xs.extend([k, -k, 0.49999999999999994, -0.49999999999999994]);
-            }
-            while !xs.len().is_multiple_of(8) {
-                xs.push(0.25);
-            }
+            let xs = rounding_cases();
             for lanes in xs.chunks_exact(8) {
                 let mut got = [0f64; 8];
                 // SAFETY: AVX-512 F checked above; eight lanes in and out.
@@ -1893,13 +1997,7 @@ mod tests {
             for (hh, ww) in [(9usize, 13usize), (16, 24), (5, 3), (30, 8)] {
                 let warps = three_sources(hh, ww);
                 for warp in &warps {
-                    for (v, z) in [
-                        (0usize, 0.8),
-                        (hh / 2, 1.7),
-                        (hh - 1, 3.1),
-                        (1, -0.5),
-                        (2, 1e-12),
-                    ] {
+                    for (v, z) in nearest_row_cases(hh) {
                         let (mut want, mut got) = (vec![0u32; ww], vec![1u32; ww]);
                         nearest_row(warp, v, z, (hh, ww), &mut want);
                         // SAFETY: AVX-512 F checked above.
@@ -1911,15 +2009,7 @@ mod tests {
                     if n8 == 0 {
                         continue;
                     }
-                    let zs: Vec<f32> = (0..n8)
-                        .map(|x| match x % 11 {
-                            3 => -1.0,
-                            5 => 0.0,
-                            7 => f32::NAN,
-                            9 => f32::INFINITY,
-                            _ => 0.7 + 0.13 * x as f32,
-                        })
-                        .collect();
+                    let zs = affine_depths(n8);
                     for y in [0, hh / 2, hh - 1] {
                         let (mut want, mut got) = (AffineRow::new(ww), AffineRow::new(ww));
                         local_affine_row(warp, y, &zs, &mut want);
