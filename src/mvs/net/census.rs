@@ -278,12 +278,41 @@ impl CensusCodes {
             |sc, (y, row)| {
                 sc.sum.iter_mut().for_each(|v| *v = 0);
                 sc.cnt.iter_mut().for_each(|v| *v = 0);
-                // Rows y - 1 ..= y + 1 of the reference, channel-planar, for the wide lookups.
+                // Rows y - 1 ..= y + 1 of the reference, channel-planar, for the vector lookups.
                 let (r0, rows) = (y.saturating_sub(1), (y + 2).min(hh) - y.saturating_sub(1));
-                if wide {
+                if kernel != Kernel::Scalar {
                     self.planar_rows(r0, rows, &mut sc.planar);
                 }
+                if kernel == Kernel::Avx2 {
+                    // Segments of the row, all planes each: at one segment the planes' source pixels are
+                    // neighbours, so they stay in the L1 cache (a whole row's do not at 1600 pixels).
+                    for (s, warp) in warps.iter().enumerate() {
+                        for x0 in (0..ww).step_by(WINDOW_SEGMENT) {
+                            let cols = x0..(x0 + WINDOW_SEGMENT).min(ww);
+                            for k in 0..d {
+                                let zs = &hyps[k * n + y * ww..k * n + (y + 1) * ww];
+                                #[cfg(target_arch = "x86_64")]
+                                // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2 and for images of
+                                // fewer than 2^31 pixels; the columns are inside the row.
+                                unsafe {
+                                    self.window_sums_avx2(
+                                        s,
+                                        warp,
+                                        (y, r0),
+                                        zs,
+                                        cols.clone(),
+                                        sc,
+                                        (d, k),
+                                    )
+                                };
+                            }
+                        }
+                    }
+                }
                 for (s, warp) in warps.iter().enumerate() {
+                    if kernel == Kernel::Avx2 {
+                        break;
+                    }
                     for k in 0..d {
                         let zs = &hyps[k * n + y * ww..k * n + (y + 1) * ww];
                         if wide {
@@ -292,15 +321,6 @@ impl CensusCodes {
                             // is a multiple of 8 (`wide_lookups`); the tap indices are NONE or source pixels.
                             unsafe {
                                 self.window_sums_avx512(s, warp, (y, r0), zs, sc, (d, k))
-                            };
-                            continue;
-                        }
-                        if kernel == Kernel::Avx2 {
-                            #[cfg(target_arch = "x86_64")]
-                            // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2; the tap indices are
-                            // NONE or source pixels.
-                            unsafe {
-                                self.window_sums_avx2(s, warp, y, zs, sc, (d, k))
                             };
                             continue;
                         }
@@ -450,71 +470,113 @@ impl CensusCodes {
         }
     }
 
-    /// One (source, plane) of row y of `pixel_cost`, four pixels at a time (AVX2): the local affine maps
-    /// (`local_affine_row_avx2`) and per window tap the four pixels' source pixels (`affine_taps_avx2`), then
-    /// scalar lookups, summed over the nine taps per pixel before they are added to its entry at plane k. The last
-    /// `ww % 4` pixels take the scalar taps. Integer sums: the same numbers as the scalar loop.
+    /// One (source, plane) of row y's columns `cols` of `pixel_cost`, four pixels at a time (AVX2): the local
+    /// affine maps (`local_affine_row_avx2`) and per window tap the four pixels' source pixels (the
+    /// `Affine4::tap`, from registers), then the source's three channel codes gathered, XORed with
+    /// the reference's (`sc.planar`: rows r0.., channel-planar), counted (`differing_bits4`), summed over the taps
+    /// per pixel, and added to the pixel's entry at plane k. The last `cols.len() % 4` pixels take the scalar taps
+    /// and lookups. Integer sums: the same numbers as the scalar loop.
     ///
     /// # Safety
-    /// The CPU must have AVX2, and the image must have fewer than 2^31 pixels.
+    /// The CPU must have AVX2; three channels, fewer than 2^31 pixels, `cols` inside the row, and `sc.planar`
+    /// filled by `planar_rows(r0, ..)` with the rows y - 1 ..= y + 1 that exist.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn window_sums_avx2(
         &self,
         s: usize,
         warp: &ViewWarp,
-        y: usize,
+        (y, r0): (usize, usize),
         zs: &[f32],
+        cols: std::ops::Range<usize>,
         sc: &mut WindowScratch,
         (d, k): (usize, usize),
     ) {
+        use std::arch::x86_64::*;
         let (hh, ww) = self.size;
-        local_affine_row_avx2(warp, y, zs, &mut sc.affine);
-        let full = ww / 4 * 4;
-        for j in (0..ww).step_by(4) {
-            let n = 4.min(ww - j);
-            if !sc.affine.valid[j..j + n].iter().any(|&v| v) {
+        debug_assert!(self.channels == 3 && cols.end <= ww);
+        local_affine_row_avx2(warp, y, zs, cols.clone(), &mut sc.affine);
+        let a = &sc.affine;
+        let src = self.codes[s + 1].as_ptr() as *const i64;
+        let none = _mm256_set1_epi64x(NONE as i64);
+        let full = cols.start + cols.len() / 4 * 4;
+        for j in (cols.start..full).step_by(4) {
+            let valid = &a.valid[j..j + 4];
+            if !valid.iter().any(|&v| v) {
                 continue;
             }
-            let (mut sum, mut cnt) = ([0u32; 4], [0u32; 4]);
+            let lane = |i: usize| if valid[i] { -1i64 } else { 0 };
+            let ok = _mm256_set_epi64x(lane(3), lane(2), lane(1), lane(0));
+            let maps = Affine4::load(a, j);
+            let (mut sum, mut cnt) = (_mm256_setzero_si256(), _mm256_setzero_si256());
             for dy in -1i64..=1 {
                 let wy = y as i64 + dy;
                 if wy < 0 || wy >= hh as i64 {
                     continue;
                 }
-                let wy = wy as usize;
+                let row = wy as usize - r0;
                 for dx in -1i64..=1 {
-                    let q = if j < full {
-                        affine_taps_avx2(&sc.affine, j, (dx, dy), (hh, ww))
-                    } else {
-                        std::array::from_fn(|i| {
-                            if i < n {
-                                window_tap(&sc.affine, j + i, (dx, dy), (hh, ww))
-                            } else {
-                                NONE
-                            }
-                        })
-                    };
-                    for i in 0..n {
-                        // Window pixels outside the reference are skipped (x + dx in 0..ww).
-                        let wx = (j + i) as i64 + dx;
-                        if q[i] == NONE || wx < 0 || wx >= ww as i64 {
-                            continue;
-                        }
-                        sum[i] += self.hamming_at(s, wy * ww + wx as usize, q[i] as usize);
-                        cnt[i] += 1;
+                    // Lanes x = j..j + 4 whose window pixel x + dx is inside the reference.
+                    let mut inside = ok;
+                    if dx < 0 && j == 0 {
+                        inside = _mm256_and_si256(inside, _mm256_set_epi64x(-1, -1, -1, 0));
                     }
+                    if dx > 0 && j + 4 == ww {
+                        inside = _mm256_and_si256(inside, _mm256_set_epi64x(0, -1, -1, -1));
+                    }
+                    let q = _mm256_cvtepu32_epi64(maps.tap(
+                        (dx, dy),
+                        _mm256_castsi256_pd(inside),
+                        (hh, ww),
+                    ));
+                    let seen =
+                        _mm256_xor_si256(_mm256_cmpeq_epi64(q, none), _mm256_set1_epi64x(-1));
+                    if _mm256_testz_si256(seen, seen) == 1 {
+                        continue;
+                    }
+                    // Reference pixels x + dx of the lanes that are seen (inside 0..ww); the masked load reads
+                    // no other lane, and the pointer is formed with wrapping arithmetic.
+                    let bits = differing_bits4(src, q, seen, |c| {
+                        let base = sc.planar.as_ptr().wrapping_add((row * 3 + c) * ww + j);
+                        _mm256_maskload_epi64(base.wrapping_offset(dx as isize) as *const i64, seen)
+                    });
+                    sum = _mm256_add_epi64(sum, _mm256_and_si256(bits, seen));
+                    cnt = _mm256_sub_epi64(cnt, seen);
                 }
             }
-            for i in 0..n {
-                sc.sum[(j + i) * d + k] += sum[i];
-                sc.cnt[(j + i) * d + k] += cnt[i];
+            let (mut sums, mut cnts) = ([0u64; 4], [0u64; 4]);
+            _mm256_storeu_si256(sums.as_mut_ptr() as *mut __m256i, sum);
+            _mm256_storeu_si256(cnts.as_mut_ptr() as *mut __m256i, cnt);
+            for i in 0..4 {
+                sc.sum[(j + i) * d + k] += sums[i] as u32;
+                sc.cnt[(j + i) * d + k] += cnts[i] as u32;
+            }
+        }
+        for x in full..cols.end {
+            if !a.valid[x] {
+                continue;
+            }
+            for dy in -1i64..=1 {
+                let wy = y as i64 + dy;
+                if wy < 0 || wy >= hh as i64 {
+                    continue;
+                }
+                for dx in -1i64..=1 {
+                    let (wx, q) = (x as i64 + dx, window_tap(a, x, (dx, dy), (hh, ww)));
+                    if q == NONE || wx < 0 || wx >= ww as i64 {
+                        continue;
+                    }
+                    sc.sum[x * d + k] +=
+                        self.hamming_at(s, wy as usize * ww + wx as usize, q as usize);
+                    sc.cnt[x * d + k] += 1;
+                }
             }
         }
     }
 
     /// The kernels this CPU can run on these codes, slowest first: always the scalar one; the AVX2 one where the
-    /// CPU has AVX2; the AVX-512 one (`stage1_row_avx512`, eight lookups at a time) on a CPU with AVX-512 F and
+    /// CPU has AVX2, for three channels and fewer than 2^31 pixels; the AVX-512 one (`stage1_row_avx512`, eight lookups at a time) on a CPU with AVX-512 F and
     /// VPOPCNTDQ, for three channels and a width that is a multiple of 8 (the padded batches').
     fn kernels(&self) -> Vec<Kernel> {
         let mut kernels = vec![Kernel::Scalar];
@@ -522,7 +584,10 @@ impl CensusCodes {
         {
             // The AVX2 kernels convert flat pixel indices through i32.
             let (hh, ww) = self.size;
-            if std::arch::is_x86_feature_detected!("avx2") && hh * ww < i32::MAX as usize {
+            if self.channels == 3
+                && std::arch::is_x86_feature_detected!("avx2")
+                && hh * ww < i32::MAX as usize
+            {
                 kernels.push(Kernel::Avx2);
             }
             if self.channels == 3
@@ -616,33 +681,50 @@ impl CensusCodes {
                     vec![0u32; w * d],
                     vec![NONE; 4 * w],
                     Vec::new(),
-                    vec![0u64; if wide { 2 * ww } else { 0 }],
+                    vec![0u64; if kernel == Kernel::Scalar { 0 } else { 2 * ww }],
                 )
             },
             |(sum, count, idx, planar, lanes), (y, row)| {
                 sum.iter_mut().for_each(|v| *v = 0);
                 count.iter_mut().for_each(|v| *v = 0);
-                if wide {
+                if kernel != Kernel::Scalar {
                     self.planar_rows(4 * y, 4, planar);
                 }
                 // The block's four rows innermost: at one plane their source lines are neighbours, so the
                 // second row's lookups find the first row's cache lines.
                 for (s, warp) in warps.iter().enumerate() {
                     for (k, &z) in planes.iter().enumerate() {
-                        if wide {
+                        if kernel != Kernel::Scalar {
                             // Per pixel over the block's four rows, then per block: one sum of four lanes per
                             // block and plane instead of two vector reductions per eight lookups.
                             lanes.iter_mut().for_each(|v| *v = 0);
                             for by in 0..4 {
                                 let reference = &planar[by * 3 * ww..(by + 1) * 3 * ww];
                                 #[cfg(target_arch = "x86_64")]
-                                // SAFETY: `kernels` checked the CPU's AVX-512 F and VPOPCNTDQ, three
-                                // channels and a width that is a multiple of 8; `nearest_row` leaves every
-                                // index in `idx` NONE or a pixel of the source; `lanes` is 2 x ww long.
-                                unsafe {
-                                    nearest_row_avx512(warp, 4 * y + by, z as f64, (hh, ww), idx);
-                                    stage1_row_avx512(reference, &self.codes[s + 1], idx, lanes)
-                                };
+                                if wide {
+                                    // SAFETY: `kernels` checked the CPU's AVX-512 F and VPOPCNTDQ, three
+                                    // channels and a width that is a multiple of 8; `nearest_row` leaves
+                                    // every index in `idx` NONE or a pixel of the source; `lanes` is 2 x ww
+                                    // long.
+                                    unsafe {
+                                        nearest_row_avx512(
+                                            warp,
+                                            4 * y + by,
+                                            z as f64,
+                                            (hh, ww),
+                                            idx,
+                                        );
+                                        stage1_row_avx512(reference, &self.codes[s + 1], idx, lanes)
+                                    };
+                                } else {
+                                    // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2, for three
+                                    // channels and fewer than 2^31 pixels; `idx` is 4 x (ww / 4) long, a
+                                    // multiple of 4 within the row.
+                                    unsafe {
+                                        nearest_row_avx2(warp, 4 * y + by, z as f64, (hh, ww), idx);
+                                        stage1_row_avx2(reference, &self.codes[s + 1], idx, lanes)
+                                    };
+                                }
                             }
                             let (lane_sum, lane_count) = lanes.split_at(ww);
                             for x in 0..w {
@@ -655,15 +737,7 @@ impl CensusCodes {
                         }
                         for by in 0..4 {
                             let v = 4 * y + by;
-                            match kernel {
-                                #[cfg(target_arch = "x86_64")]
-                                // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2 and for images of
-                                // fewer than 2^31 pixels.
-                                Kernel::Avx2 => unsafe {
-                                    nearest_row_avx2(warp, v, z as f64, (hh, ww), idx)
-                                },
-                                _ => nearest_row(warp, v, z as f64, (hh, ww), idx),
-                            }
+                            nearest_row(warp, v, z as f64, (hh, ww), idx);
                             for (u, &q) in idx.iter().enumerate() {
                                 self.prefetch(s, idx.get(u + PREFETCH_AHEAD));
                                 if q == NONE {
@@ -757,18 +831,107 @@ unsafe fn differing_bits8(
     bits
 }
 
+/// `stage1_row_avx512` four pixels at a time (AVX2): the source's three channel codes gathered at `idx`,
+/// XORed with the reference's (`reference`: the row's codes channel-planar, 3 x ww), counted
+/// (`differing_bits4`), and each pixel's differing bits and a count of 1 added to its lane (`lanes`: ww sums,
+/// then ww counts), where it is seen. Integer sums: the same numbers as the scalar loop.
+///
+/// # Safety
+/// The CPU must have AVX2; `idx.len()` must be a multiple of 4, `reference.len()` 3 x ww and `lanes.len()` 2 x
+/// ww for some ww >= `idx.len()`, and every index must be NONE or below `source.len() / 3`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn stage1_row_avx2(reference: &[u64], source: &[u64], idx: &[u32], lanes: &mut [u64]) {
+    use std::arch::x86_64::*;
+    let ww = reference.len() / 3;
+    assert!(
+        idx.len().is_multiple_of(4) && idx.len() <= ww && lanes.len() == 2 * ww,
+        "census: stage-1 row buffers"
+    );
+    let none = _mm256_set1_epi64x(NONE as i64);
+    let src = source.as_ptr() as *const i64;
+    for j in (0..idx.len()).step_by(4) {
+        // SAFETY (all loads and stores): j + 4 <= idx.len() <= ww, so idx[j..j + 4], reference[c * ww + j..][..4]
+        // and lanes[j..][..4], lanes[ww + j..][..4] are in bounds; the gathers read only lanes whose index is a
+        // source pixel.
+        if j + 4 + PREFETCH_AHEAD <= idx.len() {
+            for &q in &idx[j + PREFETCH_AHEAD..j + PREFETCH_AHEAD + 4] {
+                if q != NONE {
+                    _mm_prefetch::<_MM_HINT_T0>(src.wrapping_add(3 * q as usize) as *const i8);
+                }
+            }
+        }
+        let q = _mm256_cvtepu32_epi64(_mm_loadu_si128(idx.as_ptr().add(j) as *const __m128i));
+        let seen = _mm256_xor_si256(_mm256_cmpeq_epi64(q, none), _mm256_set1_epi64x(-1));
+        if _mm256_testz_si256(seen, seen) == 1 {
+            continue;
+        }
+        let bits = differing_bits4(src, q, seen, |c| {
+            _mm256_loadu_si256(reference.as_ptr().add(c * ww + j) as *const __m256i)
+        });
+        for (at, add) in [
+            (j, _mm256_and_si256(bits, seen)),
+            (ww + j, _mm256_srli_epi64::<63>(seen)),
+        ] {
+            let p = lanes.as_mut_ptr().add(at) as *mut __m256i;
+            _mm256_storeu_si256(p, _mm256_add_epi64(_mm256_loadu_si256(p), add));
+        }
+    }
+}
+
+/// `differing_bits8` in four lanes (AVX2, which has no vector popcount): the three channels' XORs counted per byte
+/// by nibble lookups (VPSHUFB), the byte counts added (at most 24), and summed per lane (VPSADBW). Lanes not in
+/// `seen` (all-ones or zero lanes) are not read; callers mask them.
+///
+/// # Safety
+/// The CPU must have AVX2; every lane in `seen` must hold a source pixel, and `reference` must be safe to call.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn differing_bits4(
+    src: *const i64,
+    q: std::arch::x86_64::__m256i,
+    seen: std::arch::x86_64::__m256i,
+    reference: impl Fn(usize) -> std::arch::x86_64::__m256i,
+) -> std::arch::x86_64::__m256i {
+    use std::arch::x86_64::*;
+    let nibble_bits = _mm256_setr_epi8(
+        0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4, 0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3,
+        3, 4,
+    );
+    let low = _mm256_set1_epi8(0x0f);
+    let q3 = _mm256_add_epi64(_mm256_add_epi64(q, q), q);
+    let mut bytes = _mm256_setzero_si256();
+    for c in 0..3 {
+        let at = _mm256_add_epi64(q3, _mm256_set1_epi64x(c as i64));
+        let s = _mm256_mask_i64gather_epi64::<8>(_mm256_setzero_si256(), src, at, seen);
+        let x = _mm256_xor_si256(reference(c), s);
+        let lo = _mm256_shuffle_epi8(nibble_bits, _mm256_and_si256(x, low));
+        let hi = _mm256_shuffle_epi8(
+            nibble_bits,
+            _mm256_and_si256(_mm256_srli_epi16::<4>(x), low),
+        );
+        bytes = _mm256_add_epi8(bytes, _mm256_add_epi8(lo, hi));
+    }
+    _mm256_sad_epu8(bytes, _mm256_setzero_si256())
+}
+
 /// The instructions the census costs run on (`CensusCodes::kernels`). Every kernel gives the same costs, bit for
 /// bit: the projections make the scalar code's IEEE operations in its order, and the sums are integers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Kernel {
     /// Portable code.
     Scalar,
-    /// Projections four pixels at a time (AVX2); the lookups by scalar POPCNT, as AVX2 has no vector popcount
-    /// and its gathers are slow on many of its CPUs.
+    /// Projections and lookups four pixels at a time (AVX2; the popcounts by nibble lookups, as AVX2 has no
+    /// vector popcount).
     Avx2,
     /// Projections and lookups eight pixels at a time (AVX-512 F and VPOPCNTDQ).
     Avx512,
 }
+
+/// Columns per segment of the AVX2 window sums (`pixel_cost`): a segment's source codes over three rows and its
+/// planes' shifts, about 24 bytes x 3 x 160 pixels, fit the L1 cache.
+const WINDOW_SEGMENT: usize = 128;
 
 /// How many lookups ahead `CensusCodes::prefetch` asks for.
 const PREFETCH_AHEAD: usize = 16;
@@ -1220,16 +1383,22 @@ unsafe fn pixel_index4(
     _mm_xor_si128(shifted, _mm_set1_epi32(i32::MIN))
 }
 
-/// `local_affine_row` four pixels at a time (AVX2): the same operations in the same order; the validity as the
-/// scalar path's flags. The last `zs.len() % 4` pixels through `local_affine_pixel`.
+/// `local_affine_row` of the columns `cols`, four pixels at a time (AVX2): the same operations in the same order;
+/// the validity as the scalar path's flags. The last `cols.len() % 4` pixels through `local_affine_pixel`.
 ///
 /// # Safety
-/// The CPU must have AVX2, and `zs` must be no longer than the row's arrays.
+/// The CPU must have AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn local_affine_row_avx2(warp: &ViewWarp, y: usize, zs: &[f32], out: &mut AffineRow) {
+unsafe fn local_affine_row_avx2(
+    warp: &ViewWarp,
+    y: usize,
+    zs: &[f32],
+    cols: std::ops::Range<usize>,
+    out: &mut AffineRow,
+) {
     use std::arch::x86_64::*;
-    assert!(zs.len() <= out.cu.len() && zs.len() <= out.valid.len());
+    assert!(cols.end <= zs.len() && zs.len() <= out.cu.len() && zs.len() <= out.valid.len());
     let b = &warp.b;
     let yf = y as f64;
     let ray = |i: usize, uf: __m256d, row: f64| ray_lanes4(warp, i, uf, row);
@@ -1238,9 +1407,9 @@ unsafe fn local_affine_row_avx2(warp: &ViewWarp, y: usize, zs: &[f32], out: &mut
         let abs = _mm256_andnot_pd(_mm256_set1_pd(-0.0), x);
         _mm256_cmp_pd::<_CMP_LT_OQ>(abs, inf)
     };
-    let full = zs.len() / 4 * 4;
-    for j in (0..full).step_by(4) {
-        // SAFETY: j + 4 <= zs.len() <= the arrays' length.
+    let full = cols.start + cols.len() / 4 * 4;
+    for j in (cols.start..full).step_by(4) {
+        // SAFETY: j + 4 <= cols.end <= zs.len() <= the arrays' length.
         let z = _mm256_cvtps_pd(_mm_loadu_ps(zs.as_ptr().add(j)));
         let project = |uf: __m256d, row: f64| {
             let x2 = _mm256_add_pd(_mm256_mul_pd(ray(2, uf, row), z), _mm256_set1_pd(b[2]));
@@ -1278,47 +1447,72 @@ unsafe fn local_affine_row_avx2(warp: &ViewWarp, y: usize, zs: &[f32], out: &mut
             out.valid[j + i] = ok >> i & 1 == 1;
         }
     }
-    for (x, &z) in zs.iter().enumerate().skip(full) {
-        local_affine_pixel(warp, (x, y), z, out);
+    for x in full..cols.end {
+        local_affine_pixel(warp, (x, y), zs[x], out);
     }
 }
 
-/// `window_tap_row` of pixels j..j + 4 (AVX2), in registers: the same arithmetic in the same order, so the same
-/// source pixels.
-///
-/// # Safety
-/// The CPU must have AVX2, j + 4 must be at most the row's length, and the image must have fewer than 2^31
-/// pixels.
+/// The local affine maps of four pixels of an `AffineRow` in registers (AVX2), for their window taps.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[inline]
-unsafe fn affine_taps_avx2(
-    a: &AffineRow,
-    j: usize,
-    (dx, dy): (i64, i64),
-    size: (usize, usize),
-) -> [u32; 4] {
-    use std::arch::x86_64::*;
-    let (fx, fy) = (_mm256_set1_pd(dx as f64), _mm256_set1_pd(dy as f64));
-    let at = |v: &Vec<f64>| _mm256_loadu_pd(v.as_ptr().add(j));
-    let coord = |c: &Vec<f64>, gx: &Vec<f64>, gy: &Vec<f64>| {
-        round_half_away4(_mm256_add_pd(
-            _mm256_add_pd(at(c), _mm256_mul_pd(fx, at(gx))),
-            _mm256_mul_pd(fy, at(gy)),
-        ))
-    };
-    let valid = &a.valid[j..j + 4];
-    let bit = |i: usize| if valid[i] { -1i64 } else { 0 };
-    let ok = _mm256_castsi256_pd(_mm256_set_epi64x(bit(3), bit(2), bit(1), bit(0)));
-    let idx = pixel_index4(
-        coord(&a.cu, &a.gxu, &a.gyu),
-        coord(&a.cv, &a.gxv, &a.gyv),
-        ok,
-        size,
-    );
-    let mut out = [0u32; 4];
-    _mm_storeu_si128(out.as_mut_ptr() as *mut __m128i, idx);
-    out
+#[derive(Clone, Copy)]
+struct Affine4 {
+    cu: std::arch::x86_64::__m256d,
+    cv: std::arch::x86_64::__m256d,
+    gxu: std::arch::x86_64::__m256d,
+    gxv: std::arch::x86_64::__m256d,
+    gyu: std::arch::x86_64::__m256d,
+    gyv: std::arch::x86_64::__m256d,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Affine4 {
+    /// Pixels j..j + 4 of the row.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2, and j + 4 must be at most the row's length.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn load(a: &AffineRow, j: usize) -> Self {
+        use std::arch::x86_64::*;
+        let at = |v: &Vec<f64>| _mm256_loadu_pd(v[j..j + 4].as_ptr());
+        Affine4 {
+            cu: at(&a.cu),
+            cv: at(&a.cv),
+            gxu: at(&a.gxu),
+            gxv: at(&a.gxv),
+            gyu: at(&a.gyu),
+            gyv: at(&a.gyv),
+        }
+    }
+
+    /// `window_tap` of the four pixels at tap (dx, dy) in the lanes of `ok` (all-ones or zero lanes): the same
+    /// arithmetic in the same order, so the same source pixels (NONE outside `ok` and outside the source).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2, and the image must have fewer than 2^31 pixels.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn tap(
+        self,
+        (dx, dy): (i64, i64),
+        ok: std::arch::x86_64::__m256d,
+        size: (usize, usize),
+    ) -> std::arch::x86_64::__m128i {
+        use std::arch::x86_64::*;
+        let (fx, fy) = (_mm256_set1_pd(dx as f64), _mm256_set1_pd(dy as f64));
+        let coord = |c: __m256d, gx: __m256d, gy: __m256d| {
+            round_half_away4(_mm256_add_pd(
+                _mm256_add_pd(c, _mm256_mul_pd(fx, gx)),
+                _mm256_mul_pd(fy, gy),
+            ))
+        };
+        pixel_index4(
+            coord(self.cu, self.gxu, self.gyu),
+            coord(self.cv, self.gxv, self.gyv),
+            ok,
+            size,
+        )
+    }
 }
 
 /// One stage-1 pixel's costs over its planes from the sums and counts of differing bits: seen planes first, in
@@ -1905,6 +2099,51 @@ mod tests {
                 eprintln!("skipped: no AVX2 on this CPU");
                 return;
             }
+            // Popcounts: all-zero, all-one and random codes, each lane's three channels against the reference's,
+            // lanes not seen left out.
+            let mut rng = 0x2545f4914f6cdd1du64;
+            let mut next = || {
+                rng ^= rng << 13;
+                rng ^= rng >> 7;
+                rng ^= rng << 17;
+                rng
+            };
+            let source: Vec<u64> = (0..4 * 3 * 8)
+                .map(|i| match i % 7 {
+                    0 => 0,
+                    1 => u64::MAX,
+                    _ => next(),
+                })
+                .collect();
+            let reference: Vec<u64> = (0..3 * 4).map(|_| next()).collect();
+            for (q, seen) in [
+                ([0i64, 5, 9, 31], [-1i64, -1, -1, -1]),
+                ([3, 0, 17, 2], [0, -1, 0, -1]),
+            ] {
+                let mut got = [0u64; 4];
+                // SAFETY: AVX2 checked above; the seen lanes index source pixels (32 of them).
+                unsafe {
+                    let bits = differing_bits4(
+                        source.as_ptr() as *const i64,
+                        _mm256_loadu_si256(q.as_ptr() as *const __m256i),
+                        _mm256_loadu_si256(seen.as_ptr() as *const __m256i),
+                        |c| _mm256_loadu_si256(reference[4 * c..].as_ptr() as *const __m256i),
+                    );
+                    _mm256_storeu_si256(got.as_mut_ptr() as *mut __m256i, bits);
+                }
+                for lane in 0..4 {
+                    if seen[lane] == 0 {
+                        continue;
+                    }
+                    let want: u32 = (0..3)
+                        .map(|c| {
+                            (reference[4 * c + lane] ^ source[3 * q[lane] as usize + c])
+                                .count_ones()
+                        })
+                        .sum();
+                    assert_eq!(got[lane], want as u64, "popcount, lane {lane}");
+                }
+            }
             for lanes in rounding_cases().chunks_exact(4) {
                 let mut got = [0f64; 4];
                 // SAFETY: AVX2 checked above; four lanes in and out.
@@ -1935,7 +2174,7 @@ mod tests {
                         let (mut want, mut got) = (AffineRow::new(ww), AffineRow::new(ww));
                         local_affine_row(warp, y, &zs, &mut want);
                         // SAFETY: AVX2 checked above; zs is as long as the rows.
-                        unsafe { local_affine_row_avx2(warp, y, &zs, &mut got) };
+                        unsafe { local_affine_row_avx2(warp, y, &zs, 0..ww, &mut got) };
                         let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                         for (g, w) in [
                             (&got.cu, &want.cu),
@@ -1953,9 +2192,19 @@ mod tests {
                                 let mut taps = vec![0u32; ww];
                                 window_tap_row(&want, (dx, dy), (hh, ww), &mut taps);
                                 for j in (0..ww / 4 * 4).step_by(4) {
+                                    let lane = |i: usize| if got.valid[j + i] { -1i64 } else { 0 };
+                                    let mut lanes = [0u32; 4];
                                     // SAFETY: AVX2 checked above; j + 4 <= the row's length.
-                                    let lanes =
-                                        unsafe { affine_taps_avx2(&got, j, (dx, dy), (hh, ww)) };
+                                    unsafe {
+                                        let ok =
+                                            _mm256_set_epi64x(lane(3), lane(2), lane(1), lane(0));
+                                        let idx = Affine4::load(&got, j).tap(
+                                            (dx, dy),
+                                            _mm256_castsi256_pd(ok),
+                                            (hh, ww),
+                                        );
+                                        _mm_storeu_si128(lanes.as_mut_ptr() as *mut __m128i, idx)
+                                    };
                                     assert_eq!(
                                         lanes[..],
                                         taps[j..j + 4],
