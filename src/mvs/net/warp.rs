@@ -237,8 +237,51 @@ pub fn variance_host_views(
     fs_hwc: &[&[f32]],
     hyp: &[f32],
     warps: &[ViewWarp],
-    (c, h, w, d): (usize, usize, usize, usize),
+    dims: (usize, usize, usize, usize),
 ) -> Vec<f32> {
+    let kernel = *variance_kernels(dims.0).last().expect("the scalar kernel");
+    variance_on(fr, fs_hwc, hyp, warps, dims, kernel)
+}
+
+/// The instructions the variance cost runs on (`variance_kernels`); every kernel gives the same bits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum VarianceKernel {
+    /// Portable code.
+    Scalar,
+    /// The portable code compiled for AVX2, and for 8 or 16 channels `variance_row_avx2`.
+    Avx2,
+    /// `variance_row_avx512` for 8 or 16 channels (AVX-512 F), else as Avx2.
+    Avx512,
+}
+
+/// The variance kernels this CPU has for `c` channels, slowest first.
+fn variance_kernels(c: usize) -> Vec<VarianceKernel> {
+    let mut kernels = vec![VarianceKernel::Scalar];
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        kernels.push(VarianceKernel::Avx2);
+        if std::arch::is_x86_feature_detected!("avx512f") && matches!(c, 8 | 16) {
+            kernels.push(VarianceKernel::Avx512);
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = c;
+    kernels
+}
+
+/// `variance_host_views` on the given kernel (one of `variance_kernels`).
+fn variance_on(
+    fr: &[f32],
+    fs_hwc: &[&[f32]],
+    hyp: &[f32],
+    warps: &[ViewWarp],
+    (c, h, w, d): (usize, usize, usize, usize),
+    kernel: VarianceKernel,
+) -> Vec<f32> {
+    assert!(
+        variance_kernels(c).contains(&kernel),
+        "variance cost: {kernel:?} is not available here"
+    );
     let hw = h * w;
     assert!(
         fs_hwc.len() == warps.len() && fs_hwc.iter().all(|f| f.len() == hw * c),
@@ -257,13 +300,9 @@ pub fn variance_host_views(
     };
     let dst = SharedMut(out.as_mut_ptr());
     let args = (fr, fs_hwc, hyp, warps, (h, w));
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = std::arch::is_x86_feature_detected!("avx2");
-    #[cfg(target_arch = "x86_64")]
-    let avx512 = std::arch::is_x86_feature_detected!("avx512f") && matches!(c, 8 | 16);
     (0..d * h).into_par_iter().for_each(|t| {
         #[cfg(target_arch = "x86_64")]
-        if avx512 {
+        if kernel == VarianceKernel::Avx512 && matches!(c, 8 | 16) {
             // SAFETY: this CPU has AVX-512 F (and so AVX2).
             return unsafe {
                 match c {
@@ -273,9 +312,15 @@ pub fn variance_host_views(
             };
         }
         #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: this CPU has AVX2.
-            return unsafe { variance_row_any_avx2(c, args, t, dst) };
+        if kernel != VarianceKernel::Scalar {
+            // SAFETY: this CPU has AVX2 (`variance_kernels`).
+            return unsafe {
+                match c {
+                    8 => variance_row_avx2::<1>(args, t, dst),
+                    16 => variance_row_avx2::<2>(args, t, dst),
+                    _ => variance_row_any_avx2(c, args, t, dst),
+                }
+            };
         }
         variance_row_any(c, args, t, dst, 0)
     });
@@ -291,6 +336,25 @@ pub fn variance_host_views(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2")]
 unsafe fn variance_row_avx512<const V: usize>(args: VarianceArgs, t: usize, dst: SharedMut) {
+    variance_row_groups::<V, true>(args, t, dst)
+}
+
+/// `variance_row_avx512` on a CPU without AVX-512: the projections in two 4-lane f64 halves, the same operations
+/// (so the same bits, tested), the rest the same code.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn variance_row_avx2<const V: usize>(args: VarianceArgs, t: usize, dst: SharedMut) {
+    variance_row_groups::<V, false>(args, t, dst)
+}
+
+/// The body of `variance_row_avx512` (`AVX512`) and `variance_row_avx2`, inlined into each.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn variance_row_groups<const V: usize, const AVX512: bool>(
+    args: VarianceArgs,
+    t: usize,
+    dst: SharedMut,
+) {
     use std::arch::x86_64::*;
     let (fr, fs_hwc, hyp, warps, (h, w)) = args;
     let c = 8 * V;
@@ -299,7 +363,6 @@ unsafe fn variance_row_avx512<const V: usize>(args: VarianceArgs, t: usize, dst:
     let d = hyp.len() / hw;
     let (y, plane) = (t / d, t % d);
     let groups = w / 8;
-    let lane = _mm512_setr_pd(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
     let (one, zero) = (_mm256_set1_ps(1.0), _mm256_setzero_ps());
     let (wi, hi) = (_mm256_set1_epi32(w as i32), _mm256_set1_epi32(h as i32));
     for g in 0..groups {
@@ -317,33 +380,16 @@ unsafe fn variance_row_avx512<const V: usize>(args: VarianceArgs, t: usize, dst:
                 sq[i][vb] = _mm256_mul_ps(px[i], px[i]);
             }
         }
-        let z = _mm512_cvtps_pd(_mm256_loadu_ps(hyp.as_ptr().add(plane * hw + p0)));
-        let u = _mm512_add_pd(_mm512_set1_pd(x0 as f64), lane);
-        let v = _mm512_set1_pd(y as f64);
+        let zs = hyp.as_ptr().add(plane * hw + p0);
         for (k, wp) in warps.iter().enumerate() {
-            let m = |i: usize| _mm512_set1_pd(wp.m[i]);
-            let b = |i: usize| _mm512_set1_pd(wp.b[i]);
-            let ray = |r: usize| {
-                _mm512_add_pd(
-                    _mm512_add_pd(_mm512_mul_pd(m(3 * r), u), _mm512_mul_pd(m(3 * r + 1), v)),
-                    m(3 * r + 2),
-                )
+            let projected = if AVX512 {
+                project8_avx512(wp, (x0, y), zs)
+            } else {
+                project8_avx2(wp, (x0, y), zs)
             };
-            let (a0, a1, a2) = (ray(0), ray(1), ray(2));
-            let x2 = _mm512_add_pd(_mm512_mul_pd(a2, z), b(2));
-            // `project` returns None where x2 <= 1e-9 (not-less-or-equal keeps NaN, as the scalar test does).
-            let seen = _mm512_cmp_pd_mask::<_CMP_NLE_UQ>(x2, _mm512_set1_pd(1e-9));
-            if seen == 0 {
+            let Some((seen, fx, fy, ix, iy)) = projected else {
                 continue;
-            }
-            let su = _mm512_div_pd(_mm512_add_pd(_mm512_mul_pd(a0, z), b(0)), x2);
-            let sv = _mm512_div_pd(_mm512_add_pd(_mm512_mul_pd(a1, z), b(1)), x2);
-            let fu = _mm512_roundscale_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(su);
-            let fv = _mm512_roundscale_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(sv);
-            let fx = _mm512_cvtpd_ps(_mm512_sub_pd(su, fu));
-            let fy = _mm512_cvtpd_ps(_mm512_sub_pd(sv, fv));
-            // Whole coordinates in i32: outside +-2^31 they become i32::MIN, outside the image as they were.
-            let (ix, iy) = (_mm512_cvttpd_epi32(fu), _mm512_cvttpd_epi32(fv));
+            };
             let (gx, gy) = (_mm256_sub_ps(one, fx), _mm256_sub_ps(one, fy));
             let mut idx = [[0i32; 8]; 4];
             let mut wt = [[0f32; 8]; 4];
@@ -406,6 +452,111 @@ unsafe fn variance_row_avx512<const V: usize>(args: VarianceArgs, t: usize, dst:
         }
     }
     variance_row_any(c, args, t, dst, groups * 8);
+}
+
+/// Eight pixels' bilinear sampling positions in one source: the lanes that project in front of its camera (a bit
+/// mask), the fractional parts (fx, fy) in f32 and the whole parts (ix, iy) in i32 (i32::MIN outside +-2^31).
+#[cfg(target_arch = "x86_64")]
+type Projection8 = (
+    u8,
+    std::arch::x86_64::__m256,
+    std::arch::x86_64::__m256,
+    std::arch::x86_64::__m256i,
+    std::arch::x86_64::__m256i,
+);
+
+/// Pixels x0..x0 + 8 of row y at depths `zs[..8]` projected through `wp` in 8-lane f64 vectors: the same
+/// operations as `ViewWarp::ray` / `project` and `bilinear_taps`; None where no lane is in front of the camera.
+///
+/// # Safety
+/// The CPU must have AVX-512 F, and `zs` must point to 8 floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2")]
+#[inline]
+unsafe fn project8_avx512(wp: &ViewWarp, (x0, y): (usize, usize), zs: *const f32) -> Option<Projection8> {
+    use std::arch::x86_64::*;
+    let z = _mm512_cvtps_pd(_mm256_loadu_ps(zs));
+    let u = _mm512_add_pd(
+        _mm512_set1_pd(x0 as f64),
+        _mm512_setr_pd(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0),
+    );
+    let v = _mm512_set1_pd(y as f64);
+    let m = |i: usize| _mm512_set1_pd(wp.m[i]);
+    let b = |i: usize| _mm512_set1_pd(wp.b[i]);
+    let ray = |r: usize| {
+        _mm512_add_pd(
+            _mm512_add_pd(_mm512_mul_pd(m(3 * r), u), _mm512_mul_pd(m(3 * r + 1), v)),
+            m(3 * r + 2),
+        )
+    };
+    let (a0, a1, a2) = (ray(0), ray(1), ray(2));
+    let x2 = _mm512_add_pd(_mm512_mul_pd(a2, z), b(2));
+    // `project` returns None where x2 <= 1e-9 (not-less-or-equal keeps NaN, as the scalar test does).
+    let seen = _mm512_cmp_pd_mask::<_CMP_NLE_UQ>(x2, _mm512_set1_pd(1e-9));
+    if seen == 0 {
+        return None;
+    }
+    let su = _mm512_div_pd(_mm512_add_pd(_mm512_mul_pd(a0, z), b(0)), x2);
+    let sv = _mm512_div_pd(_mm512_add_pd(_mm512_mul_pd(a1, z), b(1)), x2);
+    let fu = _mm512_roundscale_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(su);
+    let fv = _mm512_roundscale_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(sv);
+    let fx = _mm512_cvtpd_ps(_mm512_sub_pd(su, fu));
+    let fy = _mm512_cvtpd_ps(_mm512_sub_pd(sv, fv));
+    // Whole coordinates in i32: outside +-2^31 they become i32::MIN, outside the image as they were.
+    Some((seen, fx, fy, _mm512_cvttpd_epi32(fu), _mm512_cvttpd_epi32(fv)))
+}
+
+/// `project8_avx512` in two halves of four f64 lanes (AVX2): the same operations, so the same values.
+///
+/// # Safety
+/// The CPU must have AVX2, and `zs` must point to 8 floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn project8_avx2(wp: &ViewWarp, (x0, y): (usize, usize), zs: *const f32) -> Option<Projection8> {
+    use std::arch::x86_64::*;
+    let m = |i: usize| _mm256_set1_pd(wp.m[i]);
+    let b = |i: usize| _mm256_set1_pd(wp.b[i]);
+    let v = _mm256_set1_pd(y as f64);
+    let half = |h: usize| {
+        let z = _mm256_cvtps_pd(_mm_loadu_ps(zs.add(4 * h)));
+        let u = _mm256_add_pd(
+            _mm256_set1_pd((x0 + 4 * h) as f64),
+            _mm256_setr_pd(0.0, 1.0, 2.0, 3.0),
+        );
+        let ray = |r: usize| {
+            _mm256_add_pd(
+                _mm256_add_pd(_mm256_mul_pd(m(3 * r), u), _mm256_mul_pd(m(3 * r + 1), v)),
+                m(3 * r + 2),
+            )
+        };
+        let (a0, a1, a2) = (ray(0), ray(1), ray(2));
+        let x2 = _mm256_add_pd(_mm256_mul_pd(a2, z), b(2));
+        let seen = _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_NLE_UQ>(x2, _mm256_set1_pd(1e-9)));
+        let su = _mm256_div_pd(_mm256_add_pd(_mm256_mul_pd(a0, z), b(0)), x2);
+        let sv = _mm256_div_pd(_mm256_add_pd(_mm256_mul_pd(a1, z), b(1)), x2);
+        let fu = _mm256_round_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(su);
+        let fv = _mm256_round_pd::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(sv);
+        (
+            seen as u8,
+            _mm256_cvtpd_ps(_mm256_sub_pd(su, fu)),
+            _mm256_cvtpd_ps(_mm256_sub_pd(sv, fv)),
+            _mm256_cvttpd_epi32(fu),
+            _mm256_cvttpd_epi32(fv),
+        )
+    };
+    let (lo, hi) = (half(0), half(1));
+    let seen = lo.0 | hi.0 << 4;
+    if seen == 0 {
+        return None;
+    }
+    Some((
+        seen,
+        _mm256_set_m128(hi.1, lo.1),
+        _mm256_set_m128(hi.2, lo.2),
+        _mm256_set_m128i(hi.3, lo.3),
+        _mm256_set_m128i(hi.4, lo.4),
+    ))
 }
 
 /// The 8 x 8 transpose of eight 8-lane vectors (row r lane i -> row i lane r).
@@ -924,6 +1075,12 @@ mod tests {
             let got = variance_host(&fr, &hwc, &hyp, &warps, (c, h, w, d));
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&got), bits(&want), "{c}x{h}x{w}, {d} planes");
+            // Every kernel this CPU has, not only the fastest.
+            let sources: Vec<&[f32]> = hwc.chunks(hw * c).collect();
+            for kernel in variance_kernels(c) {
+                let got = variance_on(&fr, &sources, &hyp, &warps, (c, h, w, d), kernel);
+                assert_eq!(bits(&got), bits(&want), "{kernel:?}, {c}x{h}x{w}, {d} planes");
+            }
             // The test covers a view that sees nothing: the source behind the reference projects nowhere.
             assert!((0..d * hw).all(|i| warps[2]
                 .project(
