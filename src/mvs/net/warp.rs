@@ -347,7 +347,8 @@ unsafe fn variance_row_avx2<const V: usize>(args: VarianceArgs, t: usize, dst: S
     variance_row_groups::<V, false>(args, t, dst)
 }
 
-/// The body of `variance_row_avx512` (`AVX512`) and `variance_row_avx2`, inlined into each.
+/// The body of `variance_row_avx512` (`AVX512`) and `variance_row_avx2`, inlined into each. No closures: a closure
+/// here would not inherit the callers' target features, and its intrinsics would become calls.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 unsafe fn variance_row_groups<const V: usize, const AVX512: bool>(
@@ -372,8 +373,10 @@ unsafe fn variance_row_groups<const V: usize, const AVX512: bool>(
         let mut sum = [[zero; V]; 8];
         let mut sq = [[zero; V]; 8];
         for vb in 0..V {
-            let rows: [__m256; 8] =
-                std::array::from_fn(|r| _mm256_loadu_ps(fr.as_ptr().add((vb * 8 + r) * hw + p0)));
+            let mut rows = [zero; 8];
+            for (r, row) in rows.iter_mut().enumerate() {
+                *row = _mm256_loadu_ps(fr.as_ptr().add((vb * 8 + r) * hw + p0));
+            }
             let px = transpose8(rows);
             for i in 0..8 {
                 sum[i][vb] = px[i];
@@ -437,13 +440,14 @@ unsafe fn variance_row_groups<const V: usize, const AVX512: bool>(
             }
         }
         for vb in 0..V {
-            let var: [__m256; 8] = std::array::from_fn(|i| {
+            let mut var = [zero; 8];
+            for (i, v) in var.iter_mut().enumerate() {
                 let mean = _mm256_div_ps(sum[i][vb], n);
-                _mm256_max_ps(
+                *v = _mm256_max_ps(
                     _mm256_sub_ps(_mm256_div_ps(sq[i][vb], n), _mm256_mul_ps(mean, mean)),
                     zero,
-                )
-            });
+                );
+            }
             let rows = transpose8(var);
             for (r, row) in rows.iter().enumerate() {
                 // SAFETY: task (plane, y) alone writes row y of every channel of this plane.
