@@ -1154,7 +1154,7 @@ mod tests {
     #[test]
     fn the_direct_kernel_equals_im2col_and_gemm_bit_for_bit() {
         if !direct_conv::applies(8, 72, 1, 3) {
-            eprintln!("skipped: the direct convolution needs AVX-512 F, which this CPU lacks");
+            eprintln!("skipped: the direct convolution needs AVX-512 F or AVX2 and FMA, which this CPU lacks");
             return;
         }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
@@ -1224,7 +1224,7 @@ mod tests {
     #[test]
     fn direct_host_paths_equal_the_tensor_ops_bit_for_bit() {
         if !direct_conv::applies(8, 72, 1, 3) {
-            eprintln!("skipped: the direct convolution needs AVX-512 F, which this CPU lacks");
+            eprintln!("skipped: the direct convolution needs AVX-512 F or AVX2 and FMA, which this CPU lacks");
             return;
         }
         let dev = Device::Cpu;

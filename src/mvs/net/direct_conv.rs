@@ -27,7 +27,7 @@ pub(super) fn applies(o: usize, ckk: usize, stride: usize, k: usize) -> bool {
         && o.is_multiple_of(CHANNEL_BLOCK)
         && o > 0
         && ckk <= 512
-        && avx512()
+        && (avx512() || avx2_fma())
 }
 
 /// The largest kernel the column masks are sized for.
@@ -48,6 +48,14 @@ fn lane_mask(start: isize, len: usize) -> __mmask16 {
     } else {
         (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as __mmask16
     }
+}
+
+/// AVX2 and FMA: the 8-lane kernel (`rows_avx2`), for CPUs without AVX-512.
+fn avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
 }
 
 fn avx512() -> bool {
@@ -91,9 +99,13 @@ impl DirectConv<'_> {
     /// Writes output rows `r0..r1` of every output channel into `y`, the image's (O, Ho, Wo) output.
     ///
     /// # Safety
-    /// `applies` must hold (AVX-512 F present), and `y` must point to O x Ho x Wo floats of which this call's
-    /// rows are written by no one else meanwhile.
+    /// `applies` must hold (AVX-512 F, or AVX2 and FMA, present), and `y` must point to O x Ho x Wo floats of
+    /// which this call's rows are written by no one else meanwhile.
     pub(super) unsafe fn rows(&self, (r0, r1): (usize, usize), y: *mut f32) {
+        #[cfg(target_arch = "x86_64")]
+        if !avx512() {
+            return self.rows_avx2((r0, r1), y);
+        }
         // Blocks of 2 or 3 vectors, whichever leaves fewer unused lanes in the row's last block (3 on a tie:
         // fewer loads per multiply-add).
         let wo = self.out_size().1;
@@ -379,6 +391,171 @@ unsafe fn deinterleave_avx512(src: &[f32], even: &mut [f32], odd: &mut [f32]) {
             odd[j / 2] = *v;
         }
     }
+}
+
+/// Lanes of the AVX2 kernel's vectors.
+const LANES_AVX2: usize = 8;
+
+/// `lane_mask` for the AVX2 kernel: lanes whose index lies inside 0..len as all-ones, for an 8-lane vector whose
+/// first lane reads index `start`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn lane_mask_avx2(start: isize, len: usize) -> __m256i {
+    let at = _mm256_add_epi32(
+        _mm256_set1_epi32(start.clamp(-16, len as isize + 16) as i32),
+        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+    );
+    _mm256_and_si256(
+        _mm256_cmpgt_epi32(at, _mm256_set1_epi32(-1)),
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(len as i32), at),
+    )
+}
+
+impl DirectConv<'_> {
+    /// `rows` on a CPU with AVX2 and FMA but not AVX-512: blocks of 8 output channels x 8 pixels (8 accumulators
+    /// of the 16 ymm registers), masked loads as `_mm256_maskload_ps` (masked-off lanes read nothing and give 0),
+    /// the same FMAs in the same (c, ky, kx) order, so the gemm path's bits (tested). The column phases of a
+    /// stride are split and the upsampled rows made by plain loops.
+    ///
+    /// # Safety
+    /// AVX2 and FMA must be present, and `y` as for `rows`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn rows_avx2(&self, (r0, r1): (usize, usize), y: *mut f32) {
+        let (k, s, p, w, h) = (self.k, self.stride, self.padding as isize, self.w, self.h);
+        let (ho, wo) = self.out_size();
+        let phase_len = w.div_ceil(s);
+        let len_of = |q: usize| if q < w { (w - q).div_ceil(s) } else { 0 };
+        let zero_row = vec![0f32; phase_len * s];
+        let mut split = vec![0f32; if s > 1 { self.c * k * s * phase_len } else { 0 }];
+        let f = self.upsample.max(1);
+        debug_assert!(f == 1 || (s == 1 && h.is_multiple_of(f) && w.is_multiple_of(f)));
+        debug_assert!(!self.channels_last || self.epilogue.skip.is_none());
+        let (hl, wl) = (h / f, w / f);
+        let mut expanded = vec![0f32; if f > 1 { self.c * k * w } else { 0 }];
+        let mut rows: Vec<*const f32> = Vec::with_capacity(self.c * k * s);
+        for oy in r0..r1 {
+            // The phases of this output row's input rows, in (c, ky, phase) order; zeros above or below the image.
+            rows.clear();
+            for ci in 0..self.c {
+                for ky in 0..k {
+                    let iy = (oy * s + ky) as isize - p;
+                    let src = if iy < 0 || iy as usize >= h {
+                        &zero_row[..w]
+                    } else if f > 1 {
+                        let start = (ci * hl + iy as usize / f) * wl;
+                        let dst = &mut expanded[(ci * k + ky) * w..(ci * k + ky + 1) * w];
+                        for (chunk, v) in dst.chunks_exact_mut(f).zip(&self.x[start..start + wl]) {
+                            chunk.fill(*v);
+                        }
+                        dst
+                    } else {
+                        let start = (ci * h + iy as usize) * w;
+                        &self.x[start..start + w]
+                    };
+                    if s == 1 {
+                        rows.push(src.as_ptr());
+                        continue;
+                    }
+                    let at = (ci * k + ky) * s * phase_len;
+                    let dst = &mut split[at..at + s * phase_len];
+                    for q in 0..s {
+                        let phase = &mut dst[q * phase_len..(q + 1) * phase_len];
+                        for (d, v) in phase.iter_mut().zip(src.iter().skip(q).step_by(s)) {
+                            *d = *v;
+                        }
+                        rows.push(phase.as_ptr());
+                    }
+                }
+            }
+            for ox0 in (0..wo).step_by(LANES_AVX2) {
+                // Per tap column: its phase, its first index, its mask, and whether all its lanes are inside.
+                let mut masks = [_mm256_setzero_si256(); MAX_K];
+                let mut starts = [0isize; MAX_K];
+                let mut phases = [0usize; MAX_K];
+                let mut interior = true;
+                for kx in 0..k {
+                    let e = kx as isize - p;
+                    let q = e.rem_euclid(s as isize) as usize;
+                    let (start, len) = (ox0 as isize + e.div_euclid(s as isize), len_of(q));
+                    phases[kx] = q;
+                    starts[kx] = start;
+                    interior &= start >= 0 && start as usize + LANES_AVX2 <= len;
+                    masks[kx] = lane_mask_avx2(start, len);
+                }
+                let store = lane_mask_avx2(0, wo - ox0);
+                for ob in (0..self.o).step_by(CHANNEL_BLOCK) {
+                    let args = (rows.as_ptr(), s, self.c * k, k);
+                    let taps = self.taps.as_ptr().add(ob);
+                    let geometry = (&phases, &starts, &masks);
+                    let mut acc = if interior {
+                        block_sums_avx2::<false>(args, geometry, taps, self.o)
+                    } else {
+                        block_sums_avx2::<true>(args, geometry, taps, self.o)
+                    };
+                    let ep = self.epilogue;
+                    for (j, a) in acc.iter_mut().enumerate() {
+                        if let Some(b) = ep.bias {
+                            *a = _mm256_add_ps(*a, _mm256_set1_ps(b[ob + j]));
+                        }
+                        if let Some(skip) = ep.skip {
+                            let at = ((ob + j) * ho + oy) * wo + ox0;
+                            *a = _mm256_add_ps(*a, _mm256_maskload_ps(skip.as_ptr().add(at), store));
+                        }
+                        if ep.relu {
+                            *a = _mm256_max_ps(*a, _mm256_setzero_ps());
+                        }
+                    }
+                    if self.channels_last {
+                        // Per pixel its 8 channels of this block, one store, through an 8 x 8 transpose.
+                        let pixels = crate::mvs::net::warp::transpose8(acc);
+                        for (i, px) in pixels.iter().enumerate() {
+                            let ox = ox0 + i;
+                            if ox < wo {
+                                _mm256_storeu_ps(y.add((oy * wo + ox) * self.o + ob), *px);
+                            }
+                        }
+                        continue;
+                    }
+                    for (j, a) in acc.iter().enumerate() {
+                        let at = ((ob + j) * ho + oy) * wo + ox0;
+                        _mm256_maskstore_ps(y.add(at), store, *a);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `block_sums` for the AVX2 kernel: 8 output channels x 8 pixels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::type_complexity)]
+unsafe fn block_sums_avx2<const MASKED: bool>(
+    (rows, s, ck, k): (*const *const f32, usize, usize, usize),
+    (phases, starts, masks): (&[usize; MAX_K], &[isize; MAX_K], &[__m256i; MAX_K]),
+    taps: *const f32,
+    o: usize,
+) -> [__m256; CHANNEL_BLOCK] {
+    let mut acc = [_mm256_setzero_ps(); CHANNEL_BLOCK];
+    for r in 0..ck {
+        let row_phases = rows.add(r * s);
+        for kx in 0..k {
+            let base = *row_phases.add(phases[kx]);
+            let x = if MASKED {
+                // Masked-off lanes are not read (AVX masked loads do not fault).
+                _mm256_maskload_ps(base.wrapping_offset(starts[kx]), masks[kx])
+            } else {
+                _mm256_loadu_ps(base.offset(starts[kx]))
+            };
+            let wrow = taps.add((r * k + kx) * o);
+            for (j, a) in acc.iter_mut().enumerate() {
+                *a = _mm256_fmadd_ps(x, _mm256_set1_ps(*wrow.add(j)), *a);
+            }
+        }
+    }
+    acc
 }
 
 /// Pixel vectors per block of the one-output kernel: 8 accumulators of 16 lanes.
