@@ -27,7 +27,9 @@ pub(super) fn applies(o: usize, ckk: usize, stride: usize, k: usize) -> bool {
         && o.is_multiple_of(CHANNEL_BLOCK)
         && o > 0
         && ckk <= 512
-        && (avx512() || avx2_fma())
+        // The AVX2 kernel only at stride 1: at stride 2 its plain-loop column split made it slower than the gemm
+        // (53 against 73 GFLOP/s on 16 -> 16 channels, `msder bench conv`).
+        && (avx512() || (avx2_fma() && stride == 1))
 }
 
 /// The largest kernel the column masks are sized for.
@@ -53,7 +55,8 @@ fn lane_mask(start: isize, len: usize) -> __mmask16 {
 /// AVX2 and FMA: the 8-lane kernel (`rows_avx2`), for CPUs without AVX-512.
 fn avx2_fma() -> bool {
     #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+    return std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("fma");
     #[cfg(not(target_arch = "x86_64"))]
     false
 }
@@ -413,36 +416,36 @@ unsafe fn lane_mask_avx2(start: isize, len: usize) -> __m256i {
 }
 
 impl DirectConv<'_> {
-    /// `rows` on a CPU with AVX2 and FMA but not AVX-512: blocks of 8 output channels x 8 pixels (8 accumulators
-    /// of the 16 ymm registers), masked loads as `_mm256_maskload_ps` (masked-off lanes read nothing and give 0),
-    /// the same FMAs in the same (c, ky, kx) order, so the gemm path's bits (tested). The column phases of a
-    /// stride are split and the upsampled rows made by plain loops.
+    /// `rows` on a CPU with AVX2 and FMA but not AVX-512, at stride 1 (`applies`): blocks of 4 output channels x
+    /// 24 pixels (8 x 8 for channels-last output), masked loads as `_mm256_maskload_ps` (masked-off lanes read
+    /// nothing and give 0), the same FMAs in the same (c, ky, kx) order, so the gemm path's bits (tested). The
+    /// upsampled rows are made by a plain loop.
     ///
     /// # Safety
     /// AVX2 and FMA must be present, and `y` as for `rows`.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn rows_avx2(&self, (r0, r1): (usize, usize), y: *mut f32) {
-        let (k, s, p, w, h) = (self.k, self.stride, self.padding as isize, self.w, self.h);
-        let (ho, wo) = self.out_size();
-        let phase_len = w.div_ceil(s);
-        let len_of = |q: usize| if q < w { (w - q).div_ceil(s) } else { 0 };
-        let zero_row = vec![0f32; phase_len * s];
-        let mut split = vec![0f32; if s > 1 { self.c * k * s * phase_len } else { 0 }];
+        let (k, p, w, h) = (self.k, self.padding as isize, self.w, self.h);
+        assert_eq!(
+            self.stride, 1,
+            "direct convolution: the AVX2 kernel is for stride 1"
+        );
+        let zero_row = vec![0f32; w];
         let f = self.upsample.max(1);
-        debug_assert!(f == 1 || (s == 1 && h.is_multiple_of(f) && w.is_multiple_of(f)));
+        debug_assert!(f == 1 || (h.is_multiple_of(f) && w.is_multiple_of(f)));
         debug_assert!(!self.channels_last || self.epilogue.skip.is_none());
         let (hl, wl) = (h / f, w / f);
         let mut expanded = vec![0f32; if f > 1 { self.c * k * w } else { 0 }];
-        let mut rows: Vec<*const f32> = Vec::with_capacity(self.c * k * s);
+        let mut rows: Vec<*const f32> = Vec::with_capacity(self.c * k);
         for oy in r0..r1 {
-            // The phases of this output row's input rows, in (c, ky, phase) order; zeros above or below the image.
+            // This output row's input rows, in (c, ky) order; zeros above or below the image.
             rows.clear();
             for ci in 0..self.c {
                 for ky in 0..k {
-                    let iy = (oy * s + ky) as isize - p;
+                    let iy = (oy + ky) as isize - p;
                     let src = if iy < 0 || iy as usize >= h {
-                        &zero_row[..w]
+                        &zero_row[..]
                     } else if f > 1 {
                         let start = (ci * hl + iy as usize / f) * wl;
                         let dst = &mut expanded[(ci * k + ky) * w..(ci * k + ky + 1) * w];
@@ -454,73 +457,110 @@ impl DirectConv<'_> {
                         let start = (ci * h + iy as usize) * w;
                         &self.x[start..start + w]
                     };
-                    if s == 1 {
-                        rows.push(src.as_ptr());
-                        continue;
-                    }
-                    let at = (ci * k + ky) * s * phase_len;
-                    let dst = &mut split[at..at + s * phase_len];
-                    for q in 0..s {
-                        let phase = &mut dst[q * phase_len..(q + 1) * phase_len];
-                        for (d, v) in phase.iter_mut().zip(src.iter().skip(q).step_by(s)) {
-                            *d = *v;
-                        }
-                        rows.push(phase.as_ptr());
-                    }
+                    rows.push(src.as_ptr());
                 }
             }
-            for ox0 in (0..wo).step_by(LANES_AVX2) {
-                // Per tap column: its phase, its first index, its mask, and whether all its lanes are inside.
-                let mut masks = [_mm256_setzero_si256(); MAX_K];
-                let mut starts = [0isize; MAX_K];
-                let mut phases = [0usize; MAX_K];
-                let mut interior = true;
-                for kx in 0..k {
-                    let e = kx as isize - p;
-                    let q = e.rem_euclid(s as isize) as usize;
-                    let (start, len) = (ox0 as isize + e.div_euclid(s as isize), len_of(q));
-                    phases[kx] = q;
-                    starts[kx] = start;
-                    interior &= start >= 0 && start as usize + LANES_AVX2 <= len;
-                    masks[kx] = lane_mask_avx2(start, len);
+            if self.channels_last {
+                self.row_blocks_avx2::<CHANNEL_BLOCK, 1>(&rows, oy, y);
+            } else {
+                self.row_blocks_avx2::<PLANAR_CHANNELS_AVX2, PLANAR_VECTORS_AVX2>(&rows, oy, y);
+            }
+        }
+    }
+
+    /// One output row of `rows_avx2` from its input rows' phases, in blocks of CB output channels x PB vectors of
+    /// 8 pixels, then the epilogue. Channels-last output takes CB = 8, PB = 1 (one 8 x 8 transpose per block).
+    ///
+    /// # Safety
+    /// As for `rows_avx2`; `rows` the phases of output row `oy`'s input rows.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row_blocks_avx2<const CB: usize, const PB: usize>(
+        &self,
+        rows: &[*const f32],
+        oy: usize,
+        y: *mut f32,
+    ) {
+        let (k, s, p, w) = (self.k, self.stride, self.padding as isize, self.w);
+        let (ho, wo) = self.out_size();
+        let len_of = |q: usize| if q < w { (w - q).div_ceil(s) } else { 0 };
+        let block = PB * LANES_AVX2;
+        debug_assert!(!self.channels_last || (CB == CHANNEL_BLOCK && PB == 1));
+        for ox0 in (0..wo).step_by(block) {
+            // Per tap column: its phase, its first index, its masks, and whether all its lanes are inside.
+            let mut masks = [[_mm256_setzero_si256(); PB]; MAX_K];
+            let mut starts = [0isize; MAX_K];
+            let mut phases = [0usize; MAX_K];
+            let mut interior = true;
+            for kx in 0..k {
+                let e = kx as isize - p;
+                let q = e.rem_euclid(s as isize) as usize;
+                let (start, len) = (ox0 as isize + e.div_euclid(s as isize), len_of(q));
+                phases[kx] = q;
+                starts[kx] = start;
+                interior &= start >= 0 && start as usize + block <= len;
+                for (v, m) in masks[kx].iter_mut().enumerate() {
+                    *m = lane_mask_avx2(start + (v * LANES_AVX2) as isize, len);
                 }
-                let store = lane_mask_avx2(0, wo - ox0);
-                for ob in (0..self.o).step_by(CHANNEL_BLOCK) {
-                    let args = (rows.as_ptr(), s, self.c * k, k);
-                    let taps = self.taps.as_ptr().add(ob);
-                    let geometry = (&phases, &starts, &masks);
-                    let mut acc = if interior {
-                        block_sums_avx2::<false>(args, geometry, taps, self.o)
-                    } else {
-                        block_sums_avx2::<true>(args, geometry, taps, self.o)
-                    };
-                    let ep = self.epilogue;
-                    for (j, a) in acc.iter_mut().enumerate() {
+            }
+            let mut stores = [_mm256_setzero_si256(); PB];
+            for (v, m) in stores.iter_mut().enumerate() {
+                *m = lane_mask_avx2(0, wo.saturating_sub(ox0 + v * LANES_AVX2));
+            }
+            for ob in (0..self.o).step_by(CB) {
+                let args = (rows.as_ptr(), s, self.c * k, k);
+                let taps = self.taps.as_ptr().add(ob);
+                let geometry = (&phases, &starts, &masks);
+                let mut acc = if interior {
+                    block_sums_avx2::<CB, PB, false>(args, geometry, taps, self.o)
+                } else {
+                    block_sums_avx2::<CB, PB, true>(args, geometry, taps, self.o)
+                };
+                let ep = self.epilogue;
+                for (j, accj) in acc.iter_mut().enumerate() {
+                    for (v, a) in accj.iter_mut().enumerate() {
                         if let Some(b) = ep.bias {
                             *a = _mm256_add_ps(*a, _mm256_set1_ps(b[ob + j]));
                         }
                         if let Some(skip) = ep.skip {
-                            let at = ((ob + j) * ho + oy) * wo + ox0;
-                            *a = _mm256_add_ps(*a, _mm256_maskload_ps(skip.as_ptr().add(at), store));
+                            let at = ((ob + j) * ho + oy) * wo + ox0 + v * LANES_AVX2;
+                            if ox0 + v * LANES_AVX2 < wo {
+                                *a = _mm256_add_ps(
+                                    *a,
+                                    _mm256_maskload_ps(skip.as_ptr().add(at), stores[v]),
+                                );
+                            }
                         }
                         if ep.relu {
                             *a = _mm256_max_ps(*a, _mm256_setzero_ps());
                         }
                     }
-                    if self.channels_last {
-                        // Per pixel its 8 channels of this block, one store, through an 8 x 8 transpose.
-                        let pixels = crate::mvs::net::warp::transpose8(acc);
-                        for (i, px) in pixels.iter().enumerate() {
-                            let ox = ox0 + i;
-                            if ox < wo {
-                                _mm256_storeu_ps(y.add((oy * wo + ox) * self.o + ob), *px);
-                            }
-                        }
-                        continue;
+                }
+                if self.channels_last {
+                    // Per pixel its 8 channels of this block, one store, through an 8 x 8 transpose.
+                    let mut block = [_mm256_setzero_ps(); 8];
+                    for (b, a) in block.iter_mut().zip(&acc) {
+                        *b = a[0];
                     }
-                    for (j, a) in acc.iter().enumerate() {
-                        let at = ((ob + j) * ho + oy) * wo + ox0;
-                        _mm256_maskstore_ps(y.add(at), store, *a);
+                    let pixels = crate::mvs::net::warp::transpose8(block);
+                    for (i, px) in pixels.iter().enumerate() {
+                        let ox = ox0 + i;
+                        if ox < wo {
+                            _mm256_storeu_ps(y.add((oy * wo + ox) * self.o + ob), *px);
+                        }
+                    }
+                    continue;
+                }
+                for (j, accj) in acc.iter().enumerate() {
+                    for (v, a) in accj.iter().enumerate() {
+                        let ox = ox0 + v * LANES_AVX2;
+                        if ox < wo {
+                            _mm256_maskstore_ps(
+                                y.add(((ob + j) * ho + oy) * wo + ox),
+                                stores[v],
+                                *a,
+                            );
+                        }
                     }
                 }
             }
@@ -528,30 +568,42 @@ impl DirectConv<'_> {
     }
 }
 
-/// `block_sums` for the AVX2 kernel: 8 output channels x 8 pixels.
+/// Output channels x pixel vectors per block of the AVX2 kernel's planar output: 4 x 3 accumulators, 3 inputs and
+/// a broadcast weight fill the 16 ymm registers (8 x 1 would load a weight per multiply-add).
+const PLANAR_CHANNELS_AVX2: usize = 4;
+const PLANAR_VECTORS_AVX2: usize = 3;
+
+/// `block_sums` for the AVX2 kernel: CB output channels x PB vectors of 8 pixels.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::type_complexity)]
-unsafe fn block_sums_avx2<const MASKED: bool>(
+unsafe fn block_sums_avx2<const CB: usize, const PB: usize, const MASKED: bool>(
     (rows, s, ck, k): (*const *const f32, usize, usize, usize),
-    (phases, starts, masks): (&[usize; MAX_K], &[isize; MAX_K], &[__m256i; MAX_K]),
+    (phases, starts, masks): (&[usize; MAX_K], &[isize; MAX_K], &[[__m256i; PB]; MAX_K]),
     taps: *const f32,
     o: usize,
-) -> [__m256; CHANNEL_BLOCK] {
-    let mut acc = [_mm256_setzero_ps(); CHANNEL_BLOCK];
+) -> [[__m256; PB]; CB] {
+    let mut acc = [[_mm256_setzero_ps(); PB]; CB];
     for r in 0..ck {
         let row_phases = rows.add(r * s);
         for kx in 0..k {
             let base = *row_phases.add(phases[kx]);
-            let x = if MASKED {
-                // Masked-off lanes are not read (AVX masked loads do not fault).
-                _mm256_maskload_ps(base.wrapping_offset(starts[kx]), masks[kx])
-            } else {
-                _mm256_loadu_ps(base.offset(starts[kx]))
-            };
+            let mut xv = [_mm256_setzero_ps(); PB];
+            for (v, x) in xv.iter_mut().enumerate() {
+                let at = starts[kx] + (v * LANES_AVX2) as isize;
+                *x = if MASKED {
+                    // Masked-off lanes are not read (AVX masked loads do not fault).
+                    _mm256_maskload_ps(base.wrapping_offset(at), masks[kx][v])
+                } else {
+                    _mm256_loadu_ps(base.offset(at))
+                };
+            }
             let wrow = taps.add((r * k + kx) * o);
-            for (j, a) in acc.iter_mut().enumerate() {
-                *a = _mm256_fmadd_ps(x, _mm256_set1_ps(*wrow.add(j)), *a);
+            for (j, accj) in acc.iter_mut().enumerate() {
+                let wv = _mm256_set1_ps(*wrow.add(j));
+                for (a, x) in accj.iter_mut().zip(&xv) {
+                    *a = _mm256_fmadd_ps(*x, wv, *a);
+                }
             }
         }
     }

@@ -477,7 +477,11 @@ type Projection8 = (
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2")]
 #[inline]
-unsafe fn project8_avx512(wp: &ViewWarp, (x0, y): (usize, usize), zs: *const f32) -> Option<Projection8> {
+unsafe fn project8_avx512(
+    wp: &ViewWarp,
+    (x0, y): (usize, usize),
+    zs: *const f32,
+) -> Option<Projection8> {
     use std::arch::x86_64::*;
     let z = _mm512_cvtps_pd(_mm256_loadu_ps(zs));
     let u = _mm512_add_pd(
@@ -507,7 +511,13 @@ unsafe fn project8_avx512(wp: &ViewWarp, (x0, y): (usize, usize), zs: *const f32
     let fx = _mm512_cvtpd_ps(_mm512_sub_pd(su, fu));
     let fy = _mm512_cvtpd_ps(_mm512_sub_pd(sv, fv));
     // Whole coordinates in i32: outside +-2^31 they become i32::MIN, outside the image as they were.
-    Some((seen, fx, fy, _mm512_cvttpd_epi32(fu), _mm512_cvttpd_epi32(fv)))
+    Some((
+        seen,
+        fx,
+        fy,
+        _mm512_cvttpd_epi32(fu),
+        _mm512_cvttpd_epi32(fv),
+    ))
 }
 
 /// `project8_avx512` in two halves of four f64 lanes (AVX2): the same operations, so the same values.
@@ -517,7 +527,11 @@ unsafe fn project8_avx512(wp: &ViewWarp, (x0, y): (usize, usize), zs: *const f32
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
-unsafe fn project8_avx2(wp: &ViewWarp, (x0, y): (usize, usize), zs: *const f32) -> Option<Projection8> {
+unsafe fn project8_avx2(
+    wp: &ViewWarp,
+    (x0, y): (usize, usize),
+    zs: *const f32,
+) -> Option<Projection8> {
     use std::arch::x86_64::*;
     let m = |i: usize| _mm256_set1_pd(wp.m[i]);
     let b = |i: usize| _mm256_set1_pd(wp.b[i]);
@@ -1083,7 +1097,11 @@ mod tests {
             let sources: Vec<&[f32]> = hwc.chunks(hw * c).collect();
             for kernel in variance_kernels(c) {
                 let got = variance_on(&fr, &sources, &hyp, &warps, (c, h, w, d), kernel);
-                assert_eq!(bits(&got), bits(&want), "{kernel:?}, {c}x{h}x{w}, {d} planes");
+                assert_eq!(
+                    bits(&got),
+                    bits(&want),
+                    "{kernel:?}, {c}x{h}x{w}, {d} planes"
+                );
             }
             // The test covers a view that sees nothing: the source behind the reference projects nowhere.
             assert!((0..d * hw).all(|i| warps[2]
