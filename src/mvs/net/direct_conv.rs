@@ -27,9 +27,10 @@ pub(super) fn applies(o: usize, ckk: usize, stride: usize, k: usize) -> bool {
         && o.is_multiple_of(CHANNEL_BLOCK)
         && o > 0
         && ckk <= 512
-        // The AVX2 kernel only at stride 1: at stride 2 its plain-loop column split made it slower than the gemm
-        // (53 against 73 GFLOP/s on 16 -> 16 channels, `msder bench conv`).
-        && (avx512() || (avx2_fma() && stride == 1))
+        // The AVX2 kernel only at stride 1 and up to 16 outputs, where it is faster than the gemm (`msder bench
+        // conv`: 8 outputs 75-86 against 38-57 GFLOP/s); at stride 2 (53 against 73 GFLOP/s on 16 -> 16, with a
+        // plain-loop column split) and at 32 outputs (90 against 95) the gemm is.
+        && (avx512() || (avx2_fma() && stride == 1 && o <= 16))
 }
 
 /// The largest kernel the column masks are sized for.
