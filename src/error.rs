@@ -79,7 +79,8 @@ pub fn temp_sibling(path: &Path) -> Result<PathBuf> {
     )))
 }
 
-/// Temporary files being written by this process: removed by `remove_temporaries` when a signal ends the run.
+/// Temporary files being written by this process: removed by `remove_temporaries_for_exit` when a signal ends the
+/// run.
 static TEMPORARIES: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
 
 /// Marks `tmp` as being written (or, with `false`, as renamed or removed).
@@ -92,12 +93,34 @@ pub fn track_temporary(tmp: &Path, live: bool) {
     }
 }
 
-/// Removes every temporary file this process is writing (for the Ctrl-C / SIGTERM handler); returns how many.
-pub fn remove_temporaries() -> usize {
+/// Removes every temporary file this process is writing (for the Ctrl-C / SIGTERM handler, which then ends the
+/// process); returns how many. Other threads go on writing meanwhile, so:
+/// - the list stays locked until the process ends: a thread about to start a temporary (`track_temporary` comes
+///   before the file is created) waits, and never creates it;
+/// - a folder is removed until it is gone (a thread may add a file to a staging folder while `remove_dir_all`
+///   empties it, which then fails as not empty; once the folder is gone, nothing can be created in it);
+/// - a second pass after a moment takes the files of threads that registered them but had not created them yet.
+pub fn remove_temporaries_for_exit() -> usize {
     let t = TEMPORARIES.lock().unwrap_or_else(|e| e.into_inner());
-    t.iter()
-        .filter(|p| std::fs::remove_file(p).is_ok() || std::fs::remove_dir_all(p).is_ok())
-        .count()
+    let remove = |p: &PathBuf| {
+        if std::fs::remove_file(p).is_ok() {
+            return true;
+        }
+        for _ in 0..100 {
+            match std::fs::remove_dir_all(p) {
+                Ok(()) => return true,
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => return false,
+                Err(_) => std::thread::yield_now(),
+            }
+        }
+        false
+    };
+    let mut removed = t.iter().filter(|p| remove(p)).count();
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    removed += t.iter().filter(|p| remove(p)).count();
+    // Held until the process ends.
+    std::mem::forget(t);
+    removed
 }
 
 /// Removes temporary files in `dir` left by runs that no longer exist (killed with -9, or a lost machine): such a
@@ -143,8 +166,12 @@ impl StagedFiles {
         remove_stale_temporaries(dir);
         let staging = dir.join(format!(".staging.tmp{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&staging);
-        std::fs::create_dir(&staging).map_err(|e| Error::io(&staging, e))?;
+        // Tracked before it exists, so that a signal in between does not leave it.
         track_temporary(&staging, true);
+        if let Err(e) = std::fs::create_dir(&staging) {
+            track_temporary(&staging, false);
+            return Err(Error::io(&staging, e));
+        }
         Ok(StagedFiles {
             dir: dir.to_path_buf(),
             staging,

@@ -22,7 +22,7 @@ fn main() {
         let _whole = msder::error::COMMITTING
             .lock()
             .unwrap_or_else(|e| e.into_inner());
-        let n = msder::error::remove_temporaries();
+        let n = msder::error::remove_temporaries_for_exit();
         eprintln!(
             "interrupted: stopped{}; finished outputs are kept, run the same command again to resume",
             if n > 0 {
