@@ -309,16 +309,19 @@ impl CensusCodes {
                         }
                     }
                 }
-                for (s, warp) in warps.iter().enumerate() {
-                    if kernel == Kernel::Avx2 {
-                        break;
-                    }
+                // The other kernels: whole rows per (source, plane).
+                let row_warps = if kernel == Kernel::Avx2 {
+                    &warps[..0]
+                } else {
+                    warps
+                };
+                for (s, warp) in row_warps.iter().enumerate() {
                     for k in 0..d {
                         let zs = &hyps[k * n + y * ww..k * n + (y + 1) * ww];
                         if wide {
                             #[cfg(target_arch = "x86_64")]
                             // SAFETY: `wide` implies AVX-512 F and VPOPCNTDQ, three channels and a width that
-                            // is a multiple of 8 (`wide_lookups`); the tap indices are NONE or source pixels.
+                            // is a multiple of 8 (`kernels`); the tap indices are NONE or source pixels.
                             unsafe {
                                 self.window_sums_avx512(s, warp, (y, r0), zs, sc, (d, k))
                             };
@@ -576,8 +579,9 @@ impl CensusCodes {
     }
 
     /// The kernels this CPU can run on these codes, slowest first: always the scalar one; the AVX2 one where the
-    /// CPU has AVX2, for three channels and fewer than 2^31 pixels; the AVX-512 one (`stage1_row_avx512`, eight lookups at a time) on a CPU with AVX-512 F and
-    /// VPOPCNTDQ, for three channels and a width that is a multiple of 8 (the padded batches').
+    /// CPU has AVX2, for three channels and fewer than 2^31 pixels; the AVX-512 one (eight lookups at a time) on a
+    /// CPU with AVX-512 F and VPOPCNTDQ, for three channels and a width that is a multiple of 8 (the padded
+    /// batches').
     fn kernels(&self) -> Vec<Kernel> {
         let mut kernels = vec![Kernel::Scalar];
         #[cfg(target_arch = "x86_64")]
