@@ -883,9 +883,11 @@ unsafe fn stage1_row_avx2(reference: &[u64], source: &[u64], idx: &[u32], lanes:
     }
 }
 
-/// `differing_bits8` in four lanes (AVX2, which has no vector popcount): the three channels' XORs counted per byte
-/// by nibble lookups (VPSHUFB), the byte counts added (at most 24), and summed per lane (VPSADBW). Lanes not in
-/// `seen` (all-ones or zero lanes) are not read; callers mask them.
+/// `differing_bits8` in four lanes (AVX2, which has no vector popcount): each seen lane's three channel codes read
+/// by one masked load (the 3 x 8 bytes of its pixel; lanes not in `seen` read pixel 0) and transposed into one
+/// vector per channel (four gathers' worth of loads in one: a gather was a third of the stage-2 kernel's samples),
+/// XORed with `reference(c)`, counted per byte by nibble lookups (VPSHUFB), the byte counts added (at most 24), and
+/// summed per lane (VPSADBW). Lanes not in `seen` (all-ones or zero lanes) hold garbage; callers mask them.
 ///
 /// # Safety
 /// The CPU must have AVX2; every lane in `seen` must hold a source pixel, and `reference` must be safe to call.
@@ -904,11 +906,23 @@ unsafe fn differing_bits4(
         3, 4,
     );
     let low = _mm256_set1_epi8(0x0f);
-    let q3 = _mm256_add_epi64(_mm256_add_epi64(q, q), q);
+    let q3 = _mm256_and_si256(_mm256_add_epi64(_mm256_add_epi64(q, q), q), seen);
+    let mut at = [0i64; 4];
+    _mm256_storeu_si256(at.as_mut_ptr() as *mut __m256i, q3);
+    // Lane i: [ch0, ch1, ch2, 0] of its pixel (the fourth element is not read: it may lie past the codes).
+    let three = _mm256_setr_epi64x(-1, -1, -1, 0);
+    let px = |i: usize| _mm256_maskload_epi64(src.offset(at[i] as isize), three);
+    let (l0, l1, l2, l3) = (px(0), px(1), px(2), px(3));
+    // [a0 a1 c0 c1], [b0 b1 . .], [a2 a3 c2 c3], [b2 b3 . .] -> [a0..a3], [b0..b3], [c0..c3].
+    let (t0, t1) = (_mm256_unpacklo_epi64(l0, l1), _mm256_unpackhi_epi64(l0, l1));
+    let (t2, t3) = (_mm256_unpacklo_epi64(l2, l3), _mm256_unpackhi_epi64(l2, l3));
+    let channels = [
+        _mm256_permute2x128_si256::<0x20>(t0, t2),
+        _mm256_permute2x128_si256::<0x20>(t1, t3),
+        _mm256_permute2x128_si256::<0x31>(t0, t2),
+    ];
     let mut bytes = _mm256_setzero_si256();
-    for c in 0..3 {
-        let at = _mm256_add_epi64(q3, _mm256_set1_epi64x(c as i64));
-        let s = _mm256_mask_i64gather_epi64::<8>(_mm256_setzero_si256(), src, at, seen);
+    for (c, s) in channels.into_iter().enumerate() {
         let x = _mm256_xor_si256(reference(c), s);
         let lo = _mm256_shuffle_epi8(nibble_bits, _mm256_and_si256(x, low));
         let hi = _mm256_shuffle_epi8(
