@@ -475,7 +475,7 @@ impl CensusCodes {
 
     /// One (source, plane) of row y's columns `cols` of `pixel_cost`, four pixels at a time (AVX2): the local
     /// affine maps (`local_affine_row_avx2`) and per window tap the four pixels' source pixels (the
-    /// `Affine4::tap`, from registers), then the source's three channel codes gathered, XORed with
+    /// `Affine4::tap`, from registers), then the source's three channel codes read, XORed with
     /// the reference's (`sc.planar`: rows r0.., channel-planar), counted (`differing_bits4`), summed over the taps
     /// per pixel, and added to the pixel's entry at plane k. The last `cols.len() % 4` pixels take the scalar taps
     /// and lookups. Integer sums: the same numbers as the scalar loop.
@@ -835,7 +835,7 @@ unsafe fn differing_bits8(
     bits
 }
 
-/// `stage1_row_avx512` four pixels at a time (AVX2): the source's three channel codes gathered at `idx`,
+/// `stage1_row_avx512` four pixels at a time (AVX2): the source's three channel codes read at `idx`,
 /// XORed with the reference's (`reference`: the row's codes channel-planar, 3 x ww), counted
 /// (`differing_bits4`), and each pixel's differing bits and a count of 1 added to its lane (`lanes`: ww sums,
 /// then ww counts), where it is seen. Integer sums: the same numbers as the scalar loop.
