@@ -856,8 +856,8 @@ unsafe fn stage1_row_avx2(reference: &[u64], source: &[u64], idx: &[u32], lanes:
     let src = source.as_ptr() as *const i64;
     for j in (0..idx.len()).step_by(4) {
         // SAFETY (all loads and stores): j + 4 <= idx.len() <= ww, so idx[j..j + 4], reference[c * ww + j..][..4]
-        // and lanes[j..][..4], lanes[ww + j..][..4] are in bounds; the gathers read only lanes whose index is a
-        // source pixel.
+        // and lanes[j..][..4], lanes[ww + j..][..4] are in bounds; `differing_bits4` reads seen lanes' source
+        // pixels and pixel 0 for the others.
         if j + 4 + PREFETCH_AHEAD <= idx.len() {
             for &q in &idx[j + PREFETCH_AHEAD..j + PREFETCH_AHEAD + 4] {
                 if q != NONE {
@@ -885,8 +885,7 @@ unsafe fn stage1_row_avx2(reference: &[u64], source: &[u64], idx: &[u32], lanes:
 
 /// `differing_bits8` in four lanes (AVX2, which has no vector popcount): each seen lane's three channel codes read
 /// by one masked load (the 3 x 8 bytes of its pixel; lanes not in `seen` read pixel 0) and transposed into one
-/// vector per channel (four gathers' worth of loads in one: a gather was a third of the stage-2 kernel's samples),
-/// XORed with `reference(c)`, counted per byte by nibble lookups (VPSHUFB), the byte counts added (at most 24), and
+/// vector per channel (three VPGATHERQQ instead took a third of the stage-2 kernel's samples on Zen 3), XORed with `reference(c)`, counted per byte by nibble lookups (VPSHUFB), the byte counts added (at most 24), and
 /// summed per lane (VPSADBW). Lanes not in `seen` (all-ones or zero lanes) hold garbage; callers mask them.
 ///
 /// # Safety
@@ -948,7 +947,8 @@ enum Kernel {
 }
 
 /// Columns per segment of the AVX2 window sums (`pixel_cost`): a segment's source codes over three rows and its
-/// planes' shifts, about 24 bytes x 3 x 160 pixels, fit the L1 cache.
+/// planes' shifts, about 24 bytes x 3 x 160 pixels, fit the L1 cache (census stage 2 at 1600x1200 took 1.65-1.76 s
+/// with them, 1.79-1.84 s with whole rows, three alternated rounds).
 const WINDOW_SEGMENT: usize = 128;
 
 /// How many lookups ahead `CensusCodes::prefetch` asks for.

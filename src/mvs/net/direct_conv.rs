@@ -469,11 +469,11 @@ impl DirectConv<'_> {
         }
     }
 
-    /// One output row of `rows_avx2` from its input rows' phases, in blocks of CB output channels x PB vectors of
+    /// One output row of `rows_avx2` from its input rows (in (c, ky) order), in blocks of CB output channels x PB vectors of
     /// 8 pixels, then the epilogue. Channels-last output takes CB = 8, PB = 1 (one 8 x 8 transpose per block).
     ///
     /// # Safety
-    /// As for `rows_avx2`; `rows` the phases of output row `oy`'s input rows.
+    /// As for `rows_avx2`; `rows` output row `oy`'s input rows.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn row_blocks_avx2<const CB: usize, const PB: usize>(
@@ -482,26 +482,21 @@ impl DirectConv<'_> {
         oy: usize,
         y: *mut f32,
     ) {
-        let (k, s, p, w) = (self.k, self.stride, self.padding as isize, self.w);
+        let (k, p, w) = (self.k, self.padding as isize, self.w);
         let (ho, wo) = self.out_size();
-        let len_of = |q: usize| if q < w { (w - q).div_ceil(s) } else { 0 };
         let block = PB * LANES_AVX2;
         debug_assert!(!self.channels_last || (CB == CHANNEL_BLOCK && PB == 1));
         for ox0 in (0..wo).step_by(block) {
-            // Per tap column: its phase, its first index, its masks, and whether all its lanes are inside.
+            // Per tap column (stride 1): its first index, its masks, and whether all its lanes are inside.
             let mut masks = [[_mm256_setzero_si256(); PB]; MAX_K];
             let mut starts = [0isize; MAX_K];
-            let mut phases = [0usize; MAX_K];
             let mut interior = true;
             for kx in 0..k {
-                let e = kx as isize - p;
-                let q = e.rem_euclid(s as isize) as usize;
-                let (start, len) = (ox0 as isize + e.div_euclid(s as isize), len_of(q));
-                phases[kx] = q;
+                let start = ox0 as isize + kx as isize - p;
                 starts[kx] = start;
-                interior &= start >= 0 && start as usize + block <= len;
+                interior &= start >= 0 && start as usize + block <= w;
                 for (v, m) in masks[kx].iter_mut().enumerate() {
-                    *m = lane_mask_avx2(start + (v * LANES_AVX2) as isize, len);
+                    *m = lane_mask_avx2(start + (v * LANES_AVX2) as isize, w);
                 }
             }
             let mut stores = [_mm256_setzero_si256(); PB];
@@ -509,9 +504,9 @@ impl DirectConv<'_> {
                 *m = lane_mask_avx2(0, wo.saturating_sub(ox0 + v * LANES_AVX2));
             }
             for ob in (0..self.o).step_by(CB) {
-                let args = (rows.as_ptr(), s, self.c * k, k);
+                let args = (rows.as_ptr(), self.c * k, k);
                 let taps = self.taps.as_ptr().add(ob);
-                let geometry = (&phases, &starts, &masks);
+                let geometry = (&starts, &masks);
                 let mut acc = if interior {
                     block_sums_avx2::<CB, PB, false>(args, geometry, taps, self.o)
                 } else {
@@ -579,16 +574,15 @@ const PLANAR_VECTORS_AVX2: usize = 3;
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::type_complexity)]
 unsafe fn block_sums_avx2<const CB: usize, const PB: usize, const MASKED: bool>(
-    (rows, s, ck, k): (*const *const f32, usize, usize, usize),
-    (phases, starts, masks): (&[usize; MAX_K], &[isize; MAX_K], &[[__m256i; PB]; MAX_K]),
+    (rows, ck, k): (*const *const f32, usize, usize),
+    (starts, masks): (&[isize; MAX_K], &[[__m256i; PB]; MAX_K]),
     taps: *const f32,
     o: usize,
 ) -> [[__m256; PB]; CB] {
     let mut acc = [[_mm256_setzero_ps(); PB]; CB];
     for r in 0..ck {
-        let row_phases = rows.add(r * s);
+        let base = *rows.add(r);
         for kx in 0..k {
-            let base = *row_phases.add(phases[kx]);
             let mut xv = [_mm256_setzero_ps(); PB];
             for (v, x) in xv.iter_mut().enumerate() {
                 let at = starts[kx] + (v * LANES_AVX2) as isize;

@@ -250,7 +250,7 @@ enum VarianceKernel {
     Scalar,
     /// The portable code compiled for AVX2, and for 8 or 16 channels `variance_row_avx2`.
     Avx2,
-    /// `variance_row_avx512` for 8 or 16 channels (AVX-512 F), else as Avx2.
+    /// `variance_row_avx512` (AVX-512 F; offered for 8 or 16 channels only).
     Avx512,
 }
 
@@ -302,7 +302,7 @@ fn variance_on(
     let args = (fr, fs_hwc, hyp, warps, (h, w));
     (0..d * h).into_par_iter().for_each(|t| {
         #[cfg(target_arch = "x86_64")]
-        if kernel == VarianceKernel::Avx512 && matches!(c, 8 | 16) {
+        if kernel == VarianceKernel::Avx512 {
             // SAFETY: this CPU has AVX-512 F (and so AVX2).
             return unsafe {
                 match c {
