@@ -36,12 +36,14 @@ pub enum Part {
     Regression,
     /// Gauss-Newton refinement.
     Refinement,
+    /// The windowed Gauss-Newton refinement on the images (`[depth] subpixel_steps`).
+    Subpixel,
     /// Writing the maps and previews.
     Write,
 }
 
 impl Part {
-    pub const ALL: [Part; 14] = [
+    pub const ALL: [Part; 15] = [
         Part::Decode,
         Part::Features,
         Part::Stage1Cost,
@@ -55,6 +57,7 @@ impl Part {
         Part::Regularize2,
         Part::Regression,
         Part::Refinement,
+        Part::Subpixel,
         Part::Write,
     ];
 
@@ -74,6 +77,7 @@ impl Part {
             Part::Regularize2 => "regularize_stage2",
             Part::Regression => "regression_confidence",
             Part::Refinement => "gauss_newton",
+            Part::Subpixel => "subpixel_refinement",
             Part::Write => "write_maps_previews",
         }
     }

@@ -20,6 +20,14 @@ pub struct DepthConfig {
     pub gn_max_step_intervals: f64,
     /// Damping added to J^T J.
     pub gn_eps: f64,
+    /// Windowed Gauss-Newton steps on the images after the feature refinement (`net::subpixel`; 0 = off), its
+    /// window radius, the prior's deviation and the largest change, both in pixels of epipolar motion.
+    pub subpixel_steps: usize,
+    pub subpixel_radius: usize,
+    pub subpixel_prior_px: f64,
+    pub subpixel_max_px: f64,
+    /// Window pixels farther than this from the centre's depth (pixels of epipolar motion) do not count.
+    pub subpixel_edge_px: f64,
     /// Views per inference (reference + sources).
     pub num_views: usize,
     /// Sample stage-1 planes uniformly in inverse depth (a plane step moves a projection by about the same number of
@@ -62,6 +70,11 @@ impl Default for DepthConfig {
             gn_steps: 1,
             gn_max_step_intervals: 1.0,
             gn_eps: 1e-6,
+            subpixel_steps: 2,
+            subpixel_radius: 2,
+            subpixel_prior_px: 0.25,
+            subpixel_max_px: 0.5,
+            subpixel_edge_px: 2.0,
             num_views: 5,
             inverse_depth: true,
             stage2_local_interval: true,
@@ -112,6 +125,20 @@ impl DepthConfig {
                     .into(),
             );
         }
+        if !(self.subpixel_prior_px > 0.0
+            && self.subpixel_prior_px.is_finite()
+            && self.subpixel_max_px > 0.0
+            && self.subpixel_max_px.is_finite()
+            && self.subpixel_edge_px > 0.0
+            && self.subpixel_edge_px.is_finite())
+        {
+            return Err(
+                "depth: subpixel_prior_px, subpixel_max_px and subpixel_edge_px must be positive".into(),
+            );
+        }
+        if self.subpixel_radius > 32 {
+            return Err("depth.subpixel_radius must be at most 32".into());
+        }
         if !(self.sgm_p1 >= 0.0 && self.sgm_p2 >= self.sgm_p1 && self.sgm_edge >= 0.0) {
             return Err("depth: need 0 <= sgm_p1 <= sgm_p2 and sgm_edge >= 0".into());
         }
@@ -126,6 +153,17 @@ impl DepthConfig {
             return Err("depth.edge_tolerance must be >= 0".into());
         }
         self.complete.validate()
+    }
+
+    /// The sub-pixel refinement's settings.
+    pub fn subpixel(&self) -> super::net::subpixel::SubpixelParams {
+        super::net::subpixel::SubpixelParams {
+            steps: self.subpixel_steps,
+            radius: self.subpixel_radius,
+            prior_px: self.subpixel_prior_px,
+            max_px: self.subpixel_max_px,
+            edge_px: self.subpixel_edge_px,
+        }
     }
 
     /// The stage-1 aggregation's penalties, None when it is off.

@@ -1,7 +1,8 @@
 //! The MSDER forward pass, one file per part, in the order the data flows:
 //! `features` (dual-branch FPN) -> `warp` (fused warp + variance cost) and `census` (hand-crafted costs) ->
 //! `aggregate` (semi-global, stage 1) -> `regularize` (2D-only) -> `regress` (soft-argmin, confidence) ->
-//! `upsample` (stage 1 to stage 2) -> `refine` (Gauss-Newton). `model` composes them; `weights` loads and saves
+//! `upsample` (stage 1 to stage 2) -> `refine` (Gauss-Newton on the features) -> `subpixel` (windowed Gauss-Newton on
+//! the images). `model` composes them; `weights` loads and saves
 //! them; `conv` is the tiled convolution the parts are built from.
 
 pub mod aggregate;
@@ -13,6 +14,7 @@ pub mod model;
 pub mod refine;
 pub mod regress;
 pub mod regularize;
+pub mod subpixel;
 pub mod upsample;
 pub mod warp;
 pub mod weights;

@@ -8,6 +8,7 @@ use super::features::FeatureNet;
 use super::refine::{gauss_newton_step_channels_last, gauss_newton_step_tensor, GnParams};
 use super::regress::{confidence, expected_depth, probabilities, probabilities_and_depth_host};
 use super::regularize::CostRegularizer;
+use super::subpixel;
 use super::upsample::upsample4;
 use super::warp::{variance_cost, variance_cost_inference, SourceFeatures};
 use super::with_host_values;
@@ -464,6 +465,28 @@ impl MsderNet {
                 train,
             )
         })?;
+        // Inference only: the windowed step on the images (no parameters to learn, nothing to back-propagate).
+        let refined = if train || cfg.subpixel_steps == 0 {
+            refined
+        } else {
+            timed(Part::Subpixel, || {
+                let d = refined.flatten_all()?.to_vec1::<f32>()?;
+                let (v, c) = (batch.images.dim(0)?, batch.images.dim(1)?);
+                let out = with_host_values(&batch.images, |all| {
+                    let n = c * hh * ww;
+                    let sources: Vec<&[f32]> = (1..v).map(|i| &all[i * n..(i + 1) * n]).collect();
+                    subpixel::refine_on_images(
+                        &d,
+                        &all[..n],
+                        &sources,
+                        &warps,
+                        (c, hh, ww),
+                        &cfg.subpixel(),
+                    )
+                })?;
+                Tensor::from_vec(out, (hh, ww), refined.device())
+            })?
+        };
         let (d1, d2) = (self.arch.stage1_planes, self.arch.stage2_planes);
         let (h, w) = (hh / 4, ww / 4);
         let conf = timed(Part::Regression, || {
