@@ -78,6 +78,7 @@ fn reconstruct_and_score_a_generated_scene() {
         "census_stage1",
         "aggregation",
         "gauss_newton",
+        "subpixel_refinement",
         "write_maps_previews",
     ] {
         assert!(parts[part].as_f64().unwrap() > 0.0, "{part}: {parts:?}");

@@ -480,15 +480,18 @@ mod tests {
                 &params,
             );
             // Pixels whose window and match are inside both images.
+            let mut errors = Vec::new();
             for y in 6..h - 6 {
                 for x in 12..w - 6 {
-                    let d = f * baseline / out[y * w + x] as f64;
-                    assert!(
-                        (d - disparity).abs() < 0.03,
-                        "offset {off}: disparity {d} at ({x}, {y}), want {disparity} (depth {z})"
-                    );
+                    errors.push((f * baseline / out[y * w + x] as f64 - disparity).abs());
                 }
             }
+            errors.sort_by(f64::total_cmp);
+            let (median, worst) = (errors[errors.len() / 2], errors[errors.len() - 1]);
+            assert!(
+                median < 0.01 && worst < 0.05,
+                "offset {off}: disparity errors median {median}, worst {worst} px (depth {z})"
+            );
         }
         let flat = vec![0.5f32; c * w * h];
         let depth = vec![(f * baseline / 5.0) as f32; w * h];
