@@ -87,37 +87,35 @@ pub fn refine_on_images(
         .map(|&z| if z > 0.0 { (1.0 / z as f64) as f32 } else { 0.0 })
         .collect();
     let mut rho = rho0.clone();
-    let boxes = BoxFilter::new(w, h, r);
-    // Per source: the colour differences and their inverse-depth derivatives (C planes each), their window means.
+    let boxes = BoxFilter::new(w, h, r, c);
+    // Per source: the colour differences and their inverse-depth derivatives (channels-last, H x W x C), their
+    // window means.
     let mut diff = vec![0f32; c * n];
     let mut jac = vec![0f32; c * n];
     let mut diff_mean = vec![0f32; c * n];
     let mut jac_mean = vec![0f32; c * n];
     let mut seen = vec![false; n];
-    let mut scratch = vec![0f32; n];
+    let mut scratch = vec![0f32; c * n];
     for _ in 0..params.steps {
         let (mut jr, mut jj) = (vec![0f32; n], vec![0f32; n]);
         for (src, wp) in sources.iter().zip(warps) {
             sample_source(&rho, reference, src, wp, (c, h, w), &mut diff, &mut jac, &mut seen);
-            for ch in 0..c {
-                let plane = ch * n..(ch + 1) * n;
-                boxes.mean(&diff[plane.clone()], &mut diff_mean[plane.clone()], &mut scratch);
-                boxes.mean(&jac[plane.clone()], &mut jac_mean[plane], &mut scratch);
-            }
+            boxes.mean(&diff, &mut diff_mean, &mut scratch);
+            boxes.mean(&jac, &mut jac_mean, &mut scratch);
             // Zero-mean residual (source minus reference, less its window mean: an offset in brightness between the
             // views does not count) and derivative.
             jr.par_chunks_mut(w)
                 .zip(jj.par_chunks_mut(w))
                 .enumerate()
                 .for_each(|(y, (a, b))| {
-                    for ch in 0..c {
-                        let row = ch * n + y * w..ch * n + (y + 1) * w;
-                        let (d, dm) = (&diff[row.clone()], &diff_mean[row.clone()]);
-                        let (j, jm) = (&jac[row.clone()], &jac_mean[row]);
-                        for x in 0..w {
-                            let seen = seen[y * w + x] as u8 as f32;
-                            let res = d[x] - dm[x];
-                            let jx = (j[x] - jm[x]) * seen;
+                    let row = y * w * c..(y + 1) * w * c;
+                    let (d, dm) = (&diff[row.clone()], &diff_mean[row.clone()]);
+                    let (j, jm) = (&jac[row.clone()], &jac_mean[row]);
+                    for x in 0..w {
+                        let seen = seen[y * w + x] as u8 as f32;
+                        for ch in x * c..(x + 1) * c {
+                            let res = d[ch] - dm[ch];
+                            let jx = (j[ch] - jm[ch]) * seen;
                             a[x] += jx * res;
                             b[x] += jx * jx;
                         }
@@ -153,10 +151,11 @@ pub fn refine_on_images(
     out
 }
 
-/// One source's colour differences from the reference (C planes) and their derivatives in inverse depth at every
+/// One source's colour differences from the reference (channels-last) and their derivatives in inverse depth at every
 /// pixel's projection, and whether the source sees the pixel (in front, inside). Pixels it does not see sample the
 /// nearest border position, so the window means stay defined, and get no derivative.
 #[allow(clippy::too_many_arguments)]
+#[inline(never)]
 fn sample_source(
     rho: &[f32],
     reference: &[f32],
@@ -168,13 +167,11 @@ fn sample_source(
     seen: &mut [bool],
 ) {
     let n = h * w;
-    let diff = super::conv::SharedMut(diff.as_mut_ptr());
-    let jac = super::conv::SharedMut(jac.as_mut_ptr());
-    seen.par_chunks_mut(w).enumerate().for_each(|(y, seen)| {
-        // SAFETY: row y alone writes pixels y * w .. (y + 1) * w of every plane.
-        let plane = |base: &super::conv::SharedMut, ch: usize| unsafe {
-            std::slice::from_raw_parts_mut(base.get().add(ch * n + y * w), w)
-        };
+    seen.par_chunks_mut(w)
+        .zip(diff.par_chunks_mut(w * c))
+        .zip(jac.par_chunks_mut(w * c))
+        .enumerate()
+        .for_each(|(y, ((seen, diff), jac))| {
         // The row's projections first, branch-free so that they vectorise: x = m [u v 1]^T z + b, its
         // derivative in z is m [u v 1]^T, and d(u, v)/d rho = d(u, v)/dz x dz/d rho, dz/d rho = -z^2.
         let (m, b) = (&wp.m, &wp.b);
@@ -217,11 +214,11 @@ fn sample_source(
                 let (a, b, cc, d) = (s[0], s[1], s[w], s[w + 1]);
                 let top = a + fx * (b - a);
                 let bottom = cc + fx * (d - cc);
-                plane(&diff, ch)[x] = top + fy * (bottom - top) - reference[ch * n + y * w + x];
+                diff[x * c + ch] = top + fy * (bottom - top) - reference[ch * n + y * w + x];
                 // The exact derivatives of the bilinear interpolant.
                 let gu = (1.0 - fy) * (b - a) + fy * (d - cc);
                 let gv = bottom - top;
-                plane(&jac, ch)[x] = if *seen { gu * du + gv * dv } else { 0.0 };
+                jac[x * c + ch] = if *seen { gu * du + gv * dv } else { 0.0 };
             }
         }
     });
@@ -279,41 +276,53 @@ fn window_sums_alike(
     [s_jr, s_jj, s_jjd]
 }
 
-/// Means over (2 r + 1)^2 windows clipped at the borders of a w x h plane: the window's columns added (2 r + 1
-/// shifted rows, vectorised), then its rows, each divided by its count.
+/// Means over (2 r + 1)^2 windows clipped at the borders of a w x h image of c interleaved channels: the
+/// window's columns added (2 r + 1 shifted rows, vectorised), then its rows, each divided by its count.
 struct BoxFilter {
     w: usize,
     h: usize,
     r: usize,
-    /// 1 / (the window's width at column x).
+    c: usize,
+    /// 1 / (the window's width at column x), per channel value of a row.
     inv_width: Vec<f32>,
 }
 
 impl BoxFilter {
-    fn new(w: usize, h: usize, r: usize) -> Self {
-        let inv_width = (0..w)
-            .map(|x| 1.0 / ((x + r + 1).min(w) - x.saturating_sub(r)) as f32)
+    fn new(w: usize, h: usize, r: usize, c: usize) -> Self {
+        let inv_width = (0..w * c)
+            .map(|i| {
+                let x = i / c;
+                1.0 / ((x + r + 1).min(w) - x.saturating_sub(r)) as f32
+            })
             .collect();
-        BoxFilter { w, h, r, inv_width }
+        BoxFilter {
+            w,
+            h,
+            r,
+            c,
+            inv_width,
+        }
     }
 
     /// `out` = the means of `values`; `rows` is scratch of the same size.
     fn mean(&self, values: &[f32], out: &mut [f32], rows: &mut [f32]) {
-        let (w, h, r) = (self.w, self.h, self.r);
+        let (w, h, r, c) = (self.w, self.h, self.r, self.c);
+        let len = w * c;
         assert!(
-            values.len() == w * h && out.len() == w * h && rows.len() == w * h,
+            values.len() == len * h && out.len() == len * h && rows.len() == len * h,
             "box filter: size"
         );
-        rows.par_chunks_mut(w)
-            .zip(values.par_chunks(w))
+        rows.par_chunks_mut(len)
+            .zip(values.par_chunks(len))
             .for_each(|(o, v)| {
                 o.copy_from_slice(v);
                 for dx in 1..=r.min(w - 1) {
+                    let shift = dx * c;
                     // o[x] += v[x + dx] and o[x + dx] += v[x].
-                    for (a, &b) in o[..w - dx].iter_mut().zip(&v[dx..]) {
+                    for (a, &b) in o[..len - shift].iter_mut().zip(&v[shift..]) {
                         *a += b;
                     }
-                    for (a, &b) in o[dx..].iter_mut().zip(&v[..w - dx]) {
+                    for (a, &b) in o[shift..].iter_mut().zip(&v[..len - shift]) {
                         *a += b;
                     }
                 }
@@ -322,11 +331,11 @@ impl BoxFilter {
                 }
             });
         let rows = &*rows;
-        out.par_chunks_mut(w).enumerate().for_each(|(y, o)| {
+        out.par_chunks_mut(len).enumerate().for_each(|(y, o)| {
             let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
-            o.copy_from_slice(&rows[y0 * w..(y0 + 1) * w]);
+            o.copy_from_slice(&rows[y0 * len..(y0 + 1) * len]);
             for yy in y0 + 1..y1 {
-                for (a, &b) in o.iter_mut().zip(&rows[yy * w..(yy + 1) * w]) {
+                for (a, &b) in o.iter_mut().zip(&rows[yy * len..(yy + 1) * len]) {
                     *a += b;
                 }
             }
@@ -350,7 +359,7 @@ mod tests {
             let v: Vec<f32> = (0..w * h).map(|_| rng.random_range(-1.0..1.0)).collect();
             for r in [0, 1, 4, 20] {
                 let (mut got, mut scratch) = (vec![0f32; w * h], vec![0f32; w * h]);
-                BoxFilter::new(w, h, r).mean(&v, &mut got, &mut scratch);
+                BoxFilter::new(w, h, r, 1).mean(&v, &mut got, &mut scratch);
                 for y in 0..h {
                     for x in 0..w {
                         let (mut want, mut count) = (0f64, 0);
