@@ -32,11 +32,11 @@ impl Default for Calibration {
     /// `msder calibrate` with the shipped model and the default [depth] settings (see pipeline.toml).
     fn default() -> Self {
         Calibration {
-            confidence_logit: 0.5474766974509959,
-            texture_log: 1.532999796354155,
-            texture_log_sq: -0.16879752706820297,
-            saturated: 3.1935755772504497,
-            bias: -4.849942169381706,
+            confidence_logit: 0.5483867188644133,
+            texture_log: 1.5341129005183696,
+            texture_log_sq: -0.16742458222392675,
+            saturated: 3.1871407532734435,
+            bias: -4.853704338262154,
         }
     }
 }

@@ -133,7 +133,8 @@ impl DepthConfig {
             && self.subpixel_edge_px.is_finite())
         {
             return Err(
-                "depth: subpixel_prior_px, subpixel_max_px and subpixel_edge_px must be positive".into(),
+                "depth: subpixel_prior_px, subpixel_max_px and subpixel_edge_px must be positive"
+                    .into(),
             );
         }
         if self.subpixel_radius > 32 {

@@ -84,7 +84,13 @@ pub fn refine_on_images(
         .collect();
     let rho0: Vec<f32> = depth
         .iter()
-        .map(|&z| if z > 0.0 { (1.0 / z as f64) as f32 } else { 0.0 })
+        .map(|&z| {
+            if z > 0.0 {
+                (1.0 / z as f64) as f32
+            } else {
+                0.0
+            }
+        })
         .collect();
     let mut rho = rho0.clone();
     let boxes = BoxFilter::new(w, h, r, c);
@@ -99,7 +105,16 @@ pub fn refine_on_images(
     for _ in 0..params.steps {
         let (mut jr, mut jj) = (vec![0f32; n], vec![0f32; n]);
         for (src, wp) in sources.iter().zip(warps) {
-            sample_source(&rho, reference, src, wp, (c, h, w), &mut diff, &mut jac, &mut seen);
+            sample_source(
+                &rho,
+                reference,
+                src,
+                wp,
+                (c, h, w),
+                &mut diff,
+                &mut jac,
+                &mut seen,
+            );
             boxes.mean(&diff, &mut diff_mean, &mut scratch);
             boxes.mean(&jac, &mut jac_mean, &mut scratch);
             // Zero-mean residual (source minus reference, less its window mean: an offset in brightness between the
@@ -124,7 +139,13 @@ pub fn refine_on_images(
         }
         let tolerance: Vec<f32> = motion
             .iter()
-            .map(|&m| if m > 0.0 { params.edge_px as f32 / m } else { -1.0 })
+            .map(|&m| {
+                if m > 0.0 {
+                    params.edge_px as f32 / m
+                } else {
+                    -1.0
+                }
+            })
             .collect();
         let [sum_jr, sum_jj, sum_jj_d] = window_sums_alike(&jr, &jj, &rho, &tolerance, (w, h, r));
         rho.par_iter_mut().enumerate().for_each(|(p, q)| {
@@ -172,56 +193,56 @@ fn sample_source(
         .zip(jac.par_chunks_mut(w * c))
         .enumerate()
         .for_each(|(y, ((seen, diff), jac))| {
-        // The row's projections first, branch-free so that they vectorise: x = m [u v 1]^T z + b, its
-        // derivative in z is m [u v 1]^T, and d(u, v)/d rho = d(u, v)/dz x dz/d rho, dz/d rho = -z^2.
-        let (m, b) = (&wp.m, &wp.b);
-        let (mut us, mut vs) = (vec![0f64; w], vec![0f64; w]);
-        let (mut dus, mut dvs) = (vec![0f32; w], vec![0f32; w]);
-        let yf = y as f64;
-        let (c0, c1, c2) = (m[1] * yf + m[2], m[4] * yf + m[5], m[7] * yf + m[8]);
-        for (x, (((u, v), du), dv)) in us
-            .iter_mut()
-            .zip(&mut vs)
-            .zip(&mut dus)
-            .zip(&mut dvs)
-            .enumerate()
-        {
-            let q = rho[y * w + x] as f64;
-            let xf = x as f64;
-            let a = [m[0] * xf + c0, m[3] * xf + c1, m[6] * xf + c2];
-            let z = if q > 0.0 { 1.0 / q } else { 0.0 };
-            let p = [a[0] * z + b[0], a[1] * z + b[1], a[2] * z + b[2]];
-            let front = q > 0.0 && p[2] > 1e-9;
-            let inv = if front { 1.0 / p[2] } else { 0.0 };
-            *u = if front { p[0] * inv } else { -1.0 };
-            *v = if front { p[1] * inv } else { -1.0 };
-            let z2 = z * z * inv * inv;
-            *du = (-(a[0] * p[2] - p[0] * a[2]) * z2) as f32;
-            *dv = (-(a[1] * p[2] - p[1] * a[2]) * z2) as f32;
-        }
-        for (x, seen) in seen.iter_mut().enumerate() {
-            let (u, v) = (us[x], vs[x]);
-            *seen = u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64;
-            let (uc, vc) = (u.clamp(0.0, (w - 1) as f64), v.clamp(0.0, (h - 1) as f64));
-            let (du, dv) = (dus[x], dvs[x]);
-            // Taps (x0, y0) .. (x0 + 1, y0 + 1), x0 <= w - 2 and y0 <= h - 2 (w, h >= 2).
-            let x0 = (uc as usize).min(w - 2);
-            let y0 = (vc as usize).min(h - 2);
-            let (fx, fy) = ((uc - x0 as f64) as f32, (vc - y0 as f64) as f32);
-            let i00 = y0 * w + x0;
-            for ch in 0..c {
-                let s = &src[ch * n + i00..ch * n + i00 + w + 2];
-                let (a, b, cc, d) = (s[0], s[1], s[w], s[w + 1]);
-                let top = a + fx * (b - a);
-                let bottom = cc + fx * (d - cc);
-                diff[x * c + ch] = top + fy * (bottom - top) - reference[ch * n + y * w + x];
-                // The exact derivatives of the bilinear interpolant.
-                let gu = (1.0 - fy) * (b - a) + fy * (d - cc);
-                let gv = bottom - top;
-                jac[x * c + ch] = if *seen { gu * du + gv * dv } else { 0.0 };
+            // The row's projections first, branch-free so that they vectorise: x = m [u v 1]^T z + b, its
+            // derivative in z is m [u v 1]^T, and d(u, v)/d rho = d(u, v)/dz x dz/d rho, dz/d rho = -z^2.
+            let (m, b) = (&wp.m, &wp.b);
+            let (mut us, mut vs) = (vec![0f64; w], vec![0f64; w]);
+            let (mut dus, mut dvs) = (vec![0f32; w], vec![0f32; w]);
+            let yf = y as f64;
+            let (c0, c1, c2) = (m[1] * yf + m[2], m[4] * yf + m[5], m[7] * yf + m[8]);
+            for (x, (((u, v), du), dv)) in us
+                .iter_mut()
+                .zip(&mut vs)
+                .zip(&mut dus)
+                .zip(&mut dvs)
+                .enumerate()
+            {
+                let q = rho[y * w + x] as f64;
+                let xf = x as f64;
+                let a = [m[0] * xf + c0, m[3] * xf + c1, m[6] * xf + c2];
+                let z = if q > 0.0 { 1.0 / q } else { 0.0 };
+                let p = [a[0] * z + b[0], a[1] * z + b[1], a[2] * z + b[2]];
+                let front = q > 0.0 && p[2] > 1e-9;
+                let inv = if front { 1.0 / p[2] } else { 0.0 };
+                *u = if front { p[0] * inv } else { -1.0 };
+                *v = if front { p[1] * inv } else { -1.0 };
+                let z2 = z * z * inv * inv;
+                *du = (-(a[0] * p[2] - p[0] * a[2]) * z2) as f32;
+                *dv = (-(a[1] * p[2] - p[1] * a[2]) * z2) as f32;
             }
-        }
-    });
+            for (x, seen) in seen.iter_mut().enumerate() {
+                let (u, v) = (us[x], vs[x]);
+                *seen = u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64;
+                let (uc, vc) = (u.clamp(0.0, (w - 1) as f64), v.clamp(0.0, (h - 1) as f64));
+                let (du, dv) = (dus[x], dvs[x]);
+                // Taps (x0, y0) .. (x0 + 1, y0 + 1), x0 <= w - 2 and y0 <= h - 2 (w, h >= 2).
+                let x0 = (uc as usize).min(w - 2);
+                let y0 = (vc as usize).min(h - 2);
+                let (fx, fy) = ((uc - x0 as f64) as f32, (vc - y0 as f64) as f32);
+                let i00 = y0 * w + x0;
+                for ch in 0..c {
+                    let s = &src[ch * n + i00..ch * n + i00 + w + 2];
+                    let (a, b, cc, d) = (s[0], s[1], s[w], s[w + 1]);
+                    let top = a + fx * (b - a);
+                    let bottom = cc + fx * (d - cc);
+                    diff[x * c + ch] = top + fy * (bottom - top) - reference[ch * n + y * w + x];
+                    // The exact derivatives of the bilinear interpolant.
+                    let gu = (1.0 - fy) * (b - a) + fy * (d - cc);
+                    let gv = bottom - top;
+                    jac[x * c + ch] = if *seen { gu * du + gv * dv } else { 0.0 };
+                }
+            }
+        });
 }
 
 /// Per pixel p, the sums of J r, J^2 and J^2 (rho_q - rho_p) over the window's pixels q whose inverse depth is
@@ -249,7 +270,10 @@ fn window_sums_alike(
                 for dx in -(r as isize)..=r as isize {
                     let dist = dy.max(dx.unsigned_abs()) as f32;
                     // Centre pixels x whose neighbour x + dx is inside the row.
-                    let (x0, x1) = ((-dx).max(0) as usize, (w as isize - dx.max(0)).max(0) as usize);
+                    let (x0, x1) = (
+                        (-dx).max(0) as usize,
+                        (w as isize - dx.max(0)).max(0) as usize,
+                    );
                     if x0 >= x1 {
                         continue;
                     }
@@ -410,7 +434,10 @@ mod tests {
                     }
                 }
                 for (got, want) in [a[p], b[p], d[p]].iter().zip(want) {
-                    assert!((*got as f64 - want).abs() < 1e-4, "({x}, {y}): {got} against {want}");
+                    assert!(
+                        (*got as f64 - want).abs() < 1e-4,
+                        "({x}, {y}): {got} against {want}"
+                    );
                 }
             }
         }
@@ -480,14 +507,7 @@ mod tests {
         for off in [-0.25, 0.25] {
             let z0 = f * baseline / (disparity + off);
             let depth = vec![z0 as f32; w * h];
-            let out = refine_on_images(
-                &depth,
-                &reference,
-                &[&source],
-                &[warp],
-                (c, h, w),
-                &params,
-            );
+            let out = refine_on_images(&depth, &reference, &[&source], &[warp], (c, h, w), &params);
             // Pixels whose window and match are inside both images.
             let mut errors = Vec::new();
             for y in 6..h - 6 {
