@@ -201,7 +201,7 @@ fn bench_infer_counts_conv_arithmetic_in_proportion_to_pixels_and_views() {
     assert!(small["gemm_gflops"].as_f64().unwrap() > 0.0);
     for key in ["parts_median_s", "parts_min_s"] {
         let parts = small[key].as_object().unwrap();
-        assert_eq!(parts.len(), 14, "{key}");
+        assert_eq!(parts.len(), msder::profile::Part::ALL.len(), "{key}");
         assert!(parts.values().all(|v| v.as_f64().unwrap() >= 0.0));
     }
 }
