@@ -443,14 +443,20 @@ mod tests {
         }
     }
 
-    /// A rectified pair whose right image is the left one shifted by a known sub-pixel disparity: from depths
-    /// a quarter pixel off (either way), the refinement lands within 0.03 px of the truth on textured pixels,
-    /// and a textureless image keeps its depth.
-    #[test]
-    fn recovers_a_sub_pixel_shift_and_leaves_flat_images_alone() {
-        let (w, h, c) = (96usize, 40usize, 3usize);
+    /// A rectified pair of w x h cameras (focal 100, baseline 0.1: disparity = 10 / depth) and its warp.
+    fn stereo_pair(w: usize, h: usize) -> (f64, ViewWarp) {
         let f = 100.0;
-        let k = Matrix3::new(f, 0.0, 48.0, 0.0, f, 20.0, 0.0, 0.0, 1.0);
+        let k = Matrix3::new(
+            f,
+            0.0,
+            w as f64 / 2.0,
+            0.0,
+            f,
+            h as f64 / 2.0,
+            0.0,
+            0.0,
+            1.0,
+        );
         let baseline = 0.1;
         let left = Camera::new(k, Matrix3::identity(), Vector3::zeros(), w as u32, h as u32);
         let right = Camera::new(
@@ -460,11 +466,12 @@ mod tests {
             w as u32,
             h as u32,
         );
-        let warp = ViewWarp::new(&left, &right);
-        let disparity = 5.3f64;
-        let z = f * baseline / disparity;
-        // A smooth random texture (sums of sines), so that bilinear sampling is close to the true shift.
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        (f * baseline, ViewWarp::new(&left, &right))
+    }
+
+    /// A smooth random texture (sums of sines), so that bilinear sampling is close to a true sub-pixel shift.
+    fn wave_texture(seed: u64) -> impl Fn(f64, f64, usize) -> f32 {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let waves: Vec<(f64, f64, f64, f64)> = (0..12)
             .map(|_| {
                 (
@@ -475,7 +482,7 @@ mod tests {
                 )
             })
             .collect();
-        let texture = |x: f64, y: f64, ch: usize| -> f32 {
+        move |x, y, ch| {
             waves
                 .iter()
                 .enumerate()
@@ -483,18 +490,38 @@ mod tests {
                     amp * (a * x + b * y * (1.0 + ch as f64 * 0.1) + ph + i as f64).sin()
                 })
                 .sum::<f64>() as f32
-        };
-        let image = |shift: f64| -> Vec<f32> {
-            let mut v = vec![0f32; c * w * h];
-            for ch in 0..c {
-                for y in 0..h {
-                    for x in 0..w {
-                        v[ch * w * h + y * w + x] = texture(x as f64 + shift, y as f64, ch);
-                    }
+        }
+    }
+
+    /// Planar (C, H, W) image whose pixel (x, y) is texture(x + shift(x), y).
+    fn render(
+        (c, h, w): (usize, usize, usize),
+        texture: &impl Fn(f64, f64, usize) -> f32,
+        shift: impl Fn(usize) -> f64,
+    ) -> Vec<f32> {
+        let mut v = vec![0f32; c * w * h];
+        for ch in 0..c {
+            for y in 0..h {
+                for x in 0..w {
+                    v[ch * w * h + y * w + x] = texture(x as f64 + shift(x), y as f64, ch);
                 }
             }
-            v
-        };
+        }
+        v
+    }
+
+    /// A rectified pair whose right image is the left one shifted by a known sub-pixel disparity: from depths
+    /// a quarter pixel off (either way), the refinement lands within 0.01 px of the truth (median) on textured
+    /// pixels, and a textureless image keeps its depth.
+    #[test]
+    fn recovers_a_sub_pixel_shift_and_leaves_flat_images_alone() {
+        let (w, h, c) = (96usize, 40usize, 3usize);
+        let (fb, warp) = stereo_pair(w, h);
+        let (f, baseline) = (fb, 1.0);
+        let disparity = 5.3f64;
+        let z = f * baseline / disparity;
+        let texture = wave_texture(7);
+        let image = |shift: f64| render((c, h, w), &texture, |_| shift);
         // Left pixel x sees the right pixel x - disparity: right(x) = left(x + disparity).
         let (reference, source) = (image(0.0), image(disparity));
         let params = SubpixelParams {
