@@ -32,11 +32,11 @@ impl Default for Calibration {
     /// `msder calibrate` with the shipped model and the default [depth] settings (see pipeline.toml).
     fn default() -> Self {
         Calibration {
-            confidence_logit: 0.5483867188644133,
-            texture_log: 1.5341129005183696,
-            texture_log_sq: -0.16742458222392675,
-            saturated: 3.1871407532734435,
-            bias: -4.853704338262154,
+            confidence_logit: 0.5509441427757011,
+            texture_log: 1.5484126860525003,
+            texture_log_sq: -0.1684706924985442,
+            saturated: 3.2168407561719587,
+            bias: -4.871785381929663,
         }
     }
 }

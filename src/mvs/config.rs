@@ -28,6 +28,8 @@ pub struct DepthConfig {
     pub subpixel_max_px: f64,
     /// Window pixels farther than this from the centre's depth (pixels of epipolar motion) do not count.
     pub subpixel_edge_px: f64,
+    /// The refinement uses the batch's best this many sources (0 = all).
+    pub subpixel_sources: usize,
     /// Views per inference (reference + sources).
     pub num_views: usize,
     /// Sample stage-1 planes uniformly in inverse depth (a plane step moves a projection by about the same number of
@@ -75,6 +77,7 @@ impl Default for DepthConfig {
             subpixel_prior_px: 0.25,
             subpixel_max_px: 0.5,
             subpixel_edge_px: 2.0,
+            subpixel_sources: 2,
             num_views: 5,
             inverse_depth: true,
             stage2_local_interval: true,

@@ -474,12 +474,17 @@ impl MsderNet {
                 let (v, c) = (batch.images.dim(0)?, batch.images.dim(1)?);
                 let out = with_host_values(&batch.images, |all| {
                     let n = c * hh * ww;
-                    let sources: Vec<&[f32]> = (1..v).map(|i| &all[i * n..(i + 1) * n]).collect();
+                    // The best sources only (the batch's are in pair.txt's order).
+                    let k = match cfg.subpixel_sources {
+                        0 => v - 1,
+                        k => k.min(v - 1),
+                    };
+                    let sources: Vec<&[f32]> = (1..=k).map(|i| &all[i * n..(i + 1) * n]).collect();
                     subpixel::refine_on_images(
                         &d,
                         &all[..n],
                         &sources,
-                        &warps,
+                        &warps[..k],
                         (c, hh, ww),
                         &cfg.subpixel(),
                     )
