@@ -26,7 +26,8 @@ pub struct DepthConfig {
     pub subpixel_radius: usize,
     pub subpixel_prior_px: f64,
     pub subpixel_max_px: f64,
-    /// Window pixels farther than this from the centre's depth (pixels of epipolar motion) do not count.
+    /// Window pixels farther than this from the centre's depth (pixels of epipolar motion per pixel of distance)
+    /// do not count.
     pub subpixel_edge_px: f64,
     /// The refinement uses the batch's best this many sources (0 = all).
     pub subpixel_sources: usize,

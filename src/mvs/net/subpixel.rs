@@ -14,7 +14,8 @@
 //! lambda_p is a Gaussian prior on the shift: the residual's noise variance (twice the reference image's noise
 //! variance) over the prior's variance, `prior_px` pixels of motion along the widest source's epipolar line.
 //! Each step and the total change are bounded to `max_px` pixels of that motion: this polishes a match, it does
-//! not make a new one. Textureless windows (small sum J^2) therefore keep their depth.
+//! not make a new one. Textureless windows (small sum J^2) therefore keep their depth. Neighbours more than
+//! `edge_px` pixels of motion per pixel of distance from the centre's depth are another surface and do not count.
 
 use crate::camera::ViewWarp;
 use rayon::prelude::*;
@@ -30,8 +31,8 @@ pub struct SubpixelParams {
     pub prior_px: f64,
     /// Largest change of a pixel's depth, per step and in all, in pixels of epipolar motion.
     pub max_px: f64,
-    /// Window pixels whose depth differs from the centre's by more than this many pixels of epipolar motion do not
-    /// count (another surface across a depth edge).
+    /// Window pixels whose depth differs from the centre's by more than this many pixels of epipolar motion per
+    /// pixel of distance from it do not count (another surface across a depth edge).
     pub edge_px: f64,
 }
 
@@ -102,6 +103,17 @@ pub fn refine_on_images(
     let mut jac_mean = vec![0f32; c * n];
     let mut seen = vec![false; n];
     let mut scratch = vec![0f32; c * n];
+    // How far a neighbour's inverse depth may be from the centre's, per pixel of distance.
+    let tolerance: Vec<f32> = motion
+        .iter()
+        .map(|&m| {
+            if m > 0.0 {
+                params.edge_px as f32 / m
+            } else {
+                -1.0
+            }
+        })
+        .collect();
     for _ in 0..params.steps {
         let (mut jr, mut jj) = (vec![0f32; n], vec![0f32; n]);
         for (src, wp) in sources.iter().zip(warps) {
@@ -137,16 +149,6 @@ pub fn refine_on_images(
                     }
                 });
         }
-        let tolerance: Vec<f32> = motion
-            .iter()
-            .map(|&m| {
-                if m > 0.0 {
-                    params.edge_px as f32 / m
-                } else {
-                    -1.0
-                }
-            })
-            .collect();
         let [sum_jr, sum_jj, sum_jj_d] = window_sums_alike(&jr, &jj, &rho, &tolerance, (w, h, r));
         rho.par_iter_mut().enumerate().for_each(|(p, q)| {
             let m = motion[p] as f64;
