@@ -18,6 +18,7 @@ pub mod io;
 pub mod lock;
 pub mod mvs;
 pub mod nn;
+pub mod noise;
 pub mod pipeline;
 pub mod profile;
 pub mod sampling;

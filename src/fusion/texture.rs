@@ -32,32 +32,8 @@ pub fn grey(img: &image::RgbImage) -> Vec<f32> {
     img.pixels().map(|p| grey_level(p[0], p[1], p[2])).collect()
 }
 
-/// The standard deviation of the image noise: the Laplacian difference mask of Immerkær (1996, "Fast noise
-/// variance estimation") cancels smooth content and leaves 6 sigma of noise; the median of its absolute response
-/// (0.6745 of that deviation for Gaussian noise) rather than Immerkær's mean, so that texture and edges, up to
-/// half the image, do not count as noise. Zero for images under 3x3 (and where over half the image is flat).
-pub fn noise_sigma(grey: &[f32], w: usize, h: usize) -> f32 {
-    if w < 3 || h < 3 {
-        return 0.0;
-    }
-    let mut responses: Vec<f32> = (1..h - 1)
-        .into_par_iter()
-        .flat_map_iter(|y| {
-            let row = |dy: isize| &grey[(y as isize + dy) as usize * w..][..w];
-            let (a, b, c) = (row(-1), row(0), row(1));
-            (1..w - 1).map(move |x| {
-                (a[x - 1] - 2.0 * a[x] + a[x + 1] - 2.0 * (b[x - 1] - 2.0 * b[x] + b[x + 1])
-                    + c[x - 1]
-                    - 2.0 * c[x]
-                    + c[x + 1])
-                    .abs()
-            })
-        })
-        .collect();
-    let mid = responses.len() / 2;
-    let (_, median, _) = responses.select_nth_unstable_by(mid, f32::total_cmp);
-    *median / (0.6745 * 6.0)
-}
+/// The image's noise level (shared with the network's sub-pixel step, which may not depend on fusion).
+pub use crate::noise::noise_sigma;
 
 /// Box means over (2 radius + 1)^2 windows clipped at the borders, and the same for the squares.
 fn box_moments(v: &[f32], w: usize, h: usize, radius: usize) -> (Vec<f64>, Vec<f64>) {

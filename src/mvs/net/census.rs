@@ -885,7 +885,8 @@ unsafe fn stage1_row_avx2(reference: &[u64], source: &[u64], idx: &[u32], lanes:
 
 /// `differing_bits8` in four lanes (AVX2, which has no vector popcount): each seen lane's three channel codes read
 /// by one masked load (the 3 x 8 bytes of its pixel; lanes not in `seen` read pixel 0) and transposed into one
-/// vector per channel (three VPGATHERQQ instead took a third of the stage-2 kernel's samples on Zen 3), XORed with `reference(c)`, counted per byte by nibble lookups (VPSHUFB), the byte counts added (at most 24), and
+/// vector per channel (three VPGATHERQQ instead took a third of the stage-2 kernel's samples on Zen 3), XORed
+/// with `reference(c)`, counted per byte by nibble lookups (VPSHUFB), the byte counts added (at most 24), and
 /// summed per lane (VPSADBW). Lanes not in `seen` (all-ones or zero lanes) hold garbage; callers mask them.
 ///
 /// # Safety

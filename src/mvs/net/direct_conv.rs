@@ -469,8 +469,8 @@ impl DirectConv<'_> {
         }
     }
 
-    /// One output row of `rows_avx2` from its input rows (in (c, ky) order), in blocks of CB output channels x PB vectors of
-    /// 8 pixels, then the epilogue. Channels-last output takes CB = 8, PB = 1 (one 8 x 8 transpose per block).
+    /// One output row of `rows_avx2` from its input rows (in (c, ky) order), in blocks of CB output channels x PB
+    /// vectors of 8 pixels, then the epilogue. Channels-last output takes CB = 8, PB = 1 (one 8 x 8 transpose per block).
     ///
     /// # Safety
     /// As for `rows_avx2`; `rows` output row `oy`'s input rows.

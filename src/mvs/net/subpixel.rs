@@ -65,7 +65,7 @@ pub fn refine_on_images(
         .into_par_iter()
         .map(|p| (0..c).map(|ch| reference[ch * n + p]).sum::<f32>() / c as f32)
         .collect();
-    let sigma = (crate::fusion::texture::noise_sigma(&grey, w, h) as f64).max(1e-3);
+    let sigma = (crate::noise::noise_sigma(&grey, w, h) as f64).max(1e-3);
     let lambda_per_px2 = 2.0 * sigma * sigma / (params.prior_px * params.prior_px);
     // Pixels of epipolar motion per unit inverse depth at the input depth (the widest source), 0 where none.
     let motion: Vec<f32> = (0..n)
@@ -174,11 +174,11 @@ pub fn refine_on_images(
     out
 }
 
-/// One source's colour differences from the reference (channels-last) and their derivatives in inverse depth at every
-/// pixel's projection, and whether the source sees the pixel (in front, inside). Pixels it does not see sample the
-/// nearest border position, so the window means stay defined, and get no derivative.
+/// One source's colour differences from the reference (channels-last) and their derivatives in inverse depth at
+/// every pixel's projection, and whether the source sees the pixel (in front, inside). Pixels it does not see
+/// sample the nearest border position, so the window means stay defined, and get no derivative. (Not
+/// `sampling::sample_grad`: the taps here are clamped inside, shared by the channels and the derivative.)
 #[allow(clippy::too_many_arguments)]
-#[inline(never)]
 fn sample_source(
     rho: &[f32],
     reference: &[f32],
