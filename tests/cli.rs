@@ -242,3 +242,40 @@ fn calibrate_fits_a_calibrated_confidence() {
     let bins = j["reliability"]["check calibrated"].as_array().unwrap();
     assert_eq!(bins.len(), 10);
 }
+
+/// A build for x86-64-v3 (the default, `.cargo/config.toml`) run on an older CPU stops at once with an error that
+/// says how to build for it, not with an illegal instruction; on a CPU that has the features it runs. The old CPUs
+/// are emulated by `qemu-x86_64` (Debian's qemu-user, which `.ci/run` installs); without it this says it is skipped.
+#[test]
+fn an_older_cpu_gets_a_clear_error_not_an_illegal_instruction() {
+    if !cfg!(all(target_arch = "x86_64", target_feature = "avx2")) {
+        eprintln!("skipped: this build does not assume AVX2");
+        return;
+    }
+    if Command::new("qemu-x86_64")
+        .arg("--version")
+        .output()
+        .is_err()
+    {
+        eprintln!("skipped: qemu-x86_64 is not installed (apt-get install qemu-user)");
+        return;
+    }
+    let under = |cpu: &str| {
+        Command::new("qemu-x86_64")
+            .args(["-cpu", cpu, env!("CARGO_BIN_EXE_msder"), "--version"])
+            .output()
+            .unwrap()
+    };
+    for cpu in ["Nehalem", "SandyBridge"] {
+        let out = under(cpu);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{cpu}: {:?} {err}", out.status);
+        assert!(
+            err.contains("x86-64-v3") && err.contains("target-cpu=x86-64-v2"),
+            "{cpu}: {err}"
+        );
+    }
+    let out = under("Haswell");
+    assert!(out.status.success(), "Haswell: {:?}", out.status);
+    assert!(String::from_utf8_lossy(&out.stdout).starts_with("msder "));
+}
