@@ -53,6 +53,7 @@ fn run() {
 /// for it. The CPU is asked with CPUID itself: `is_x86_feature_detected!` answers true without asking for a feature
 /// the build enabled. Written to run on such a CPU: bit tests and calls into the standard library (built for the
 /// baseline) only, nothing the compiler could vectorise (checked under `qemu-x86_64 -cpu Nehalem`, tests/cli.rs).
+/// It knows the features of x86-64-v2 and v3, not those a `target-cpu=native` build may add (AVX-512).
 #[cfg(target_arch = "x86_64")]
 #[inline(never)]
 fn require_build_cpu_features() {
@@ -103,8 +104,8 @@ fn require_build_cpu_features() {
 fn cpu_features_missing() -> ! {
     use std::io::Write;
     let _ = std::io::stderr().write_all(
-        b"error: this msder was built for x86-64 CPUs with AVX2, FMA and BMI2 (x86-64-v3, .cargo/config.toml) and \
-this CPU lacks some of them; build it for this CPU with: RUSTFLAGS=\"-C target-cpu=x86-64-v2\" cargo build --release\n",
+        b"error: this msder was built for a newer x86-64 CPU than this one (by default for x86-64-v3: AVX2, FMA and \
+BMI2, .cargo/config.toml); build it for this CPU with: RUSTFLAGS=\"-C target-cpu=x86-64-v2\" cargo build --release\n",
     );
     std::process::exit(1)
 }
