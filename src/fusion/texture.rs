@@ -32,8 +32,9 @@ pub fn grey(img: &image::RgbImage) -> Vec<f32> {
     img.pixels().map(|p| grey_level(p[0], p[1], p[2])).collect()
 }
 
-/// The image's noise level (shared with the network's sub-pixel step, which may not depend on fusion).
-pub use crate::noise::noise_sigma;
+// The image's noise level lives in `crate::noise` (the network's sub-pixel step uses it too, and may not depend on
+// fusion); nothing outside this module needs it from here.
+use crate::noise::noise_sigma;
 
 /// Box means over (2 radius + 1)^2 windows clipped at the borders, and the same for the squares.
 fn box_moments(v: &[f32], w: usize, h: usize, radius: usize) -> (Vec<f64>, Vec<f64>) {
