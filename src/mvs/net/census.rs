@@ -273,49 +273,70 @@ impl CensusCodes {
         assert!(n < NONE as usize, "census: image too large");
         let bits = BITS * self.channels as f32;
         let mut per = vec![0f32; n * d];
-        per.par_chunks_mut(ww * d).enumerate().for_each_init(
+        // The AVX2 kernel takes bands of rows, the others one row at a time.
+        let band = if kernel == Kernel::Avx2 {
+            WINDOW_BAND
+        } else {
+            1
+        };
+        per.par_chunks_mut(ww * d * band).enumerate().for_each_init(
             || WindowScratch::new(ww, d),
-            |sc, (y, row)| {
+            |sc, (b, rows)| {
+                let y0 = b * band;
+                if kernel == Kernel::Avx2 {
+                    // Segment by segment, the band's rows top to bottom, all sources and planes at each: the
+                    // sources' codes a segment's window reads at row y are most of those it reads at row y + 1,
+                    // and those of every source stay in the L2 cache (a whole row's, read source after source, did
+                    // not at 1600 pixels with four sources).
+                    let nrows = rows.len() / (ww * d);
+                    let r0 = y0.saturating_sub(1);
+                    self.planar_rows(r0, (y0 + nrows + 1).min(hh) - r0, &mut sc.planar);
+                    for x0 in (0..ww).step_by(WINDOW_SEGMENT) {
+                        let cols = x0..(x0 + WINDOW_SEGMENT).min(ww);
+                        for (i, row) in rows.chunks_exact_mut(ww * d).enumerate() {
+                            let y = y0 + i;
+                            sc.sum[cols.start * d..cols.end * d].fill(0);
+                            sc.cnt[cols.start * d..cols.end * d].fill(0);
+                            for (s, warp) in warps.iter().enumerate() {
+                                for k in 0..d {
+                                    let zs = &hyps[k * n + y * ww..k * n + (y + 1) * ww];
+                                    #[cfg(target_arch = "x86_64")]
+                                    // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2 and for images of
+                                    // fewer than 2^31 pixels; the columns are inside the row, and `sc.planar`
+                                    // holds rows r0.. to y + 1.
+                                    unsafe {
+                                        self.window_sums_avx2(
+                                            s,
+                                            warp,
+                                            (y, r0),
+                                            zs,
+                                            cols.clone(),
+                                            sc,
+                                            (d, k),
+                                        )
+                                    };
+                                }
+                            }
+                            window_costs(
+                                &mut row[cols.start * d..cols.end * d],
+                                &sc.sum[cols.start * d..cols.end * d],
+                                &sc.cnt[cols.start * d..cols.end * d],
+                                bits,
+                            );
+                        }
+                    }
+                    return;
+                }
+                let y = y0;
+                let row = rows;
                 sc.sum.iter_mut().for_each(|v| *v = 0);
                 sc.cnt.iter_mut().for_each(|v| *v = 0);
                 // Rows y - 1 ..= y + 1 of the reference, channel-planar, for the vector lookups.
-                let (r0, rows) = (y.saturating_sub(1), (y + 2).min(hh) - y.saturating_sub(1));
+                let r0 = y.saturating_sub(1);
                 if kernel != Kernel::Scalar {
-                    self.planar_rows(r0, rows, &mut sc.planar);
+                    self.planar_rows(r0, (y + 2).min(hh) - r0, &mut sc.planar);
                 }
-                if kernel == Kernel::Avx2 {
-                    // Segments of the row, all planes each: at one segment the planes' source pixels are
-                    // neighbours, so they stay in the L1 cache (a whole row's do not at 1600 pixels).
-                    for (s, warp) in warps.iter().enumerate() {
-                        for x0 in (0..ww).step_by(WINDOW_SEGMENT) {
-                            let cols = x0..(x0 + WINDOW_SEGMENT).min(ww);
-                            for k in 0..d {
-                                let zs = &hyps[k * n + y * ww..k * n + (y + 1) * ww];
-                                #[cfg(target_arch = "x86_64")]
-                                // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2 and for images of
-                                // fewer than 2^31 pixels; the columns are inside the row.
-                                unsafe {
-                                    self.window_sums_avx2(
-                                        s,
-                                        warp,
-                                        (y, r0),
-                                        zs,
-                                        cols.clone(),
-                                        sc,
-                                        (d, k),
-                                    )
-                                };
-                            }
-                        }
-                    }
-                }
-                // The other kernels: whole rows per (source, plane).
-                let row_warps = if kernel == Kernel::Avx2 {
-                    &warps[..0]
-                } else {
-                    warps
-                };
-                for (s, warp) in row_warps.iter().enumerate() {
+                for (s, warp) in warps.iter().enumerate() {
                     for k in 0..d {
                         let zs = &hyps[k * n + y * ww..k * n + (y + 1) * ww];
                         if wide {
@@ -353,13 +374,7 @@ impl CensusCodes {
                         }
                     }
                 }
-                for (i, o) in row.iter_mut().enumerate() {
-                    *o = if sc.cnt[i] > 0 {
-                        sc.sum[i] as f32 / (sc.cnt[i] as f32 * bits)
-                    } else {
-                        0.5
-                    };
-                }
+                window_costs(row, &sc.sum, &sc.cnt, bits);
             },
         );
         plane_major(&per, n, d)
@@ -952,6 +967,10 @@ enum Kernel {
 /// with them, 1.79-1.84 s with whole rows, three alternated rounds).
 const WINDOW_SEGMENT: usize = 128;
 
+/// Rows per task of the AVX2 window sums: the band's first row reads three new source rows per source, the others
+/// one each.
+const WINDOW_BAND: usize = 16;
+
 /// How many lookups ahead `CensusCodes::prefetch` asks for.
 const PREFETCH_AHEAD: usize = 16;
 
@@ -1534,6 +1553,17 @@ impl Affine4 {
     }
 }
 
+/// `pixel_cost`'s costs from the window sums and counts of differing bits (0.5 where no source saw the window).
+fn window_costs(out: &mut [f32], sum: &[u32], cnt: &[u32], bits: f32) {
+    for ((o, &s), &c) in out.iter_mut().zip(sum).zip(cnt) {
+        *o = if c > 0 {
+            s as f32 / (c as f32 * bits)
+        } else {
+            0.5
+        };
+    }
+}
+
 /// One stage-1 pixel's costs over its planes from the sums and counts of differing bits: seen planes first, in
 /// plane order; the unseen ones take their mean (0.5 when none is seen).
 #[inline]
@@ -1859,6 +1889,8 @@ mod tests {
             (13, 17, 3, 5),
             (7, 1, 2, 6),
             (1, 9, 1, 7),
+            // Two bands and two segments of the AVX2 window sums, the second band and segment partial.
+            (19, 2 * WINDOW_SEGMENT - 26, 3, 9),
         ] {
             let warps = three_sources(hh, ww);
             let views: Vec<Vec<Vec<f32>>> = (0..4)
