@@ -693,7 +693,9 @@ impl CensusCodes {
             return Vec::new();
         }
         let mut per_pixel = vec![0f32; h * w * d];
-        per_pixel.par_chunks_mut(w * d).enumerate().for_each_init(
+        // The AVX2 kernel takes bands of block rows, the others one block row at a time.
+        let band = if kernel == Kernel::Avx2 { STAGE1_BAND } else { 1 };
+        per_pixel.par_chunks_mut(w * d * band).enumerate().for_each_init(
             || {
                 (
                     vec![0u32; w * d],
@@ -703,7 +705,23 @@ impl CensusCodes {
                     vec![0u64; if kernel == Kernel::Scalar { 0 } else { 2 * ww }],
                 )
             },
-            |(sum, count, idx, planar, lanes), (y, row)| {
+            |(sum, count, idx, planar, lanes), (b, rows)| {
+                #[cfg(target_arch = "x86_64")]
+                if kernel == Kernel::Avx2 {
+                    // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2, for three channels and fewer than
+                    // 2^31 pixels; the buffers are the sizes `stage1_band_avx2` asks for.
+                    unsafe {
+                        self.stage1_band_avx2(
+                            warps,
+                            planes,
+                            b * band,
+                            rows,
+                            (sum, count, idx, planar, lanes),
+                        )
+                    };
+                    return;
+                }
+                let (y, row) = (b, rows);
                 sum.iter_mut().for_each(|v| *v = 0);
                 count.iter_mut().for_each(|v| *v = 0);
                 if kernel != Kernel::Scalar {
@@ -734,14 +752,6 @@ impl CensusCodes {
                                             idx,
                                         );
                                         stage1_row_avx512(reference, &self.codes[s + 1], idx, lanes)
-                                    };
-                                } else {
-                                    // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2, for three
-                                    // channels and fewer than 2^31 pixels; `idx` is 4 x (ww / 4) long, a
-                                    // multiple of 4 within the row.
-                                    unsafe {
-                                        nearest_row_avx2(warp, 4 * y + by, z as f64, (hh, ww), idx);
-                                        stage1_row_avx2(reference, &self.codes[s + 1], idx, lanes)
                                     };
                                 }
                             }
@@ -776,6 +786,78 @@ impl CensusCodes {
             },
         );
         plane_major(&per_pixel, h * w, d)
+    }
+
+    /// `stage1_cost`'s block rows y0.. (as many as `rows` holds, each w x d costs), AVX2: segment by segment of
+    /// `STAGE1_SEGMENT` columns, the band's block rows top to bottom, all sources and planes at each. A
+    /// segment's lookups over all planes at one block row cover most of the source pixels they cover at the
+    /// next, and at 1600 pixels a whole row's over 48 planes do not stay in the L2 cache (for a source above or
+    /// below the reference, each plane moves the source line by rows). Scratch: `sum`, `count` w x d, `idx` 4 x w,
+    /// `lanes` 2 x ww (`planar` is resized).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2; three channels and fewer than 2^31 pixels.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn stage1_band_avx2(
+        &self,
+        warps: &[ViewWarp],
+        planes: &[f32],
+        y0: usize,
+        rows: &mut [f32],
+        (sum, count, idx, planar, lanes): (
+            &mut [u32],
+            &mut [u32],
+            &mut [u32],
+            &mut Vec<u64>,
+            &mut [u64],
+        ),
+    ) {
+        let (hh, ww) = self.size;
+        let (w, d) = (ww / 4, planes.len());
+        let bits = BITS * self.channels as f32;
+        assert!(
+            sum.len() == w * d && count.len() == w * d && idx.len() == 4 * w && lanes.len() == 2 * ww,
+            "census: stage-1 band buffers"
+        );
+        let nb = rows.len() / (w * d);
+        self.planar_rows(4 * y0, 4 * nb, planar);
+        for x0 in (0..4 * w).step_by(STAGE1_SEGMENT) {
+            let cols = x0..(x0 + STAGE1_SEGMENT).min(4 * w);
+            let blocks = cols.start / 4..cols.end / 4;
+            for (b, row) in rows.chunks_exact_mut(w * d).enumerate() {
+                let y = y0 + b;
+                sum[blocks.start * d..blocks.end * d].fill(0);
+                count[blocks.start * d..blocks.end * d].fill(0);
+                for (s, warp) in warps.iter().enumerate() {
+                    for (k, &z) in planes.iter().enumerate() {
+                        // Per pixel over the block's four rows, then per block: one sum of four lanes per
+                        // block and plane instead of two vector reductions per four lookups.
+                        lanes[cols.clone()].fill(0);
+                        lanes[ww + cols.start..ww + cols.end].fill(0);
+                        for by in 0..4 {
+                            let reference =
+                                &planar[(4 * b + by) * 3 * ww..(4 * b + by + 1) * 3 * ww];
+                            let idx = &mut idx[..cols.len()];
+                            // `idx` is a multiple of 4 long (whole blocks) and ends inside the row;
+                            // `nearest_row_avx2` leaves every index NONE or a pixel of the source.
+                            nearest_row_avx2(warp, (4 * y + by, x0), z as f64, (hh, ww), idx);
+                            stage1_row_avx2(reference, &self.codes[s + 1], (x0, idx), lanes);
+                        }
+                        let (lane_sum, lane_count) = lanes.split_at(ww);
+                        for x in blocks.clone() {
+                            sum[x * d + k] += lane_sum[4 * x..4 * x + 4].iter().sum::<u64>() as u32;
+                            count[x * d + k] +=
+                                lane_count[4 * x..4 * x + 4].iter().sum::<u64>() as u32;
+                        }
+                    }
+                }
+                for x in blocks.clone() {
+                    let (sum, count) = (&sum[x * d..(x + 1) * d], &count[x * d..(x + 1) * d]);
+                    block_costs(&mut row[x * d..(x + 1) * d], |k| sum[k] as f32, count, bits);
+                }
+            }
+        }
     }
 }
 
@@ -856,23 +938,30 @@ unsafe fn differing_bits8(
 /// then ww counts), where it is seen. Integer sums: the same numbers as the scalar loop.
 ///
 /// # Safety
-/// The CPU must have AVX2; `idx.len()` must be a multiple of 4, `reference.len()` 3 x ww and `lanes.len()` 2 x
-/// ww for some ww >= `idx.len()`, and every index must be NONE or below `source.len() / 3`.
+/// The CPU must have AVX2; `idx` (the columns u0..) must be a multiple of 4 long, `reference.len()` 3 x ww and
+/// `lanes.len()` 2 x ww for some ww >= u0 + `idx.len()`, and every index must be NONE or below `source.len() / 3`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn stage1_row_avx2(reference: &[u64], source: &[u64], idx: &[u32], lanes: &mut [u64]) {
+unsafe fn stage1_row_avx2(
+    reference: &[u64],
+    source: &[u64],
+    (u0, idx): (usize, &[u32]),
+    lanes: &mut [u64],
+) {
     use std::arch::x86_64::*;
     let ww = reference.len() / 3;
     assert!(
-        idx.len().is_multiple_of(4) && idx.len() <= ww && lanes.len() == 2 * ww,
+        idx.len().is_multiple_of(4) && u0 + idx.len() <= ww && lanes.len() == 2 * ww,
         "census: stage-1 row buffers"
     );
+    // Columns u0.. of the row's reference codes and lanes.
+    let (reference, lanes) = (reference.as_ptr().add(u0), lanes.as_mut_ptr().add(u0));
     let none = _mm256_set1_epi64x(NONE as i64);
     let src = source.as_ptr() as *const i64;
     for j in (0..idx.len()).step_by(4) {
-        // SAFETY (all loads and stores): j + 4 <= idx.len() <= ww, so idx[j..j + 4], reference[c * ww + j..][..4]
-        // and lanes[j..][..4], lanes[ww + j..][..4] are in bounds; `differing_bits4` reads seen lanes' source
-        // pixels and pixel 0 for the others.
+        // SAFETY (all loads and stores): u0 + j + 4 <= u0 + idx.len() <= ww, so idx[j..j + 4], the reference's
+        // [c * ww + u0 + j..][..4] and the lanes' [u0 + j..][..4], [ww + u0 + j..][..4] are in bounds;
+        // `differing_bits4` reads seen lanes' source pixels and pixel 0 for the others.
         if j + 4 + PREFETCH_AHEAD <= idx.len() {
             for &q in &idx[j + PREFETCH_AHEAD..j + PREFETCH_AHEAD + 4] {
                 if q != NONE {
@@ -886,13 +975,13 @@ unsafe fn stage1_row_avx2(reference: &[u64], source: &[u64], idx: &[u32], lanes:
             continue;
         }
         let bits = differing_bits4(src, q, seen, |c| {
-            _mm256_loadu_si256(reference.as_ptr().add(c * ww + j) as *const __m256i)
+            _mm256_loadu_si256(reference.add(c * ww + j) as *const __m256i)
         });
         for (at, add) in [
             (j, _mm256_and_si256(bits, seen)),
             (ww + j, _mm256_srli_epi64::<63>(seen)),
         ] {
-            let p = lanes.as_mut_ptr().add(at) as *mut __m256i;
+            let p = lanes.add(at) as *mut __m256i;
             _mm256_storeu_si256(p, _mm256_add_epi64(_mm256_loadu_si256(p), add));
         }
     }
@@ -966,6 +1055,10 @@ enum Kernel {
 /// planes' shifts, about 24 bytes x 3 x 160 pixels, fit the L1 cache (census stage 2 at 1600x1200 took 1.65-1.76 s
 /// with them, 1.79-1.84 s with whole rows, three alternated rounds).
 const WINDOW_SEGMENT: usize = 128;
+
+/// Columns per segment and block rows per task of the AVX2 stage-1 costs (`stage1_band_avx2`).
+const STAGE1_SEGMENT: usize = 128;
+const STAGE1_BAND: usize = 4;
 
 /// Rows per task of the AVX2 window sums: the band's first row reads three new source rows per source, the others
 /// one each.
@@ -1309,9 +1402,9 @@ unsafe fn affine_taps_avx512(
     )
 }
 
-/// `nearest_row` four pixels at a time (AVX2): the same IEEE operations in the same order as `nearest_pixel` and
-/// `ViewWarp::ray` (no fused multiply-add), so the same pixels; the last `out.len() % 4` pixels through
-/// `nearest_pixel`.
+/// `nearest_row` of row v's columns u0..u0 + out.len(), four pixels at a time (AVX2): the same IEEE operations in
+/// the same order as `nearest_pixel` and `ViewWarp::ray` (no fused multiply-add), so the same pixels; the last
+/// `out.len() % 4` pixels through `nearest_pixel`.
 ///
 /// # Safety
 /// The CPU must have AVX2, and the image must have fewer than 2^31 pixels.
@@ -1319,7 +1412,7 @@ unsafe fn affine_taps_avx512(
 #[target_feature(enable = "avx2")]
 unsafe fn nearest_row_avx2(
     warp: &ViewWarp,
-    v: usize,
+    (v, u0): (usize, usize),
     z: f64,
     (hh, ww): (usize, usize),
     out: &mut [u32],
@@ -1331,7 +1424,7 @@ unsafe fn nearest_row_avx2(
     let ray = |i: usize, uf: __m256d| ray_lanes4(warp, i, uf, vf);
     let full = out.len() / 4 * 4;
     for j in (0..full).step_by(4) {
-        let uf = lane_columns4(j);
+        let uf = lane_columns4(u0 + j);
         let x2 = _mm256_add_pd(_mm256_mul_pd(ray(2, uf), zv), _mm256_set1_pd(b[2]));
         let coord = |i: usize| {
             let n = _mm256_add_pd(_mm256_mul_pd(ray(i, uf), zv), _mm256_set1_pd(b[i]));
@@ -1343,7 +1436,7 @@ unsafe fn nearest_row_avx2(
         _mm_storeu_si128(out.as_mut_ptr().add(j) as *mut __m128i, idx);
     }
     for (u, o) in out.iter_mut().enumerate().skip(full) {
-        *o = nearest_pixel(warp, &warp.ray(u as f64, vf), z, (hh, ww));
+        *o = nearest_pixel(warp, &warp.ray((u0 + u) as f64, vf), z, (hh, ww));
     }
 }
 
@@ -1889,8 +1982,8 @@ mod tests {
             (13, 17, 3, 5),
             (7, 1, 2, 6),
             (1, 9, 1, 7),
-            // Two bands and two segments of the AVX2 window sums, the second band and segment partial.
-            (19, 2 * WINDOW_SEGMENT - 26, 3, 9),
+            // Two bands and two segments of both AVX2 kernels (stage 1: 6 block rows), the second of each partial.
+            (27, 2 * WINDOW_SEGMENT - 26, 3, 9),
         ] {
             let warps = three_sources(hh, ww);
             let views: Vec<Vec<Vec<f32>>> = (0..4)
@@ -2217,8 +2310,17 @@ mod tests {
                         let (mut want, mut got) = (vec![0u32; ww], vec![1u32; ww]);
                         nearest_row(warp, v.min(hh - 1), z, (hh, ww), &mut want);
                         // SAFETY: AVX2 checked above; a small image.
-                        unsafe { nearest_row_avx2(warp, v.min(hh - 1), z, (hh, ww), &mut got) };
+                        unsafe { nearest_row_avx2(warp, (v.min(hh - 1), 0), z, (hh, ww), &mut got) };
                         assert_eq!(got, want, "nearest row {v} at {z}, {hh}x{ww}");
+                        // From a later column (a segment of the row).
+                        for u0 in [1, ww / 2, ww - 1] {
+                            let mut part = vec![1u32; ww - u0];
+                            // SAFETY: as above.
+                            unsafe {
+                                nearest_row_avx2(warp, (v.min(hh - 1), u0), z, (hh, ww), &mut part)
+                            };
+                            assert_eq!(part, want[u0..], "nearest row {v} from {u0}, {hh}x{ww}");
+                        }
                     }
                     let zs = affine_depths(ww);
                     for y in [0, hh / 2, hh - 1] {
