@@ -1057,8 +1057,8 @@ enum Kernel {
 const WINDOW_SEGMENT: usize = 128;
 
 /// Columns per segment and block rows per task of the AVX2 stage-1 costs (`stage1_band_avx2`).
-const STAGE1_SEGMENT: usize = 128;
-const STAGE1_BAND: usize = 4;
+const STAGE1_SEGMENT: usize = 64;
+const STAGE1_BAND: usize = 8;
 
 /// Rows per task of the AVX2 window sums: the band's first row reads three new source rows per source, the others
 /// one each.
