@@ -140,9 +140,33 @@ impl CensusCodes {
         }
     }
 
-    /// Differing bits between reference pixel (u, v) and source `s` (0 = the first source) at the nearest pixel
-    /// of its projection at depth z through `warp`; None where the source does not see it.
+    /// The nearest source pixels (or NONE) of row v's columns u0..u0 + out.len() at depth z: `nearest_row_avx2`
+    /// where `avx2` (a CPU with AVX2, fewer than 2^31 pixels), else pixel by pixel (the same pixels).
     #[inline]
+    fn nearest_columns(
+        &self,
+        warp: &ViewWarp,
+        (v, u0): (usize, usize),
+        z: f64,
+        out: &mut [u32],
+        avx2: bool,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: `avx2` is only set from `kernels`, which checked the CPU and the image size.
+            unsafe { nearest_row_avx2(warp, (v, u0), z, self.size, out) };
+            return;
+        }
+        let _ = avx2;
+        for (u, o) in out.iter_mut().enumerate() {
+            *o = nearest_pixel(warp, &warp.ray((u0 + u) as f64, v as f64), z, self.size);
+        }
+    }
+
+    /// Differing bits between reference pixel (u, v) and source `s` (0 = the first source) at the nearest pixel
+    /// of its projection at depth z through `warp`; None where the source does not see it (the per-pixel
+    /// references in the tests).
+    #[cfg(test)]
     fn hamming(
         &self,
         s: usize,
@@ -169,6 +193,7 @@ impl CensusCodes {
         let (hh, ww) = self.size;
         assert_eq!((hh, ww), (4 * h, 4 * w), "census: stage-1 size");
         let mut up = upsample4(stage1, h, w);
+        let avx2 = self.kernels().contains(&Kernel::Avx2);
         // Pixels 2i, 2i + 1 of a row (and rows 2j, 2j + 1) blend the same two stage-1 neighbours, so each 2x2
         // group of pixels has one candidate set. Its four windows cover a 4x4 patch: the costs (integer sums)
         // of each patch pixel are computed once per distinct candidate and summed per window, the same sums as
@@ -207,14 +232,17 @@ impl CensusCodes {
                             continue;
                         }
                         for wy in wy0..wy1 {
-                            for wx in wx0..wx1 {
-                                let cell = &mut costs[c][(wy - wy0) * pw + wx - wx0];
-                                for (s, warp) in warps.iter().enumerate() {
-                                    let a = warp.ray(wx as f64, wy as f64);
-                                    if let Some(d) = self.hamming(s, warp, &a, (wx, wy), z as f64) {
-                                        cell.0 += d as u64;
-                                        cell.1 += 1;
+                            for (s, warp) in warps.iter().enumerate() {
+                                // The patch row's source pixels at once (at most 4: one AVX2 vector).
+                                let mut q = [NONE; 4];
+                                self.nearest_columns(warp, (wy, wx0), z as f64, &mut q[..pw], avx2);
+                                for (i, &q) in q[..pw].iter().enumerate() {
+                                    if q == NONE {
+                                        continue;
                                     }
+                                    let cell = &mut costs[c][(wy - wy0) * pw + i];
+                                    cell.0 += self.hamming_at(s, wy * ww + wx0 + i, q as usize) as u64;
+                                    cell.1 += 1;
                                 }
                             }
                         }
