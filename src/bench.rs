@@ -207,7 +207,11 @@ pub fn bench_infer(
         .collect();
     // The convolutions' arithmetic per part (the same in every run) and the rate each reaches, against the rate
     // of one large gemm on all threads: the physical limit of a convolution done as im2col + gemm here.
-    let gflop = crate::profile::conv_gflop();
+    // (Counted over the last run's reference views, as the times are per reference view.)
+    let gflop: Vec<(String, f64)> = crate::profile::conv_gflop()
+        .into_iter()
+        .map(|(name, g)| (name, g / references as f64))
+        .collect();
     let gemm = gemm_gflops()?;
     let conv_rates: serde_json::Map<String, serde_json::Value> = gflop
         .iter()
