@@ -241,7 +241,8 @@ impl CensusCodes {
                                         continue;
                                     }
                                     let cell = &mut costs[c][(wy - wy0) * pw + i];
-                                    cell.0 += self.hamming_at(s, wy * ww + wx0 + i, q as usize) as u64;
+                                    cell.0 +=
+                                        self.hamming_at(s, wy * ww + wx0 + i, q as usize) as u64;
                                     cell.1 += 1;
                                 }
                             }
@@ -722,97 +723,109 @@ impl CensusCodes {
         }
         let mut per_pixel = vec![0f32; h * w * d];
         // The AVX2 kernel takes bands of block rows, the others one block row at a time.
-        let band = if kernel == Kernel::Avx2 { STAGE1_BAND } else { 1 };
-        per_pixel.par_chunks_mut(w * d * band).enumerate().for_each_init(
-            || {
-                (
-                    vec![0u32; w * d],
-                    vec![0u32; w * d],
-                    vec![NONE; 4 * w],
-                    Vec::new(),
-                    vec![0u64; if kernel == Kernel::Scalar { 0 } else { 2 * ww }],
-                )
-            },
-            |(sum, count, idx, planar, lanes), (b, rows)| {
-                #[cfg(target_arch = "x86_64")]
-                if kernel == Kernel::Avx2 {
-                    // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2, for three channels and fewer than
-                    // 2^31 pixels; the buffers are the sizes `stage1_band_avx2` asks for.
-                    unsafe {
-                        self.stage1_band_avx2(
-                            warps,
-                            planes,
-                            b * band,
-                            rows,
-                            (sum, count, idx, planar, lanes),
-                        )
-                    };
-                    return;
-                }
-                let (y, row) = (b, rows);
-                sum.iter_mut().for_each(|v| *v = 0);
-                count.iter_mut().for_each(|v| *v = 0);
-                if kernel != Kernel::Scalar {
-                    self.planar_rows(4 * y, 4, planar);
-                }
-                // The block's four rows innermost: at one plane their source lines are neighbours, so the
-                // second row's lookups find the first row's cache lines.
-                for (s, warp) in warps.iter().enumerate() {
-                    for (k, &z) in planes.iter().enumerate() {
-                        if kernel != Kernel::Scalar {
-                            // Per pixel over the block's four rows, then per block: one sum of four lanes per
-                            // block and plane instead of two vector reductions per eight lookups.
-                            lanes.iter_mut().for_each(|v| *v = 0);
+        let band = if kernel == Kernel::Avx2 {
+            STAGE1_BAND
+        } else {
+            1
+        };
+        per_pixel
+            .par_chunks_mut(w * d * band)
+            .enumerate()
+            .for_each_init(
+                || {
+                    (
+                        vec![0u32; w * d],
+                        vec![0u32; w * d],
+                        vec![NONE; 4 * w],
+                        Vec::new(),
+                        vec![0u64; if kernel == Kernel::Scalar { 0 } else { 2 * ww }],
+                    )
+                },
+                |(sum, count, idx, planar, lanes), (b, rows)| {
+                    #[cfg(target_arch = "x86_64")]
+                    if kernel == Kernel::Avx2 {
+                        // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2, for three channels and fewer than
+                        // 2^31 pixels; the buffers are the sizes `stage1_band_avx2` asks for.
+                        unsafe {
+                            self.stage1_band_avx2(
+                                warps,
+                                planes,
+                                b * band,
+                                rows,
+                                (sum, count, idx, planar, lanes),
+                            )
+                        };
+                        return;
+                    }
+                    let (y, row) = (b, rows);
+                    sum.iter_mut().for_each(|v| *v = 0);
+                    count.iter_mut().for_each(|v| *v = 0);
+                    if kernel != Kernel::Scalar {
+                        self.planar_rows(4 * y, 4, planar);
+                    }
+                    // The block's four rows innermost: at one plane their source lines are neighbours, so the
+                    // second row's lookups find the first row's cache lines.
+                    for (s, warp) in warps.iter().enumerate() {
+                        for (k, &z) in planes.iter().enumerate() {
+                            if kernel != Kernel::Scalar {
+                                // Per pixel over the block's four rows, then per block: one sum of four lanes per
+                                // block and plane instead of two vector reductions per eight lookups.
+                                lanes.iter_mut().for_each(|v| *v = 0);
+                                for by in 0..4 {
+                                    let reference = &planar[by * 3 * ww..(by + 1) * 3 * ww];
+                                    #[cfg(target_arch = "x86_64")]
+                                    if wide {
+                                        // SAFETY: `kernels` checked the CPU's AVX-512 F and VPOPCNTDQ, three
+                                        // channels and a width that is a multiple of 8; `nearest_row` leaves
+                                        // every index in `idx` NONE or a pixel of the source; `lanes` is 2 x ww
+                                        // long.
+                                        unsafe {
+                                            nearest_row_avx512(
+                                                warp,
+                                                4 * y + by,
+                                                z as f64,
+                                                (hh, ww),
+                                                idx,
+                                            );
+                                            stage1_row_avx512(
+                                                reference,
+                                                &self.codes[s + 1],
+                                                idx,
+                                                lanes,
+                                            )
+                                        };
+                                    }
+                                }
+                                let (lane_sum, lane_count) = lanes.split_at(ww);
+                                for x in 0..w {
+                                    sum[x * d + k] +=
+                                        lane_sum[4 * x..4 * x + 4].iter().sum::<u64>() as u32;
+                                    count[x * d + k] +=
+                                        lane_count[4 * x..4 * x + 4].iter().sum::<u64>() as u32;
+                                }
+                                continue;
+                            }
                             for by in 0..4 {
-                                let reference = &planar[by * 3 * ww..(by + 1) * 3 * ww];
-                                #[cfg(target_arch = "x86_64")]
-                                if wide {
-                                    // SAFETY: `kernels` checked the CPU's AVX-512 F and VPOPCNTDQ, three
-                                    // channels and a width that is a multiple of 8; `nearest_row` leaves
-                                    // every index in `idx` NONE or a pixel of the source; `lanes` is 2 x ww
-                                    // long.
-                                    unsafe {
-                                        nearest_row_avx512(
-                                            warp,
-                                            4 * y + by,
-                                            z as f64,
-                                            (hh, ww),
-                                            idx,
-                                        );
-                                        stage1_row_avx512(reference, &self.codes[s + 1], idx, lanes)
-                                    };
+                                let v = 4 * y + by;
+                                nearest_row(warp, v, z as f64, (hh, ww), idx);
+                                for (u, &q) in idx.iter().enumerate() {
+                                    self.prefetch(s, idx.get(u + PREFETCH_AHEAD));
+                                    if q == NONE {
+                                        continue;
+                                    }
+                                    let x = u / 4;
+                                    sum[x * d + k] += self.hamming_at(s, v * ww + u, q as usize);
+                                    count[x * d + k] += 1;
                                 }
-                            }
-                            let (lane_sum, lane_count) = lanes.split_at(ww);
-                            for x in 0..w {
-                                sum[x * d + k] +=
-                                    lane_sum[4 * x..4 * x + 4].iter().sum::<u64>() as u32;
-                                count[x * d + k] +=
-                                    lane_count[4 * x..4 * x + 4].iter().sum::<u64>() as u32;
-                            }
-                            continue;
-                        }
-                        for by in 0..4 {
-                            let v = 4 * y + by;
-                            nearest_row(warp, v, z as f64, (hh, ww), idx);
-                            for (u, &q) in idx.iter().enumerate() {
-                                self.prefetch(s, idx.get(u + PREFETCH_AHEAD));
-                                if q == NONE {
-                                    continue;
-                                }
-                                let x = u / 4;
-                                sum[x * d + k] += self.hamming_at(s, v * ww + u, q as usize);
-                                count[x * d + k] += 1;
                             }
                         }
                     }
-                }
-                for x in 0..w {
-                    let (sum, count) = (&sum[x * d..(x + 1) * d], &count[x * d..(x + 1) * d]);
-                    block_costs(&mut row[x * d..(x + 1) * d], |k| sum[k] as f32, count, bits);
-                }
-            },
-        );
+                    for x in 0..w {
+                        let (sum, count) = (&sum[x * d..(x + 1) * d], &count[x * d..(x + 1) * d]);
+                        block_costs(&mut row[x * d..(x + 1) * d], |k| sum[k] as f32, count, bits);
+                    }
+                },
+            );
         plane_major(&per_pixel, h * w, d)
     }
 
@@ -845,7 +858,10 @@ impl CensusCodes {
         let (w, d) = (ww / 4, planes.len());
         let bits = BITS * self.channels as f32;
         assert!(
-            sum.len() == w * d && count.len() == w * d && idx.len() == 4 * w && lanes.len() == 2 * ww,
+            sum.len() == w * d
+                && count.len() == w * d
+                && idx.len() == 4 * w
+                && lanes.len() == 2 * ww,
             "census: stage-1 band buffers"
         );
         let nb = rows.len() / (w * d);
@@ -2338,7 +2354,9 @@ mod tests {
                         let (mut want, mut got) = (vec![0u32; ww], vec![1u32; ww]);
                         nearest_row(warp, v.min(hh - 1), z, (hh, ww), &mut want);
                         // SAFETY: AVX2 checked above; a small image.
-                        unsafe { nearest_row_avx2(warp, (v.min(hh - 1), 0), z, (hh, ww), &mut got) };
+                        unsafe {
+                            nearest_row_avx2(warp, (v.min(hh - 1), 0), z, (hh, ww), &mut got)
+                        };
                         assert_eq!(got, want, "nearest row {v} at {z}, {hh}x{ww}");
                         // From a later column (a segment of the row).
                         for u0 in [1, ww / 2, ww - 1] {
