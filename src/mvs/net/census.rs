@@ -278,7 +278,8 @@ impl CensusCodes {
     /// bits over the pixel's 3x3 window and the sources; 0.5 where no source sees the pixel. Three projections
     /// per pixel, plane and source instead of nine (the window through the warp's local affine map). Row by
     /// row: per (source, plane) the projections of a whole row first (vectorisable), then its lookups, which
-    /// walk the source along one line instead of jumping between planes.
+    /// walk the source along one line instead of jumping between planes (the AVX2 kernel: the same per segment of
+    /// a row, in bands of rows, so that the sources' codes stay in cache from row to row).
     pub fn pixel_cost(&self, warps: &[ViewWarp], hyps: &[f32], d: usize) -> Vec<f32> {
         self.pixel_cost_with(warps, hyps, d, self.kernel())
     }
