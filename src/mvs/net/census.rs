@@ -92,12 +92,25 @@ pub fn view_codes(planes: &[&[f32]], (hh, ww): (usize, usize)) -> Vec<u64> {
         .par_chunks_mut((ww * channels).max(1))
         .enumerate()
         .for_each_init(
-            || vec![0u64; ww],
+            || vec![0u64; ww * channels],
             |scratch, (y, row)| {
                 for (ch, plane) in planes.iter().enumerate() {
-                    census_row(plane, (hh, ww), y, scratch);
-                    for (px, &code) in row.chunks_exact_mut(channels).zip(scratch.iter()) {
-                        px[ch] = code;
+                    census_row(plane, (hh, ww), y, &mut scratch[ch * ww..(ch + 1) * ww]);
+                }
+                // One interleaving pass with contiguous stores (three passes of strided ones were slower).
+                if channels == 3 {
+                    let (c0, rest) = scratch.split_at(ww);
+                    let (c1, c2) = rest.split_at(ww);
+                    for (px, ((&a, &b), &c)) in
+                        row.chunks_exact_mut(3).zip(c0.iter().zip(c1).zip(c2))
+                    {
+                        px.copy_from_slice(&[a, b, c]);
+                    }
+                } else {
+                    for (x, px) in row.chunks_exact_mut(channels).enumerate() {
+                        for (ch, code) in px.iter_mut().enumerate() {
+                            *code = scratch[ch * ww + x];
+                        }
                     }
                 }
             },
@@ -1984,17 +1997,25 @@ mod tests {
                 census_transform_per_pixel(&img, h, w),
                 "{h}x{w}"
             );
-            // A view's codes: the channels' codes side by side per pixel.
-            let planes: Vec<Vec<f32>> = (0..3).map(|c| texture(h, w, seed * 7 + c)).collect();
-            let refs: Vec<&[f32]> = planes.iter().map(|p| &p[..]).collect();
-            let per: Vec<Vec<u64>> = planes
-                .iter()
-                .map(|p| census_transform_per_pixel(p, h, w))
-                .collect();
-            let want: Vec<u64> = (0..h * w)
-                .flat_map(|i| per.iter().map(move |c| c[i]))
-                .collect();
-            assert_eq!(view_codes(&refs, (h, w)), want, "view codes, {h}x{w}");
+            // A view's codes: the channels' codes side by side per pixel (three channels, and the general case).
+            for channels in [3, 1, 2] {
+                let planes: Vec<Vec<f32>> = (0..channels)
+                    .map(|c| texture(h, w, seed * 7 + c as u64))
+                    .collect();
+                let refs: Vec<&[f32]> = planes.iter().map(|p| &p[..]).collect();
+                let per: Vec<Vec<u64>> = planes
+                    .iter()
+                    .map(|p| census_transform_per_pixel(p, h, w))
+                    .collect();
+                let want: Vec<u64> = (0..h * w)
+                    .flat_map(|i| per.iter().map(move |c| c[i]))
+                    .collect();
+                assert_eq!(
+                    view_codes(&refs, (h, w)),
+                    want,
+                    "view codes, {h}x{w}x{channels}"
+                );
+            }
         }
     }
 
