@@ -154,7 +154,7 @@ impl CensusCodes {
     }
 
     /// The nearest source pixels (or NONE) of row v's columns u0..u0 + out.len() at depth z: `nearest_row_avx2`
-    /// where `avx2` (a CPU with AVX2, fewer than 2^31 pixels), else pixel by pixel (the same pixels).
+    /// where `avx2` (a CPU with AVX2, fewer than 2^31 pixels), else `nearest_row` (the same pixels).
     #[inline]
     fn nearest_columns(
         &self,
@@ -171,9 +171,7 @@ impl CensusCodes {
             return;
         }
         let _ = avx2;
-        for (u, o) in out.iter_mut().enumerate() {
-            *o = nearest_pixel(warp, &warp.ray((u0 + u) as f64, v as f64), z, self.size);
-        }
+        nearest_row(warp, (v, u0), z, self.size, out);
     }
 
     /// Differing bits between reference pixel (u, v) and source `s` (0 = the first source) at the nearest pixel
@@ -374,9 +372,9 @@ impl CensusCodes {
                 let row = rows;
                 sc.sum.iter_mut().for_each(|v| *v = 0);
                 sc.cnt.iter_mut().for_each(|v| *v = 0);
-                // Rows y - 1 ..= y + 1 of the reference, channel-planar, for the vector lookups.
+                // Rows y - 1 ..= y + 1 of the reference, channel-planar, for the wide lookups.
                 let r0 = y.saturating_sub(1);
-                if kernel != Kernel::Scalar {
+                if wide {
                     self.planar_rows(r0, (y + 2).min(hh) - r0, &mut sc.planar);
                 }
                 for (s, warp) in warps.iter().enumerate() {
@@ -774,41 +772,34 @@ impl CensusCodes {
                     let (y, row) = (b, rows);
                     sum.iter_mut().for_each(|v| *v = 0);
                     count.iter_mut().for_each(|v| *v = 0);
-                    if kernel != Kernel::Scalar {
+                    if wide {
                         self.planar_rows(4 * y, 4, planar);
                     }
                     // The block's four rows innermost: at one plane their source lines are neighbours, so the
                     // second row's lookups find the first row's cache lines.
                     for (s, warp) in warps.iter().enumerate() {
                         for (k, &z) in planes.iter().enumerate() {
-                            if kernel != Kernel::Scalar {
+                            if wide {
                                 // Per pixel over the block's four rows, then per block: one sum of four lanes per
                                 // block and plane instead of two vector reductions per eight lookups.
                                 lanes.iter_mut().for_each(|v| *v = 0);
                                 for by in 0..4 {
                                     let reference = &planar[by * 3 * ww..(by + 1) * 3 * ww];
                                     #[cfg(target_arch = "x86_64")]
-                                    if wide {
-                                        // SAFETY: `kernels` checked the CPU's AVX-512 F and VPOPCNTDQ, three
-                                        // channels and a width that is a multiple of 8; `nearest_row` leaves
-                                        // every index in `idx` NONE or a pixel of the source; `lanes` is 2 x ww
-                                        // long.
-                                        unsafe {
-                                            nearest_row_avx512(
-                                                warp,
-                                                4 * y + by,
-                                                z as f64,
-                                                (hh, ww),
-                                                idx,
-                                            );
-                                            stage1_row_avx512(
-                                                reference,
-                                                &self.codes[s + 1],
-                                                idx,
-                                                lanes,
-                                            )
-                                        };
-                                    }
+                                    // SAFETY: `wide` means `kernels` checked the CPU's AVX-512 F and VPOPCNTDQ,
+                                    // three channels and a width that is a multiple of 8; `nearest_row` leaves
+                                    // every index in `idx` NONE or a pixel of the source; `lanes` is 2 x ww
+                                    // long.
+                                    unsafe {
+                                        nearest_row_avx512(
+                                            warp,
+                                            4 * y + by,
+                                            z as f64,
+                                            (hh, ww),
+                                            idx,
+                                        );
+                                        stage1_row_avx512(reference, &self.codes[s + 1], idx, lanes)
+                                    };
                                 }
                                 let (lane_sum, lane_count) = lanes.split_at(ww);
                                 for x in 0..w {
@@ -821,7 +812,7 @@ impl CensusCodes {
                             }
                             for by in 0..4 {
                                 let v = 4 * y + by;
-                                nearest_row(warp, v, z as f64, (hh, ww), idx);
+                                nearest_row(warp, (v, 0), z as f64, (hh, ww), idx);
                                 for (u, &q) in idx.iter().enumerate() {
                                     self.prefetch(s, idx.get(u + PREFETCH_AHEAD));
                                     if q == NONE {
@@ -1143,11 +1134,17 @@ fn nearest_pixel(warp: &ViewWarp, a: &[f64; 3], z: f64, (hh, ww): (usize, usize)
     }
 }
 
-/// `nearest_pixel` of every reference pixel (u, v), u in 0..out.len(), at depth z.
+/// `nearest_pixel` of reference pixels (u, v), u in u0..u0 + out.len(), at depth z.
 #[inline(always)]
-fn nearest_row(warp: &ViewWarp, v: usize, z: f64, size: (usize, usize), out: &mut [u32]) {
+fn nearest_row(
+    warp: &ViewWarp,
+    (v, u0): (usize, usize),
+    z: f64,
+    size: (usize, usize),
+    out: &mut [u32],
+) {
     for (u, o) in out.iter_mut().enumerate() {
-        *o = nearest_pixel(warp, &warp.ray(u as f64, v as f64), z, size);
+        *o = nearest_pixel(warp, &warp.ray((u0 + u) as f64, v as f64), z, size);
     }
 }
 
@@ -2374,7 +2371,7 @@ mod tests {
                 for warp in &warps {
                     for (v, z) in nearest_row_cases(hh) {
                         let (mut want, mut got) = (vec![0u32; ww], vec![1u32; ww]);
-                        nearest_row(warp, v.min(hh - 1), z, (hh, ww), &mut want);
+                        nearest_row(warp, (v.min(hh - 1), 0), z, (hh, ww), &mut want);
                         // SAFETY: AVX2 checked above; a small image.
                         unsafe {
                             nearest_row_avx2(warp, (v.min(hh - 1), 0), z, (hh, ww), &mut got)
@@ -2469,7 +2466,7 @@ mod tests {
                 for warp in &warps {
                     for (v, z) in nearest_row_cases(hh) {
                         let (mut want, mut got) = (vec![0u32; ww], vec![1u32; ww]);
-                        nearest_row(warp, v, z, (hh, ww), &mut want);
+                        nearest_row(warp, (v, 0), z, (hh, ww), &mut want);
                         // SAFETY: AVX-512 F checked above.
                         unsafe { nearest_row_avx512(warp, v, z, (hh, ww), &mut got) };
                         assert_eq!(got, want, "nearest row {v} at {z}, {hh}x{ww}");
