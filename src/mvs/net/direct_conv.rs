@@ -437,7 +437,12 @@ impl DirectConv<'_> {
         debug_assert!(f == 1 || (h.is_multiple_of(f) && w.is_multiple_of(f)));
         debug_assert!(!self.channels_last || self.epilogue.skip.is_none());
         let (hl, wl) = (h / f, w / f);
+        // Upsampled rows by low-resolution row ly, every channel, in slot ly % k: an output row's k input rows
+        // span at most k consecutive low-resolution rows, and a task's rows come in order, so each is expanded
+        // once per task, not once per output row and kernel row (k f times as often: at 1600x1200 the FPN's up_conv took
+        // 1.45x the time of detail1, the same 8 -> 8 conv without upsampling; 1.1x since).
         let mut expanded = vec![0f32; if f > 1 { self.c * k * w } else { 0 }];
+        let mut slot_rows = vec![usize::MAX; k];
         let mut rows: Vec<*const f32> = Vec::with_capacity(self.c * k);
         for oy in r0..r1 {
             // This output row's input rows, in (c, ky) order; zeros above or below the image.
@@ -448,12 +453,21 @@ impl DirectConv<'_> {
                     let src = if iy < 0 || iy as usize >= h {
                         &zero_row[..]
                     } else if f > 1 {
-                        let start = (ci * hl + iy as usize / f) * wl;
-                        let dst = &mut expanded[(ci * k + ky) * w..(ci * k + ky + 1) * w];
-                        for (chunk, v) in dst.chunks_exact_mut(f).zip(&self.x[start..start + wl]) {
-                            chunk.fill(*v);
+                        let ly = iy as usize / f;
+                        let slot = ly % k;
+                        if slot_rows[slot] != ly {
+                            for cj in 0..self.c {
+                                let start = (cj * hl + ly) * wl;
+                                let dst = &mut expanded[(slot * self.c + cj) * w..][..w];
+                                for (chunk, v) in
+                                    dst.chunks_exact_mut(f).zip(&self.x[start..start + wl])
+                                {
+                                    chunk.fill(*v);
+                                }
+                            }
+                            slot_rows[slot] = ly;
                         }
-                        dst
+                        &expanded[(slot * self.c + ci) * w..][..w]
                     } else {
                         let start = (ci * h + iy as usize) * w;
                         &self.x[start..start + w]
@@ -520,7 +534,9 @@ impl DirectConv<'_> {
                         }
                         if let Some(skip) = ep.skip {
                             let at = ((ob + j) * ho + oy) * wo + ox0 + v * LANES_AVX2;
-                            if ox0 + v * LANES_AVX2 < wo {
+                            if ox0 + (v + 1) * LANES_AVX2 <= wo {
+                                *a = _mm256_add_ps(*a, _mm256_loadu_ps(skip.as_ptr().add(at)));
+                            } else if ox0 + v * LANES_AVX2 < wo {
                                 *a = _mm256_add_ps(
                                     *a,
                                     _mm256_maskload_ps(skip.as_ptr().add(at), stores[v]),
@@ -550,12 +566,14 @@ impl DirectConv<'_> {
                 for (j, accj) in acc.iter().enumerate() {
                     for (v, a) in accj.iter().enumerate() {
                         let ox = ox0 + v * LANES_AVX2;
-                        if ox < wo {
-                            _mm256_maskstore_ps(
-                                y.add(((ob + j) * ho + oy) * wo + ox),
-                                stores[v],
-                                *a,
-                            );
+                        let at = y.add(((ob + j) * ho + oy) * wo + ox);
+                        // A plain store where all 8 lanes are inside the row: a masked store (VMASKMOVPS) costs
+                        // several times as much on AMD's cores (3 -> 8 channels, `msder bench conv`: 38 -> 52
+                        // GFLOP/s).
+                        if ox + LANES_AVX2 <= wo {
+                            _mm256_storeu_ps(at, *a);
+                        } else if ox < wo {
+                            _mm256_maskstore_ps(at, stores[v], *a);
                         }
                     }
                 }
