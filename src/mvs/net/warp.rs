@@ -300,51 +300,97 @@ fn variance_on(
     };
     let dst = SharedMut(out.as_mut_ptr());
     let args = (fr, fs_hwc, hyp, warps, (h, w));
-    (0..d * h).into_par_iter().for_each(|t| {
-        #[cfg(target_arch = "x86_64")]
-        if kernel == VarianceKernel::Avx512 {
-            // SAFETY: this CPU has AVX-512 F (and so AVX2).
-            return unsafe {
-                match c {
-                    8 => variance_row_avx512::<1>(args, t, dst),
-                    _ => variance_row_avx512::<2>(args, t, dst),
+    #[cfg(target_arch = "x86_64")]
+    if kernel != VarianceKernel::Scalar && matches!(c, 8 | 16) {
+        // Tasks of one row and one segment of columns, every plane at each: what a segment's planes read of the
+        // sources is nearly the same (the planes project a pixel or so apart) and stays in cache, where a whole
+        // row per plane (four sources x two tap rows x 1600 pixels x 32 bytes at 1600x1200: the whole L2 cache)
+        // did not. That holds for stage 2's few planes around one depth; stage 1's planes span the depth range and
+        // share no taps, and there tasks of one row and plane were faster (1.3x the time with segments at
+        // 1600x1200), so a cost of many planes keeps them. The last segment takes the row's last w % 8 pixels
+        // through `variance_row`.
+        let groups = w / 8;
+        let (per_segment, plane_tasks) = if d <= VARIANCE_SEGMENT_PLANES {
+            (VARIANCE_SEGMENT / 8, 1)
+        } else {
+            (groups.max(1), d)
+        };
+        let planes = if plane_tasks == 1 { d } else { 1 };
+        let segments = groups.div_ceil(per_segment).max(1);
+        let wide = kernel == VarianceKernel::Avx512;
+        (0..h * segments * plane_tasks)
+            .into_par_iter()
+            .for_each(|t| {
+                // Task t: row y, a segment, and its planes plane0.. (all d, or one).
+                let (row_task, segment) = (t / segments, t % segments);
+                let (y, plane0) = (row_task / plane_tasks, row_task % plane_tasks * planes);
+                let gs = segment * per_segment..((segment + 1) * per_segment).min(groups);
+                for plane in plane0..plane0 + planes {
+                    // SAFETY: this CPU has AVX2, and AVX-512 F where `wide` (`variance_kernels`); the task alone
+                    // writes these columns of row y of its planes.
+                    unsafe {
+                        match (wide, c) {
+                            (true, 8) => {
+                                variance_row_avx512::<1>(args, (y, plane), gs.clone(), dst)
+                            }
+                            (true, _) => {
+                                variance_row_avx512::<2>(args, (y, plane), gs.clone(), dst)
+                            }
+                            (false, 8) => variance_row_avx2::<1>(args, (y, plane), gs.clone(), dst),
+                            (false, _) => variance_row_avx2::<2>(args, (y, plane), gs.clone(), dst),
+                        }
+                    }
+                    if segment + 1 == segments {
+                        variance_row_any(c, args, y * d + plane, dst, groups * 8);
+                    }
                 }
-            };
-        }
+            });
+        return out;
+    }
+    (0..d * h).into_par_iter().for_each(|t| {
         #[cfg(target_arch = "x86_64")]
         if kernel != VarianceKernel::Scalar {
             // SAFETY: this CPU has AVX2 (`variance_kernels`).
-            return unsafe {
-                match c {
-                    8 => variance_row_avx2::<1>(args, t, dst),
-                    16 => variance_row_avx2::<2>(args, t, dst),
-                    _ => variance_row_any_avx2(c, args, t, dst),
-                }
-            };
+            return unsafe { variance_row_any_avx2(c, args, t, dst) };
         }
         variance_row_any(c, args, t, dst, 0)
     });
     out
 }
 
+/// Columns per task of the vector variance kernels (a multiple of 8), for costs of at most
+/// `VARIANCE_SEGMENT_PLANES` planes.
+const VARIANCE_SEGMENT: usize = 128;
+const VARIANCE_SEGMENT_PLANES: usize = 16;
+
 /// `variance_row` for 8 x `V` channels, eight pixels at a time: their projections into each source in 8-lane
 /// f64 vectors (the same operations as `ViewWarp::ray` / `project`, and as `bilinear_taps` for the taps and their
 /// weights), then per pixel its channels in 8-lane f32 vectors (a tap's channels are one load), with the
 /// reference read and the cost written through 8 x 8 transposes. Every value is computed by the same operations
-/// in the same order as `variance_row`, so the cost is the same bits (tested); the row's last `w % 8` pixels go
+/// in the same order as `variance_row`, so the cost is the same bits (tested); `variance_on` sends the row's last `w % 8` pixels
 /// through `variance_row`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2")]
-unsafe fn variance_row_avx512<const V: usize>(args: VarianceArgs, t: usize, dst: SharedMut) {
-    variance_row_groups::<V, true>(args, t, dst)
+unsafe fn variance_row_avx512<const V: usize>(
+    args: VarianceArgs,
+    at: (usize, usize),
+    gs: std::ops::Range<usize>,
+    dst: SharedMut,
+) {
+    variance_row_groups::<V, true>(args, at, gs, dst)
 }
 
 /// `variance_row_avx512` on a CPU without AVX-512: the projections in two 4-lane f64 halves, the same operations
 /// (so the same bits, tested), the rest the same code.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn variance_row_avx2<const V: usize>(args: VarianceArgs, t: usize, dst: SharedMut) {
-    variance_row_groups::<V, false>(args, t, dst)
+unsafe fn variance_row_avx2<const V: usize>(
+    args: VarianceArgs,
+    at: (usize, usize),
+    gs: std::ops::Range<usize>,
+    dst: SharedMut,
+) {
+    variance_row_groups::<V, false>(args, at, gs, dst)
 }
 
 /// The body of `variance_row_avx512` (`AVX512`) and `variance_row_avx2`, inlined into each. No closures: a closure
@@ -353,7 +399,8 @@ unsafe fn variance_row_avx2<const V: usize>(args: VarianceArgs, t: usize, dst: S
 #[inline(always)]
 unsafe fn variance_row_groups<const V: usize, const AVX512: bool>(
     args: VarianceArgs,
-    t: usize,
+    (y, plane): (usize, usize),
+    gs: std::ops::Range<usize>,
     dst: SharedMut,
 ) {
     use std::arch::x86_64::*;
@@ -361,12 +408,9 @@ unsafe fn variance_row_groups<const V: usize, const AVX512: bool>(
     let c = 8 * V;
     let hw = h * w;
     let n = _mm256_set1_ps((warps.len() + 1) as f32);
-    let d = hyp.len() / hw;
-    let (y, plane) = (t / d, t % d);
-    let groups = w / 8;
     let (one, zero) = (_mm256_set1_ps(1.0), _mm256_setzero_ps());
     let (wi, hi) = (_mm256_set1_epi32(w as i32), _mm256_set1_epi32(h as i32));
-    for g in 0..groups {
+    for g in gs {
         let x0 = g * 8;
         let p0 = y * w + x0;
         // Per pixel and channel block: the running sum and sum of squares, from the reference's features.
@@ -455,7 +499,6 @@ unsafe fn variance_row_groups<const V: usize, const AVX512: bool>(
             }
         }
     }
-    variance_row_any(c, args, t, dst, groups * 8);
 }
 
 /// Eight pixels' bilinear sampling positions in one source: the lanes that project in front of its camera (a bit
@@ -1059,7 +1102,7 @@ mod tests {
         let back =
             nalgebra::Rotation3::from_euler_angles(0.0, std::f64::consts::PI, 0.0).into_inner();
         let k = cams[0].k;
-        // 8 and 16 channels over several 8-pixel groups and a tail (the AVX-512 kernel).
+        // 8 and 16 channels over several 8-pixel groups and a tail (the vector kernels).
         for (c, h, w, d) in [
             (3, 6, 7, 4),
             (16, 9, 13, 3),
@@ -1067,6 +1110,11 @@ mod tests {
             (8, 11, 1, 5),
             (8, 10, 37, 3),
             (16, 5, 24, 2),
+            // Rows of several column segments, the last one partial, and a tail.
+            (8, 3, 2 * VARIANCE_SEGMENT + 21, 2),
+            (16, 2, VARIANCE_SEGMENT + 9, 3),
+            // More planes than segments are made for: a task per row and plane.
+            (8, 2, VARIANCE_SEGMENT + 3, VARIANCE_SEGMENT_PLANES + 1),
         ] {
             cams.truncate(3);
             let resized: Vec<Camera> = cams
