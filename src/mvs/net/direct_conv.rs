@@ -439,8 +439,8 @@ impl DirectConv<'_> {
         let (hl, wl) = (h / f, w / f);
         // Upsampled rows by low-resolution row ly, every channel, in slot ly % k: an output row's k input rows
         // span at most k consecutive low-resolution rows, and a task's rows come in order, so each is expanded
-        // once per task, not once per output row and kernel row (k f times as often: at 1600x1200 the FPN's up_conv took
-        // 1.45x the time of detail1, the same 8 -> 8 conv without upsampling; 1.1x since).
+        // once per task, not once per output row and kernel row (k f times as often: at 1600x1200 the FPN's
+        // up_conv took 1.45x the time of detail1, the same 8 -> 8 conv without upsampling; 1.1x since).
         let mut expanded = vec![0f32; if f > 1 { self.c * k * w } else { 0 }];
         let mut slot_rows = vec![usize::MAX; k];
         let mut rows: Vec<*const f32> = Vec::with_capacity(self.c * k);

@@ -367,8 +367,8 @@ const VARIANCE_SEGMENT_PLANES: usize = 16;
 /// f64 vectors (the same operations as `ViewWarp::ray` / `project`, and as `bilinear_taps` for the taps and their
 /// weights), then per pixel its channels in 8-lane f32 vectors (a tap's channels are one load), with the
 /// reference read and the cost written through 8 x 8 transposes. Every value is computed by the same operations
-/// in the same order as `variance_row`, so the cost is the same bits (tested); `variance_on` sends the row's last `w % 8` pixels
-/// through `variance_row`.
+/// in the same order as `variance_row`, so the cost is the same bits (tested); `variance_on` sends the row's last
+/// `w % 8` pixels through `variance_row`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2")]
 unsafe fn variance_row_avx512<const V: usize>(
