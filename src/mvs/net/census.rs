@@ -531,7 +531,7 @@ impl CensusCodes {
 
     /// One (source, plane) of row y's columns `cols` of `pixel_cost`, four pixels at a time (AVX2): the local
     /// affine maps (`local_affine_row_avx2`) and per window tap the four pixels' source pixels (the
-    /// `Affine4::tap`, from registers), then the source's three channel codes read, XORed with
+    /// `TapTerms4::tap`, from registers), then the source's three channel codes read, XORed with
     /// the reference's (`sc.planar`: rows r0.., channel-planar), counted (`differing_bits4`), summed over the taps
     /// per pixel, and added to the pixel's entry at plane k. The last `cols.len() % 4` pixels take the scalar taps
     /// and lookups. Integer sums: the same numbers as the scalar loop.
@@ -565,9 +565,9 @@ impl CensusCodes {
             if !valid.iter().any(|&v| v) {
                 continue;
             }
-            let lane = |i: usize| if valid[i] { -1i64 } else { 0 };
-            let ok = _mm256_set_epi64x(lane(3), lane(2), lane(1), lane(0));
-            let maps = Affine4::load(a, j);
+            let lane = |i: usize| if valid[i] { -1i32 } else { 0 };
+            let ok = _mm_set_epi32(lane(3), lane(2), lane(1), lane(0));
+            let terms = Affine4::load(a, j).terms();
             let (mut sum, mut cnt) = (_mm256_setzero_si256(), _mm256_setzero_si256());
             for dy in -1i64..=1 {
                 let wy = y as i64 + dy;
@@ -579,16 +579,12 @@ impl CensusCodes {
                     // Lanes x = j..j + 4 whose window pixel x + dx is inside the reference.
                     let mut inside = ok;
                     if dx < 0 && j == 0 {
-                        inside = _mm256_and_si256(inside, _mm256_set_epi64x(-1, -1, -1, 0));
+                        inside = _mm_and_si128(inside, _mm_set_epi32(-1, -1, -1, 0));
                     }
                     if dx > 0 && j + 4 == ww {
-                        inside = _mm256_and_si256(inside, _mm256_set_epi64x(0, -1, -1, -1));
+                        inside = _mm_and_si128(inside, _mm_set_epi32(0, -1, -1, -1));
                     }
-                    let q = _mm256_cvtepu32_epi64(maps.tap(
-                        (dx, dy),
-                        _mm256_castsi256_pd(inside),
-                        (hh, ww),
-                    ));
+                    let q = _mm256_cvtepu32_epi64(terms.tap((dx, dy), inside, (hh, ww)));
                     let seen =
                         _mm256_xor_si256(_mm256_cmpeq_epi64(q, none), _mm256_set1_epi64x(-1));
                     if _mm256_testz_si256(seen, seen) == 1 {
@@ -1536,8 +1532,11 @@ unsafe fn round_half_away4(x: std::arch::x86_64::__m256d) -> std::arch::x86_64::
     _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(_mm256_add_pd(x, half))
 }
 
-/// `pixel_index` in four lanes (AVX2; `ok` a lane mask of all-ones or zero lanes). The conversion goes through
-/// i32 (the flat index minus 2^31, exact in f64), so the image must have fewer than 2^31 pixels.
+/// `pixel_index` in four lanes (AVX2; `ok` a lane mask of all-ones or zero lanes): `pixel_index4_lanes` with
+/// `ok` as 32-bit lanes.
+///
+/// # Safety
+/// The CPU must have AVX2, and the image must have fewer than 2^31 pixels.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
@@ -1545,28 +1544,42 @@ unsafe fn pixel_index4(
     su: std::arch::x86_64::__m256d,
     sv: std::arch::x86_64::__m256d,
     ok: std::arch::x86_64::__m256d,
+    size: (usize, usize),
+) -> std::arch::x86_64::__m128i {
+    use std::arch::x86_64::*;
+    let low = _mm256_setr_epi32(0, 2, 4, 6, 0, 2, 4, 6);
+    let ok32 = _mm256_castsi256_si128(_mm256_permutevar8x32_epi32(_mm256_castpd_si256(ok), low));
+    pixel_index4_lanes(su, sv, ok32, size)
+}
+
+/// `pixel_index` in four lanes (AVX2) of rounded coordinates, `ok` a mask of all-ones or zero 32-bit lanes.
+/// The bounds are checked on the truncated integers: a coordinate in 0..n converts exactly, and one below 0
+/// (-0 aside, which `pixel_index` takes as 0 too), at or beyond n, beyond the i32 range or NaN converts to a
+/// value that is n or more as an unsigned integer (i32::MIN for the last two), so one unsigned comparison per
+/// coordinate gives `pixel_index`'s pixels. The flat index is an exact i32 product and sum below 2^31.
+///
+/// # Safety
+/// The CPU must have AVX2, and the image must have fewer than 2^31 pixels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn pixel_index4_lanes(
+    su: std::arch::x86_64::__m256d,
+    sv: std::arch::x86_64::__m256d,
+    ok: std::arch::x86_64::__m128i,
     (hh, ww): (usize, usize),
 ) -> std::arch::x86_64::__m128i {
     use std::arch::x86_64::*;
-    let (zero, wf, hf) = (
-        _mm256_setzero_pd(),
-        _mm256_set1_pd(ww as f64),
-        _mm256_set1_pd(hh as f64),
-    );
-    let inside = _mm256_and_pd(
-        _mm256_and_pd(
-            _mm256_and_pd(ok, _mm256_cmp_pd::<_CMP_GE_OQ>(su, zero)),
-            _mm256_cmp_pd::<_CMP_LT_OQ>(su, wf),
-        ),
-        _mm256_and_pd(
-            _mm256_cmp_pd::<_CMP_GE_OQ>(sv, zero),
-            _mm256_cmp_pd::<_CMP_LT_OQ>(sv, hf),
-        ),
-    );
-    let flat = _mm256_add_pd(_mm256_mul_pd(sv, wf), su);
-    let chosen = _mm256_blendv_pd(_mm256_set1_pd(NONE as f64), flat, inside);
-    let shifted = _mm256_cvttpd_epi32(_mm256_sub_pd(chosen, _mm256_set1_pd(2147483648.0)));
-    _mm_xor_si128(shifted, _mm_set1_epi32(i32::MIN))
+    let (iu, iv) = (_mm256_cvttpd_epi32(su), _mm256_cvttpd_epi32(sv));
+    // Unsigned i < n as a signed comparison with both sides' sign bits flipped.
+    let flip = _mm_set1_epi32(i32::MIN);
+    let below = |i: __m128i, n: usize| {
+        _mm_cmpgt_epi32(_mm_set1_epi32(n as i32 ^ i32::MIN), _mm_xor_si128(i, flip))
+    };
+    let inside = _mm_and_si128(ok, _mm_and_si128(below(iu, ww), below(iv, hh)));
+    let flat = _mm_add_epi32(_mm_mullo_epi32(iv, _mm_set1_epi32(ww as i32)), iu);
+    // NONE (all ones) outside.
+    _mm_or_si128(flat, _mm_cmpeq_epi32(inside, _mm_setzero_si128()))
 }
 
 /// `local_affine_row` of the columns `cols`, four pixels at a time (AVX2): the same operations in the same order;
@@ -1671,33 +1684,59 @@ impl Affine4 {
         }
     }
 
-    /// `window_tap` of the four pixels at tap (dx, dy) in the lanes of `ok` (all-ones or zero lanes): the same
-    /// arithmetic in the same order, so the same source pixels (NONE outside `ok` and outside the source).
+    /// The parts of `window_tap`'s arithmetic that depend on dx or on dy alone, for all nine taps: c + dx gx
+    /// per dx and dy gy per dy, each coordinate (the same operations, so each tap is one addition away).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn terms(self) -> TapTerms4 {
+        use std::arch::x86_64::*;
+        let f = |d: i64| _mm256_set1_pd(d as f64);
+        let along_x =
+            |c: __m256d, gx: __m256d| [-1, 0, 1].map(|d| _mm256_add_pd(c, _mm256_mul_pd(f(d), gx)));
+        let along_y = |gy: __m256d| [-1, 0, 1].map(|d| _mm256_mul_pd(f(d), gy));
+        TapTerms4 {
+            xu: along_x(self.cu, self.gxu),
+            xv: along_x(self.cv, self.gxv),
+            yu: along_y(self.gyu),
+            yv: along_y(self.gyv),
+        }
+    }
+}
+
+/// `Affine4::terms`: per dx in -1..=1 (index dx + 1) c + dx gx, per dy dy gy, for u and v.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct TapTerms4 {
+    xu: [std::arch::x86_64::__m256d; 3],
+    xv: [std::arch::x86_64::__m256d; 3],
+    yu: [std::arch::x86_64::__m256d; 3],
+    yv: [std::arch::x86_64::__m256d; 3],
+}
+
+#[cfg(target_arch = "x86_64")]
+impl TapTerms4 {
+    /// `window_tap` of the four pixels at tap (dx, dy) in the 32-bit lanes of `ok` (all-ones or zero): the
+    /// same arithmetic in the same order, (c + dx gx) + dy gy rounded half away from zero, so the same source
+    /// pixels (NONE outside `ok` and outside the source).
     ///
     /// # Safety
     /// The CPU must have AVX2, and the image must have fewer than 2^31 pixels.
     #[target_feature(enable = "avx2")]
     #[inline]
     unsafe fn tap(
-        self,
+        &self,
         (dx, dy): (i64, i64),
-        ok: std::arch::x86_64::__m256d,
+        ok: std::arch::x86_64::__m128i,
         size: (usize, usize),
     ) -> std::arch::x86_64::__m128i {
         use std::arch::x86_64::*;
-        let (fx, fy) = (_mm256_set1_pd(dx as f64), _mm256_set1_pd(dy as f64));
-        let coord = |c: __m256d, gx: __m256d, gy: __m256d| {
-            round_half_away4(_mm256_add_pd(
-                _mm256_add_pd(c, _mm256_mul_pd(fx, gx)),
-                _mm256_mul_pd(fy, gy),
-            ))
-        };
-        pixel_index4(
-            coord(self.cu, self.gxu, self.gyu),
-            coord(self.cv, self.gxv, self.gyv),
-            ok,
-            size,
-        )
+        let (ix, iy) = ((dx + 1) as usize, (dy + 1) as usize);
+        let su = round_half_away4(_mm256_add_pd(self.xu[ix], self.yu[iy]));
+        let sv = round_half_away4(_mm256_add_pd(self.xv[ix], self.yv[iy]));
+        pixel_index4_lanes(su, sv, ok, size)
     }
 }
 
@@ -2297,6 +2336,77 @@ mod tests {
         ]
     }
 
+    /// The integer bounds of `pixel_index4_lanes` are the scalar tests' (`window_tap`, `nearest_pixel`) at every
+    /// kind of rounded coordinate: inside, -0, just outside either end, beyond the i32 and u32 ranges, infinite,
+    /// NaN, with the lane switched on and off.
+    #[test]
+    fn integer_pixel_bounds_are_the_scalar_ones() {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::*;
+            if !std::arch::is_x86_feature_detected!("avx2") {
+                eprintln!("skipped: no AVX2 on this CPU");
+                return;
+            }
+            let (hh, ww) = (7usize, 13usize);
+            let mut coords: Vec<f64> = rounding_cases().iter().map(|x| x.round()).collect();
+            coords.extend([
+                -1.0,
+                1.0,
+                6.0,
+                7.0,
+                12.0,
+                13.0,
+                14.0,
+                2147483647.0,
+                2147483648.0,
+                4294967295.0,
+                4294967296.0,
+                4294967309.0,
+                -2147483648.0,
+                -2147483649.0,
+                -4294967296.0,
+            ]);
+            let scalar = |su: f64, sv: f64, ok: bool| {
+                if ok && su >= 0.0 && su < ww as f64 && sv >= 0.0 && sv < hh as f64 {
+                    sv as u32 * ww as u32 + su as u32
+                } else {
+                    NONE
+                }
+            };
+            for (i, &sv) in coords.iter().enumerate() {
+                for us in coords.chunks(4) {
+                    let mut su = [0.0f64; 4];
+                    su[..us.len()].copy_from_slice(us);
+                    let ok = [i % 3 != 0, true, i % 2 == 0, true];
+                    let mut got = [0u32; 4];
+                    // SAFETY: AVX2 checked above; four lanes in and out.
+                    unsafe {
+                        let lane = |b: bool| if b { -1i32 } else { 0 };
+                        let mask =
+                            _mm_set_epi32(lane(ok[3]), lane(ok[2]), lane(ok[1]), lane(ok[0]));
+                        let idx = pixel_index4_lanes(
+                            _mm256_loadu_pd(su.as_ptr()),
+                            _mm256_set1_pd(sv),
+                            mask,
+                            (hh, ww),
+                        );
+                        _mm_storeu_si128(got.as_mut_ptr() as *mut __m128i, idx);
+                    }
+                    for l in 0..4 {
+                        assert_eq!(
+                            got[l],
+                            scalar(su[l], sv, ok[l]),
+                            "({:e}, {sv:e}), lane on: {}",
+                            su[l],
+                            ok[l]
+                        );
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn avx2_projections_are_the_scalar_ones() {
         #[cfg(target_arch = "x86_64")]
@@ -2410,15 +2520,14 @@ mod tests {
                                 let mut taps = vec![0u32; ww];
                                 window_tap_row(&want, (dx, dy), (hh, ww), &mut taps);
                                 for j in (0..ww / 4 * 4).step_by(4) {
-                                    let lane = |i: usize| if got.valid[j + i] { -1i64 } else { 0 };
+                                    let lane = |i: usize| if got.valid[j + i] { -1i32 } else { 0 };
                                     let mut lanes = [0u32; 4];
                                     // SAFETY: AVX2 checked above; j + 4 <= the row's length.
                                     unsafe {
-                                        let ok =
-                                            _mm256_set_epi64x(lane(3), lane(2), lane(1), lane(0));
-                                        let idx = Affine4::load(&got, j).tap(
+                                        let ok = _mm_set_epi32(lane(3), lane(2), lane(1), lane(0));
+                                        let idx = Affine4::load(&got, j).terms().tap(
                                             (dx, dy),
-                                            _mm256_castsi256_pd(ok),
+                                            ok,
                                             (hh, ww),
                                         );
                                         _mm_storeu_si128(lanes.as_mut_ptr() as *mut __m128i, idx)

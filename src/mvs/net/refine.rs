@@ -51,7 +51,7 @@ fn residual_energy(
     x: usize,
     y: usize,
     used: &[bool],
-    f_ref: &[f32],
+    (f_ref, f_ref8): (&[f32], Option<&[f32]>),
     f_src: &[&[f32]],
     warps: &[ViewWarp],
     c: usize,
@@ -72,12 +72,104 @@ fn residual_energy(
         let taps = bilinear_taps(u, v, h, w);
         let mut buf = [0f32; MAX_PIXEL_CHANNELS];
         let samples = sample_pixel(f_src[k], c, &taps, &mut buf);
+        #[cfg(target_arch = "x86_64")]
+        if let Some(f8) = f_ref8 {
+            // SAFETY: `f_ref8` is only given with AVX2 present and eight channels (`channels8`).
+            unsafe { squared_residuals8(samples, &f8[p * 8..p * 8 + 8], &mut e) };
+            continue;
+        }
+        let _ = f_ref8;
         for (ch, &s) in samples.iter().enumerate() {
             let r = s - f_ref[ch * hw + p];
             e += (r as f64) * (r as f64);
         }
     }
     Some(e)
+}
+
+/// The reference features channels-last, where the eight-channel AVX2 sums below apply (AVX2 present, C = 8).
+fn channels8(f_ref: &[f32], c: usize, hw: usize) -> Option<Vec<f32>> {
+    #[cfg(target_arch = "x86_64")]
+    if c == 8 && std::arch::is_x86_feature_detected!("avx2") {
+        return Some(super::warp::channels_last(f_ref, 1, c, hw));
+    }
+    let _ = (f_ref, c, hw);
+    None
+}
+
+/// `e += r * r` over the eight channels in channel order, r = sample - reference (f32, widened to f64): the
+/// differences, widening and squares eight (four) lanes at a time, the sum in the scalar loop's order, so the
+/// same bits.
+///
+/// # Safety
+/// The CPU must have AVX2; both slices hold eight values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn squared_residuals8(samples: &[f32], reference: &[f32], e: &mut f64) {
+    use std::arch::x86_64::*;
+    assert!(samples.len() >= 8 && reference.len() >= 8);
+    let r = _mm256_sub_ps(
+        _mm256_loadu_ps(samples.as_ptr()),
+        _mm256_loadu_ps(reference.as_ptr()),
+    );
+    let mut rr = [0f64; 8];
+    for (half, r) in [_mm256_castps256_ps128(r), _mm256_extractf128_ps::<1>(r)]
+        .into_iter()
+        .enumerate()
+    {
+        let r = _mm256_cvtps_pd(r);
+        _mm256_storeu_pd(rr[4 * half..].as_mut_ptr(), _mm256_mul_pd(r, r));
+    }
+    for v in rr {
+        *e += v;
+    }
+}
+
+/// The channel loop of `gauss_newton_step_channels_last` for eight channels: per channel r = s0 - reference,
+/// gu = 0.5 (s_u+ - s_u-), gv = 0.5 (s_v+ - s_v-) (f32 differences widened to f64), j = gu du + gv dv, then
+/// a += j r, b += j j, e += r r in channel order. The same operations as the scalar loop lane by lane (no fused
+/// multiply-adds), the three sums in its order, so the same bits.
+///
+/// # Safety
+/// The CPU must have AVX2; every slice holds eight values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn step_sums8(
+    [s0, s_up, s_um, s_vp, s_vm]: [&[f32]; 5],
+    reference: &[f32],
+    (du, dv): (f64, f64),
+    sums: &mut [f64; 3],
+) {
+    use std::arch::x86_64::*;
+    for x in [s0, s_up, s_um, s_vp, s_vm, reference] {
+        assert!(x.len() >= 8);
+    }
+    let ld = |x: &[f32]| _mm256_loadu_ps(x.as_ptr());
+    let r = _mm256_sub_ps(ld(s0), ld(reference));
+    let gu = _mm256_sub_ps(ld(s_up), ld(s_um));
+    let gv = _mm256_sub_ps(ld(s_vp), ld(s_vm));
+    let (half, du, dv) = (_mm256_set1_pd(0.5), _mm256_set1_pd(du), _mm256_set1_pd(dv));
+    let (mut jr, mut jj, mut rr) = ([0f64; 8], [0f64; 8], [0f64; 8]);
+    let halves = |v: __m256| [_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v)];
+    for (i, ((r, gu), gv)) in halves(r)
+        .into_iter()
+        .zip(halves(gu))
+        .zip(halves(gv))
+        .enumerate()
+    {
+        let r = _mm256_cvtps_pd(r);
+        let gu = _mm256_mul_pd(half, _mm256_cvtps_pd(gu));
+        let gv = _mm256_mul_pd(half, _mm256_cvtps_pd(gv));
+        let j = _mm256_add_pd(_mm256_mul_pd(gu, du), _mm256_mul_pd(gv, dv));
+        _mm256_storeu_pd(jr[4 * i..].as_mut_ptr(), _mm256_mul_pd(j, r));
+        _mm256_storeu_pd(jj[4 * i..].as_mut_ptr(), _mm256_mul_pd(j, j));
+        _mm256_storeu_pd(rr[4 * i..].as_mut_ptr(), _mm256_mul_pd(r, r));
+    }
+    for ch in 0..8 {
+        sums[0] += jr[ch];
+        sums[1] += jj[ch];
+        sums[2] += rr[ch];
+    }
 }
 
 /// The most channels `sample_pixel` takes (the variance kernels' limit too).
@@ -142,6 +234,27 @@ pub fn gauss_newton_step_channels_last(
     (c, h, w): (usize, usize, usize),
     params: GnParams,
 ) -> (Vec<f32>, GnStats) {
+    let f_ref8 = channels8(f_ref, c, h * w);
+    gauss_newton_step_with(
+        depth,
+        (f_ref, f_ref8.as_deref()),
+        f_src,
+        warps,
+        (c, h, w),
+        params,
+    )
+}
+
+/// `gauss_newton_step_channels_last`, with the eight-channel AVX2 sums where `f_ref8` (the reference features
+/// channels-last, from `channels8`) is given, the scalar loops where not.
+fn gauss_newton_step_with(
+    depth: &[f32],
+    (f_ref, f_ref8): (&[f32], Option<&[f32]>),
+    f_src: &[&[f32]],
+    warps: &[ViewWarp],
+    (c, h, w): (usize, usize, usize),
+    params: GnParams,
+) -> (Vec<f32>, GnStats) {
     let hw = h * w;
     assert!(
         f_src.len() == warps.len() && f_src.iter().all(|f| f.len() == hw * c),
@@ -192,6 +305,21 @@ pub fn gauss_newton_step_channels_last(
                         sample_pixel(source, c, &tvp, b_vp),
                         sample_pixel(source, c, &tvm, b_vm),
                     );
+                    #[cfg(target_arch = "x86_64")]
+                    if let Some(f8) = f_ref8 {
+                        let mut sums = [a_sum, b_sum, e0];
+                        // SAFETY: `f_ref8` is only made with AVX2 present and eight channels (`channels8`).
+                        unsafe {
+                            step_sums8(
+                                [s0, s_up, s_um, s_vp, s_vm],
+                                &f8[p * 8..p * 8 + 8],
+                                (du, dv),
+                                &mut sums,
+                            )
+                        };
+                        [a_sum, b_sum, e0] = sums;
+                        continue;
+                    }
                     for ch in 0..c {
                         let r = (s0[ch] - f_ref[ch * hw + p]) as f64;
                         let gu = 0.5 * (s_up[ch] - s_um[ch]) as f64;
@@ -212,7 +340,9 @@ pub fn gauss_newton_step_channels_last(
                 if d1 <= 0.0 {
                     continue;
                 }
-                if let Some(e1) = residual_energy(d1, x, y, &used, f_ref, f_src, warps, c, h, w) {
+                let energy =
+                    residual_energy(d1, x, y, &used, (f_ref, f_ref8), f_src, warps, c, h, w);
+                if let Some(e1) = energy {
                     if e1 < e0 {
                         out[x] = d1 as f32;
                         acc += 1;
@@ -346,7 +476,7 @@ pub fn gauss_newton_step_tensor(
                 x,
                 y,
                 &used,
-                &f_ref_host,
+                (&f_ref_host, None),
                 &f_src_host,
                 warps,
                 c,
@@ -367,6 +497,78 @@ mod tests {
     use super::*;
     use crate::sampling::sample;
     use rand::{Rng, SeedableRng};
+
+    /// The eight-channel AVX2 sums give the scalar loops' depths bit for bit, over sources that see, shift, and
+    /// see nothing (behind the camera), with signed zeros and exact differences among the features.
+    #[test]
+    fn eight_channel_sums_are_the_scalar_ones() {
+        let (c, h, w) = (8, 13, 21);
+        let hw = h * w;
+        let Some(_) = channels8(&vec![0f32; c * hw], c, hw) else {
+            eprintln!("skipped: no AVX2 on this CPU");
+            return;
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut feature = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| match i % 13 {
+                    0 => -0.0,
+                    1 => 0.0,
+                    2 => 0.5,
+                    _ => rng.random_range(-2.0..2.0),
+                })
+                .collect()
+        };
+        let f_ref = feature(c * hw);
+        let planar: Vec<f32> = feature(3 * c * hw);
+        let hwc = super::super::warp::channels_last(&planar, 3, c, hw);
+        let f_src: Vec<&[f32]> = hwc.chunks(hw * c).collect();
+        let cams = [0.1, -0.2, 0.05].map(|tx| crate::camera::Camera {
+            k: nalgebra::Matrix3::new(20.0, 0.0, 10.0, 0.0, 20.0, 6.0, 0.0, 0.0, 1.0),
+            r: nalgebra::Matrix3::identity(),
+            t: nalgebra::Vector3::new(tx, 0.0, 0.0),
+            width: w as u32,
+            height: h as u32,
+        });
+        let reference = crate::camera::Camera {
+            t: nalgebra::Vector3::zeros(),
+            ..cams[0].clone()
+        };
+        let mut warps: Vec<ViewWarp> = cams.iter().map(|s| ViewWarp::new(&reference, s)).collect();
+        // The third source looks away: every pixel projects behind it.
+        warps[2].b = [0.0, 0.0, -1e3];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        let depth: Vec<f32> = (0..hw)
+            .map(|i| {
+                if i % 17 == 0 {
+                    0.0
+                } else {
+                    rng.random_range(1.0..4.0)
+                }
+            })
+            .collect();
+        let params = GnParams {
+            eps: 1e-6,
+            max_step: 0.5,
+            max_step_per_depth_sq: None,
+        };
+        let f8 = channels8(&f_ref, c, hw);
+        let (fast, fs) = gauss_newton_step_with(
+            &depth,
+            (&f_ref, f8.as_deref()),
+            &f_src,
+            &warps,
+            (c, h, w),
+            params,
+        );
+        let (slow, ss) =
+            gauss_newton_step_with(&depth, (&f_ref, None), &f_src, &warps, (c, h, w), params);
+        assert!(ss.accepted > 10 && ss.accepted < ss.considered, "{ss:?}");
+        assert_eq!((fs.accepted, fs.considered), (ss.accepted, ss.considered));
+        for (i, (a, b)) in fast.iter().zip(&slow).enumerate() {
+            assert_eq!(a.to_bits(), b.to_bits(), "pixel {i}");
+        }
+    }
 
     /// The channels-last sample is the planar one bit for bit (the refinement read (C, H, W) planes before), at
     /// random points inside, across the borders and outside, at an odd size.
