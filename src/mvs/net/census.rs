@@ -867,6 +867,7 @@ impl CensusCodes {
         );
         let nb = rows.len() / (w * d);
         self.planar_rows(4 * y0, 4 * nb, planar);
+        let mut rays = vec![0f64; 4 * 3 * STAGE1_SEGMENT];
         for x0 in (0..4 * w).step_by(STAGE1_SEGMENT) {
             let cols = x0..(x0 + STAGE1_SEGMENT).min(4 * w);
             let blocks = cols.start / 4..cols.end / 4;
@@ -875,6 +876,16 @@ impl CensusCodes {
                 sum[blocks.start * d..blocks.end * d].fill(0);
                 count[blocks.start * d..blocks.end * d].fill(0);
                 for (s, warp) in warps.iter().enumerate() {
+                    // The block rows' rays, shared by the planes.
+                    let n = cols.len();
+                    for by in 0..4 {
+                        row_rays_avx2(
+                            warp,
+                            (4 * y + by, x0),
+                            n,
+                            &mut rays[by * 3 * n..(by + 1) * 3 * n],
+                        );
+                    }
                     for (k, &z) in planes.iter().enumerate() {
                         // Per pixel over the block's four rows, then per block: one sum of four lanes per
                         // block and plane instead of two vector reductions per four lookups.
@@ -883,10 +894,11 @@ impl CensusCodes {
                         for by in 0..4 {
                             let reference =
                                 &planar[(4 * b + by) * 3 * ww..(4 * b + by + 1) * 3 * ww];
-                            let idx = &mut idx[..cols.len()];
+                            let idx = &mut idx[..n];
                             // `idx` is a multiple of 4 long (whole blocks) and ends inside the row;
-                            // `nearest_row_avx2` leaves every index NONE or a pixel of the source.
-                            nearest_row_avx2(warp, (4 * y + by, x0), z as f64, (hh, ww), idx);
+                            // `nearest_row_from_rays_avx2` leaves every index NONE or a pixel of the source.
+                            let row_rays = &rays[by * 3 * n..(by + 1) * 3 * n];
+                            nearest_row_from_rays_avx2(warp, row_rays, z as f64, (hh, ww), idx);
                             stage1_row_avx2(reference, &self.codes[s + 1], (x0, idx), lanes);
                         }
                         let (lane_sum, lane_count) = lanes.split_at(ww);
@@ -1488,6 +1500,62 @@ unsafe fn nearest_row_avx2(
     }
     for (u, o) in out.iter_mut().enumerate().skip(full) {
         *o = nearest_pixel(warp, &warp.ray((u0 + u) as f64, vf), z, (hh, ww));
+    }
+}
+
+/// The rays (`ViewWarp::ray`, as `ray_lanes4` makes them) of row v's columns u0..u0 + n through `warp`,
+/// component-major into `rays` (3 x n): they do not depend on the depth, so a row's planes share them.
+///
+/// # Safety
+/// The CPU must have AVX2; n must be a multiple of 4 and `rays` 3 n long.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn row_rays_avx2(warp: &ViewWarp, (v, u0): (usize, usize), n: usize, rays: &mut [f64]) {
+    use std::arch::x86_64::*;
+    assert!(n.is_multiple_of(4) && rays.len() == 3 * n);
+    let vf = v as f64;
+    for j in (0..n).step_by(4) {
+        let uf = lane_columns4(u0 + j);
+        for i in 0..3 {
+            // SAFETY: i n + j + 4 <= 3 n.
+            _mm256_storeu_pd(
+                rays.as_mut_ptr().add(i * n + j),
+                ray_lanes4(warp, i, uf, vf),
+            );
+        }
+    }
+}
+
+/// `nearest_row_avx2` from the row's rays (`row_rays_avx2`, 3 x out.len(), out.len() a multiple of 4): the same
+/// operations on the same values, so the same pixels.
+///
+/// # Safety
+/// The CPU must have AVX2, and the image must have fewer than 2^31 pixels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn nearest_row_from_rays_avx2(
+    warp: &ViewWarp,
+    rays: &[f64],
+    z: f64,
+    size: (usize, usize),
+    out: &mut [u32],
+) {
+    use std::arch::x86_64::*;
+    let n = out.len();
+    assert!(n.is_multiple_of(4) && rays.len() == 3 * n);
+    let b = &warp.b;
+    let zv = _mm256_set1_pd(z);
+    for j in (0..n).step_by(4) {
+        // SAFETY: i n + j + 4 <= 3 n, j + 4 <= n.
+        let ray = |i: usize| _mm256_loadu_pd(rays.as_ptr().add(i * n + j));
+        let x2 = _mm256_add_pd(_mm256_mul_pd(ray(2), zv), _mm256_set1_pd(b[2]));
+        let coord = |i: usize| {
+            let n = _mm256_add_pd(_mm256_mul_pd(ray(i), zv), _mm256_set1_pd(b[i]));
+            round_half_away4(_mm256_div_pd(n, x2))
+        };
+        let ahead = _mm256_cmp_pd::<_CMP_GT_OQ>(x2, _mm256_set1_pd(1e-9));
+        let idx = pixel_index4(coord(0), coord(1), ahead, size);
+        _mm_storeu_si128(out.as_mut_ptr().add(j) as *mut __m128i, idx);
     }
 }
 
