@@ -339,6 +339,12 @@ impl CensusCodes {
                             sc.sum[cols.start * d..cols.end * d].fill(0);
                             sc.cnt[cols.start * d..cols.end * d].fill(0);
                             for (s, warp) in warps.iter().enumerate() {
+                                // The segment's rays, shared by the source's planes.
+                                #[cfg(target_arch = "x86_64")]
+                                // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2.
+                                unsafe {
+                                    segment_rays_avx2(warp, y, cols.clone(), &mut sc.rays)
+                                };
                                 for k in 0..d {
                                     let zs = &hyps[k * n + y * ww..k * n + (y + 1) * ww];
                                     #[cfg(target_arch = "x86_64")]
@@ -555,7 +561,7 @@ impl CensusCodes {
         use std::arch::x86_64::*;
         let (hh, ww) = self.size;
         debug_assert!(self.channels == 3 && cols.end <= ww);
-        local_affine_row_avx2(warp, y, zs, cols.clone(), &mut sc.affine);
+        local_affine_from_rays_avx2(warp, y, zs, cols.clone(), &sc.rays, &mut sc.affine);
         let a = &sc.affine;
         let src = self.codes[s + 1].as_ptr() as *const i64;
         let none = _mm256_set1_epi64x(NONE as i64);
@@ -1308,6 +1314,8 @@ impl AffineRow {
 /// per (pixel, plane) sums and counts.
 struct WindowScratch {
     affine: AffineRow,
+    /// The AVX2 kernel's rays of a segment (`segment_rays_avx2`).
+    rays: Vec<f64>,
     idx: Vec<u32>,
     sum: Vec<u32>,
     cnt: Vec<u32>,
@@ -1319,6 +1327,7 @@ impl WindowScratch {
     fn new(ww: usize, d: usize) -> Self {
         WindowScratch {
             affine: AffineRow::new(ww),
+            rays: Vec::new(),
             idx: vec![NONE; ww],
             sum: vec![0; ww * d],
             cnt: vec![0; ww * d],
@@ -1650,12 +1659,12 @@ unsafe fn pixel_index4_lanes(
     _mm_or_si128(flat, _mm_cmpeq_epi32(inside, _mm_setzero_si128()))
 }
 
-/// `local_affine_row` of the columns `cols`, four pixels at a time (AVX2): the same operations in the same order;
-/// the validity as the scalar path's flags. The last `cols.len() % 4` pixels through `local_affine_pixel`.
+/// `local_affine_row` of the columns `cols`, four pixels at a time (AVX2): `segment_rays_avx2`, then
+/// `local_affine_from_rays_avx2` (the tests' entry; `pixel_cost` makes the rays once per source and row).
 ///
 /// # Safety
 /// The CPU must have AVX2.
-#[cfg(target_arch = "x86_64")]
+#[cfg(all(test, target_arch = "x86_64"))]
 #[target_feature(enable = "avx2")]
 unsafe fn local_affine_row_avx2(
     warp: &ViewWarp,
@@ -1664,11 +1673,76 @@ unsafe fn local_affine_row_avx2(
     cols: std::ops::Range<usize>,
     out: &mut AffineRow,
 ) {
+    let mut rays = Vec::new();
+    for part in cols.clone().step_by(WINDOW_SEGMENT) {
+        let seg = part..(part + WINDOW_SEGMENT).min(cols.end);
+        segment_rays_avx2(warp, y, seg.clone(), &mut rays);
+        local_affine_from_rays_avx2(warp, y, zs, seg, &rays, out);
+    }
+}
+
+/// Row stride of `segment_rays_avx2`'s rays: a segment's columns, the one after, rounded up to whole vectors.
+const RAY_STRIDE: usize = WINDOW_SEGMENT + 8;
+
+/// The rays (`ray_lanes4`) that `local_affine_from_rays_avx2` projects for the columns `cols` (at most
+/// `WINDOW_SEGMENT`) of row y: row y's at columns cols.start.. up to one past the last whole vector (the pixels'
+/// own and their right neighbours'), row y + 1's at the pixels' own columns; component by component, `RAY_STRIDE`
+/// apart. They do not depend on the depth, so the planes of a source share them.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn segment_rays_avx2(
+    warp: &ViewWarp,
+    y: usize,
+    cols: std::ops::Range<usize>,
+    rays: &mut Vec<f64>,
+) {
+    use std::arch::x86_64::*;
+    assert!(cols.len() <= WINDOW_SEGMENT);
+    rays.resize(6 * RAY_STRIDE, 0.0);
+    let n = cols.len();
+    for (row, count) in [(0usize, (n + 1).div_ceil(4) * 4), (1, n.div_ceil(4) * 4)] {
+        let rf = (y + row) as f64;
+        for j in (0..count).step_by(4) {
+            let uf = lane_columns4(cols.start + j);
+            for i in 0..3 {
+                // SAFETY: j + 4 <= (WINDOW_SEGMENT + 1) rounded up to 4 <= RAY_STRIDE.
+                _mm256_storeu_pd(
+                    rays.as_mut_ptr().add((row * 3 + i) * RAY_STRIDE + j),
+                    ray_lanes4(warp, i, uf, rf),
+                );
+            }
+        }
+    }
+}
+
+/// `local_affine_row` of the columns `cols` (at most `WINDOW_SEGMENT`), four pixels at a time (AVX2), from
+/// their rays (`segment_rays_avx2`, the same values `ray_lanes4` gives: the right neighbour's ray at x + 1 is
+/// the ray of column x + 1, exactly): the same operations in the same order; the validity as the scalar path's
+/// flags. The last `cols.len() % 4` pixels through `local_affine_pixel`.
+///
+/// # Safety
+/// The CPU must have AVX2; `rays` made by `segment_rays_avx2` for row y and `cols`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn local_affine_from_rays_avx2(
+    warp: &ViewWarp,
+    y: usize,
+    zs: &[f32],
+    cols: std::ops::Range<usize>,
+    rays: &[f64],
+    out: &mut AffineRow,
+) {
     use std::arch::x86_64::*;
     assert!(cols.end <= zs.len() && zs.len() <= out.cu.len() && zs.len() <= out.valid.len());
+    assert!(cols.len() <= WINDOW_SEGMENT && rays.len() >= 6 * RAY_STRIDE);
     let b = &warp.b;
-    let yf = y as f64;
-    let ray = |i: usize, uf: __m256d, row: f64| ray_lanes4(warp, i, uf, row);
+    // SAFETY (the loads): offsets below (WINDOW_SEGMENT + 1) rounded up to 4, rows below 6.
+    let ray = |row: usize, i: usize, at: usize| {
+        _mm256_loadu_pd(rays.as_ptr().add((row * 3 + i) * RAY_STRIDE + at))
+    };
     let inf = _mm256_set1_pd(f64::INFINITY);
     let finite = |x: __m256d| {
         let abs = _mm256_andnot_pd(_mm256_set1_pd(-0.0), x);
@@ -1678,14 +1752,14 @@ unsafe fn local_affine_row_avx2(
     for j in (cols.start..full).step_by(4) {
         // SAFETY: j + 4 <= cols.end <= zs.len() <= the arrays' length.
         let z = _mm256_cvtps_pd(_mm_loadu_ps(zs.as_ptr().add(j)));
-        let project = |uf: __m256d, row: f64| {
-            let x2 = _mm256_add_pd(_mm256_mul_pd(ray(2, uf, row), z), _mm256_set1_pd(b[2]));
+        let project = |a: [__m256d; 3]| {
+            let x2 = _mm256_add_pd(_mm256_mul_pd(a[2], z), _mm256_set1_pd(b[2]));
             let u = _mm256_div_pd(
-                _mm256_add_pd(_mm256_mul_pd(ray(0, uf, row), z), _mm256_set1_pd(b[0])),
+                _mm256_add_pd(_mm256_mul_pd(a[0], z), _mm256_set1_pd(b[0])),
                 x2,
             );
             let v = _mm256_div_pd(
-                _mm256_add_pd(_mm256_mul_pd(ray(1, uf, row), z), _mm256_set1_pd(b[1])),
+                _mm256_add_pd(_mm256_mul_pd(a[1], z), _mm256_set1_pd(b[1])),
                 x2,
             );
             let ahead = _mm256_cmp_pd::<_CMP_GT_OQ>(x2, _mm256_set1_pd(1e-9));
@@ -1695,10 +1769,10 @@ unsafe fn local_affine_row_avx2(
                 _mm256_and_pd(ahead, _mm256_and_pd(finite(u), finite(v))),
             )
         };
-        let uf = lane_columns4(j);
-        let (cu, cv, ok_c) = project(uf, yf);
-        let (eu, ev, ok_e) = project(_mm256_add_pd(uf, _mm256_set1_pd(1.0)), yf);
-        let (fu, fv, ok_f) = project(uf, yf + 1.0);
+        let at = j - cols.start;
+        let (cu, cv, ok_c) = project([0, 1, 2].map(|i| ray(0, i, at)));
+        let (eu, ev, ok_e) = project([0, 1, 2].map(|i| ray(0, i, at + 1)));
+        let (fu, fv, ok_f) = project([0, 1, 2].map(|i| ray(1, i, at)));
         for (arr, val) in [
             (&mut out.cu, cu),
             (&mut out.cv, cv),
