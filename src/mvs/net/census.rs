@@ -31,6 +31,12 @@ pub fn census_transform(gray: &[f32], h: usize, w: usize) -> Vec<u64> {
 /// segments (no clamping, vectorisable), the RADIUS columns at each border clamp per tap.
 fn census_row(gray: &[f32], (h, w): (usize, usize), y: usize, row: &mut [u64]) {
     let r = RADIUS as usize;
+    #[cfg(target_arch = "x86_64")]
+    if w >= 2 * r + 8 && std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present; the row is w wide, and the image h x w.
+        unsafe { census_row_avx2(gray, (h, w), y, row) };
+        return;
+    }
     row.iter_mut().for_each(|o| *o = 0);
     let centre = &gray[y * w..(y + 1) * w];
     let mut i = 0;
@@ -61,6 +67,98 @@ fn census_row(gray: &[f32], (h, w): (usize, usize), y: usize, row: &mut [u64]) {
             i += 1;
         }
     }
+}
+
+/// `census_row` with AVX2, eight interior pixels at a time: each of the 48 comparisons of eight centres with
+/// their shifted neighbours gives one byte of bits (VCMPPS, VMOVMSKPS: bit j for pixel j), each eight such bytes
+/// an 8 x 8 bit matrix that a transpose turns into a byte per pixel, and a byte transpose of the six gives each
+/// pixel its 48-bit code. The same comparisons (`<`, false for NaN), so the same bits; the border pixels and the
+/// interior's last `% 8` go through `census_pixel`.
+///
+/// # Safety
+/// The CPU must have AVX2; `gray` is h x w, `row` w long, and w >= 2 RADIUS + 8.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn census_row_avx2(gray: &[f32], (h, w): (usize, usize), y: usize, row: &mut [u64]) {
+    use std::arch::x86_64::*;
+    let r = RADIUS as usize;
+    assert!(gray.len() == h * w && row.len() == w && w >= 2 * r + 8);
+    // The 7 window rows (clamped at the image's top and bottom).
+    let rows: Vec<&[f32]> = (-RADIUS..=RADIUS)
+        .map(|dy| {
+            let yy = (y as i64 + dy).clamp(0, h as i64 - 1) as usize;
+            &gray[yy * w..(yy + 1) * w]
+        })
+        .collect();
+    let centre = rows[r];
+    let end = r + (w - 2 * r) / 8 * 8;
+    for x0 in (r..end).step_by(8) {
+        // SAFETY (the loads): x0 - r >= 0 and x0 + r + 8 <= w, so every shifted load stays inside its row.
+        let c = _mm256_loadu_ps(centre.as_ptr().add(x0));
+        let mut groups = [0u64; 8];
+        let mut i = 0;
+        for (dyi, other) in rows.iter().enumerate() {
+            for dxi in 0..2 * r + 1 {
+                if dyi == r && dxi == r {
+                    continue;
+                }
+                let n = _mm256_loadu_ps(other.as_ptr().add(x0 + dxi - r));
+                let bits = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(n, c)) as u64;
+                groups[i / 8] |= bits << (8 * (i % 8));
+                i += 1;
+            }
+        }
+        // Group g: byte k bit j = comparison 8 g + k of pixel j; transposed, byte j bit k.
+        for g in groups.iter_mut().take(6) {
+            *g = transpose_bits8(*g);
+        }
+        // Byte j of groups[g] is pixel j's bits 8 g .. 8 g + 8: a byte transpose (groups 6, 7 are zero).
+        let v = |g: usize| _mm_cvtsi64_si128(groups[g] as i64);
+        let (a0, a1) = (_mm_unpacklo_epi8(v(0), v(1)), _mm_unpacklo_epi8(v(2), v(3)));
+        let (a2, a3) = (_mm_unpacklo_epi8(v(4), v(5)), _mm_setzero_si128());
+        let (b0, b1) = (_mm_unpacklo_epi16(a0, a1), _mm_unpackhi_epi16(a0, a1));
+        let (b2, b3) = (_mm_unpacklo_epi16(a2, a3), _mm_unpackhi_epi16(a2, a3));
+        let out = row.as_mut_ptr().add(x0) as *mut __m128i;
+        _mm_storeu_si128(out, _mm_unpacklo_epi32(b0, b2));
+        _mm_storeu_si128(out.add(1), _mm_unpackhi_epi32(b0, b2));
+        _mm_storeu_si128(out.add(2), _mm_unpacklo_epi32(b1, b3));
+        _mm_storeu_si128(out.add(3), _mm_unpackhi_epi32(b1, b3));
+    }
+    for x in (0..r).chain(end..w) {
+        row[x] = census_pixel(gray, (h, w), (x, y));
+    }
+}
+
+/// The 8 x 8 bit matrix whose byte k bit j is a_kj, transposed: byte j bit k (three delta swaps).
+#[inline]
+fn transpose_bits8(mut x: u64) -> u64 {
+    let t = (x ^ (x >> 7)) & 0x00AA_00AA_00AA_00AA;
+    x ^= t ^ (t << 7);
+    let t = (x ^ (x >> 14)) & 0x0000_CCCC_0000_CCCC;
+    x ^= t ^ (t << 14);
+    let t = (x ^ (x >> 28)) & 0x0000_0000_F0F0_F0F0;
+    x ^ t ^ (t << 28)
+}
+
+/// The census code of pixel (x, y) alone, neighbours clamped at the borders (`census_row`'s bits).
+fn census_pixel(gray: &[f32], (h, w): (usize, usize), (x, y): (usize, usize)) -> u64 {
+    let c = gray[y * w + x];
+    let mut bits = 0u64;
+    let mut i = 0;
+    for dy in -RADIUS..=RADIUS {
+        let yy = (y as i64 + dy).clamp(0, h as i64 - 1) as usize;
+        for dx in -RADIUS..=RADIUS {
+            if dx == 0 && dy == 0 {
+                continue;
+            }
+            let xx = (x as i64 + dx).clamp(0, w as i64 - 1) as usize;
+            if gray[yy * w + xx] < c {
+                bits |= 1 << i;
+            }
+            i += 1;
+        }
+    }
+    bits
 }
 
 /// The channel planes of view `i` of a normalised (V, C, H, W) batch, host side.
@@ -2167,6 +2265,8 @@ mod tests {
             (13, 3, 5),
             (31, 57, 6),
             (64, 80, 7),
+            (5, 14, 8),
+            (9, 37, 9),
         ] {
             let mut img = texture(h, w, seed);
             img.iter_mut().for_each(|v| *v = (*v / 2_097_152.0).floor());
