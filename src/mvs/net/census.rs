@@ -2228,30 +2228,11 @@ mod tests {
     }
 
     /// The per-pixel transform `census_transform` replaced (clamping every tap): the reference it must match.
+    /// The reference: `census_pixel` at every pixel (the row kernels compare whole row segments instead).
     fn census_transform_per_pixel(gray: &[f32], h: usize, w: usize) -> Vec<u64> {
-        let mut out = vec![0u64; h * w];
-        for y in 0..h {
-            for x in 0..w {
-                let c = gray[y * w + x];
-                let mut bits = 0u64;
-                let mut i = 0;
-                for dy in -RADIUS..=RADIUS {
-                    let yy = (y as i64 + dy).clamp(0, h as i64 - 1) as usize;
-                    for dx in -RADIUS..=RADIUS {
-                        if dx == 0 && dy == 0 {
-                            continue;
-                        }
-                        let xx = (x as i64 + dx).clamp(0, w as i64 - 1) as usize;
-                        if gray[yy * w + xx] < c {
-                            bits |= 1 << i;
-                        }
-                        i += 1;
-                    }
-                }
-                out[y * w + x] = bits;
-            }
-        }
-        out
+        (0..h * w)
+            .map(|p| census_pixel(gray, (h, w), (p % w, p / w)))
+            .collect()
     }
 
     #[test]
