@@ -635,8 +635,8 @@ impl CensusCodes {
 
     /// One (source, plane) of row y's columns `cols` of `pixel_cost`, four pixels at a time (AVX2): the local
     /// affine maps (`local_affine_from_rays_avx2`, from the segment's rays in `sc.rays`) and per window tap the
-    /// four pixels' source pixels (`TapTerms4::tap`, from registers), then the source's three channel codes read, XORed with
-    /// the reference's (`sc.planar`: rows r0.., channel-planar), counted (`differing_bits4`), summed over the taps
+    /// four pixels' source pixels (`TapTerms4::tap`, from registers), then the source's three channel codes
+    /// read, XORed with the reference's (`sc.planar`: rows r0.., channel-planar), counted (`differing_bits4`), summed over the taps
     /// per pixel, and added to the pixel's entry at plane k. The last `cols.len() % 4` pixels take the scalar taps
     /// and lookups. Integer sums: the same numbers as the scalar loop.
     ///
