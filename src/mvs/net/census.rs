@@ -1588,20 +1588,12 @@ unsafe fn nearest_row_avx2(
     out: &mut [u32],
 ) {
     use std::arch::x86_64::*;
-    let b = &warp.b;
     let vf = v as f64;
-    let zv = _mm256_set1_pd(z);
-    let ray = |i: usize, uf: __m256d| ray_lanes4(warp, i, uf, vf);
     let full = out.len() / 4 * 4;
     for j in (0..full).step_by(4) {
         let uf = lane_columns4(u0 + j);
-        let x2 = _mm256_add_pd(_mm256_mul_pd(ray(2, uf), zv), _mm256_set1_pd(b[2]));
-        let coord = |i: usize| {
-            let n = _mm256_add_pd(_mm256_mul_pd(ray(i, uf), zv), _mm256_set1_pd(b[i]));
-            round_half_away4(_mm256_div_pd(n, x2))
-        };
-        let ahead = _mm256_cmp_pd::<_CMP_GT_OQ>(x2, _mm256_set1_pd(1e-9));
-        let idx = pixel_index4(coord(0), coord(1), ahead, (hh, ww));
+        let rays = [0, 1, 2].map(|i| ray_lanes4(warp, i, uf, vf));
+        let idx = nearest4(warp, rays, z, (hh, ww));
         // SAFETY: j + 4 <= out.len().
         _mm_storeu_si128(out.as_mut_ptr().add(j) as *mut __m128i, idx);
     }
@@ -1650,20 +1642,36 @@ unsafe fn nearest_row_from_rays_avx2(
     use std::arch::x86_64::*;
     let n = out.len();
     assert!(n.is_multiple_of(4) && rays.len() == 3 * n);
-    let b = &warp.b;
-    let zv = _mm256_set1_pd(z);
     for j in (0..n).step_by(4) {
         // SAFETY: i n + j + 4 <= 3 n, j + 4 <= n.
-        let ray = |i: usize| _mm256_loadu_pd(rays.as_ptr().add(i * n + j));
-        let x2 = _mm256_add_pd(_mm256_mul_pd(ray(2), zv), _mm256_set1_pd(b[2]));
-        let coord = |i: usize| {
-            let n = _mm256_add_pd(_mm256_mul_pd(ray(i), zv), _mm256_set1_pd(b[i]));
-            round_half_away4(_mm256_div_pd(n, x2))
-        };
-        let ahead = _mm256_cmp_pd::<_CMP_GT_OQ>(x2, _mm256_set1_pd(1e-9));
-        let idx = pixel_index4(coord(0), coord(1), ahead, size);
+        let ray = [0, 1, 2].map(|i| _mm256_loadu_pd(rays.as_ptr().add(i * n + j)));
+        let idx = nearest4(warp, ray, z, size);
         _mm_storeu_si128(out.as_mut_ptr().add(j) as *mut __m128i, idx);
     }
+}
+
+/// `nearest_pixel` of four pixels from their rays (`ray_lanes4`): the same IEEE operations in the same order.
+///
+/// # Safety
+/// The CPU must have AVX2, and the image must have fewer than 2^31 pixels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn nearest4(
+    warp: &ViewWarp,
+    ray: [std::arch::x86_64::__m256d; 3],
+    z: f64,
+    size: (usize, usize),
+) -> std::arch::x86_64::__m128i {
+    use std::arch::x86_64::*;
+    let (b, zv) = (&warp.b, _mm256_set1_pd(z));
+    let x2 = _mm256_add_pd(_mm256_mul_pd(ray[2], zv), _mm256_set1_pd(b[2]));
+    let coord = |i: usize| {
+        let n = _mm256_add_pd(_mm256_mul_pd(ray[i], zv), _mm256_set1_pd(b[i]));
+        round_half_away4(_mm256_div_pd(n, x2))
+    };
+    let ahead = _mm256_cmp_pd::<_CMP_GT_OQ>(x2, _mm256_set1_pd(1e-9));
+    pixel_index4(coord(0), coord(1), ahead, size)
 }
 
 /// `ray_lanes` in four lanes (AVX2).

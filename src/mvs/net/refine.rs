@@ -51,7 +51,7 @@ fn residual_energy(
     x: usize,
     y: usize,
     used: &[bool],
-    (f_ref, f_ref8): (&[f32], Option<&[f32]>),
+    (f_ref, f_ref8): (&[f32], Option<&[f32; 8]>),
     f_src: &[&[f32]],
     warps: &[ViewWarp],
     c: usize,
@@ -74,8 +74,8 @@ fn residual_energy(
         let samples = sample_pixel(f_src[k], c, &taps, &mut buf);
         #[cfg(target_arch = "x86_64")]
         if let Some(f8) = f_ref8 {
-            // SAFETY: `f_ref8` is only given with AVX2 present and eight channels (`channels8`).
-            unsafe { squared_residuals8(samples, &f8[p * 8..p * 8 + 8], &mut e) };
+            // SAFETY: `f_ref8` is only given with AVX2 present and eight channels (`sums8_apply`).
+            unsafe { squared_residuals8(samples, f8, &mut e) };
             continue;
         }
         let _ = f_ref8;
@@ -87,14 +87,15 @@ fn residual_energy(
     Some(e)
 }
 
-/// The reference features channels-last, where the eight-channel AVX2 sums below apply (AVX2 present, C = 8).
-fn channels8(f_ref: &[f32], c: usize, hw: usize) -> Option<Vec<f32>> {
+/// Whether the eight-channel AVX2 sums below apply: AVX2 present and C = 8.
+fn sums8_apply(c: usize) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if c == 8 && std::arch::is_x86_feature_detected!("avx2") {
-        return Some(super::warp::channels_last(f_ref, 1, c, hw));
+    return c == 8 && std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = c;
+        false
     }
-    let _ = (f_ref, c, hw);
-    None
 }
 
 /// `e += r * r` over the eight channels in channel order, r = sample - reference (f32, widened to f64): the
@@ -105,9 +106,9 @@ fn channels8(f_ref: &[f32], c: usize, hw: usize) -> Option<Vec<f32>> {
 /// The CPU must have AVX2; both slices hold eight values.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn squared_residuals8(samples: &[f32], reference: &[f32], e: &mut f64) {
+unsafe fn squared_residuals8(samples: &[f32], reference: &[f32; 8], e: &mut f64) {
     use std::arch::x86_64::*;
-    assert!(samples.len() >= 8 && reference.len() >= 8);
+    assert!(samples.len() >= 8);
     let r = _mm256_sub_ps(
         _mm256_loadu_ps(samples.as_ptr()),
         _mm256_loadu_ps(reference.as_ptr()),
@@ -136,12 +137,12 @@ unsafe fn squared_residuals8(samples: &[f32], reference: &[f32], e: &mut f64) {
 #[target_feature(enable = "avx2")]
 unsafe fn step_sums8(
     [s0, s_up, s_um, s_vp, s_vm]: [&[f32]; 5],
-    reference: &[f32],
+    reference: &[f32; 8],
     (du, dv): (f64, f64),
     sums: &mut [f64; 3],
 ) {
     use std::arch::x86_64::*;
-    for x in [s0, s_up, s_um, s_vp, s_vm, reference] {
+    for x in [s0, s_up, s_um, s_vp, s_vm] {
         assert!(x.len() >= 8);
     }
     let ld = |x: &[f32]| _mm256_loadu_ps(x.as_ptr());
@@ -234,10 +235,9 @@ pub fn gauss_newton_step_channels_last(
     (c, h, w): (usize, usize, usize),
     params: GnParams,
 ) -> (Vec<f32>, GnStats) {
-    let f_ref8 = channels8(f_ref, c, h * w);
     gauss_newton_step_with(
         depth,
-        (f_ref, f_ref8.as_deref()),
+        (f_ref, sums8_apply(c)),
         f_src,
         warps,
         (c, h, w),
@@ -245,11 +245,11 @@ pub fn gauss_newton_step_channels_last(
     )
 }
 
-/// `gauss_newton_step_channels_last`, with the eight-channel AVX2 sums where `f_ref8` (the reference features
-/// channels-last, from `channels8`) is given, the scalar loops where not.
+/// `gauss_newton_step_channels_last`, with the eight-channel AVX2 sums where `sums8` (from `sums8_apply`), the
+/// scalar loops where not.
 fn gauss_newton_step_with(
     depth: &[f32],
-    (f_ref, f_ref8): (&[f32], Option<&[f32]>),
+    (f_ref, sums8): (&[f32], bool),
     f_src: &[&[f32]],
     warps: &[ViewWarp],
     (c, h, w): (usize, usize, usize),
@@ -273,6 +273,9 @@ fn gauss_newton_step_with(
                     continue;
                 }
                 let p = y * w + x;
+                // The reference's eight channels of the pixel, for the vector sums (every source reads them).
+                let f_ref8: Option<[f32; 8]> =
+                    sums8.then(|| std::array::from_fn(|ch| f_ref[ch * hw + p]));
                 let (mut a_sum, mut b_sum, mut e0) = (0.0f64, 0.0f64, 0.0f64);
                 for (k, wp) in warps.iter().enumerate() {
                     used[k] = false;
@@ -306,16 +309,11 @@ fn gauss_newton_step_with(
                         sample_pixel(source, c, &tvm, b_vm),
                     );
                     #[cfg(target_arch = "x86_64")]
-                    if let Some(f8) = f_ref8 {
+                    if let Some(f8) = &f_ref8 {
                         let mut sums = [a_sum, b_sum, e0];
-                        // SAFETY: `f_ref8` is only made with AVX2 present and eight channels (`channels8`).
+                        // SAFETY: `f_ref8` is only made with AVX2 present and eight channels (`sums8_apply`).
                         unsafe {
-                            step_sums8(
-                                [s0, s_up, s_um, s_vp, s_vm],
-                                &f8[p * 8..p * 8 + 8],
-                                (du, dv),
-                                &mut sums,
-                            )
+                            step_sums8([s0, s_up, s_um, s_vp, s_vm], f8, (du, dv), &mut sums)
                         };
                         [a_sum, b_sum, e0] = sums;
                         continue;
@@ -340,8 +338,18 @@ fn gauss_newton_step_with(
                 if d1 <= 0.0 {
                     continue;
                 }
-                let energy =
-                    residual_energy(d1, x, y, &used, (f_ref, f_ref8), f_src, warps, c, h, w);
+                let energy = residual_energy(
+                    d1,
+                    x,
+                    y,
+                    &used,
+                    (f_ref, f_ref8.as_ref()),
+                    f_src,
+                    warps,
+                    c,
+                    h,
+                    w,
+                );
                 if let Some(e1) = energy {
                     if e1 < e0 {
                         out[x] = d1 as f32;
@@ -504,10 +512,10 @@ mod tests {
     fn eight_channel_sums_are_the_scalar_ones() {
         let (c, h, w) = (8, 13, 21);
         let hw = h * w;
-        let Some(_) = channels8(&vec![0f32; c * hw], c, hw) else {
+        if !sums8_apply(c) {
             eprintln!("skipped: no AVX2 on this CPU");
             return;
-        };
+        }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         let mut feature = |n: usize| -> Vec<f32> {
             (0..n)
@@ -552,17 +560,10 @@ mod tests {
             max_step: 0.5,
             max_step_per_depth_sq: None,
         };
-        let f8 = channels8(&f_ref, c, hw);
-        let (fast, fs) = gauss_newton_step_with(
-            &depth,
-            (&f_ref, f8.as_deref()),
-            &f_src,
-            &warps,
-            (c, h, w),
-            params,
-        );
+        let (fast, fs) =
+            gauss_newton_step_with(&depth, (&f_ref, true), &f_src, &warps, (c, h, w), params);
         let (slow, ss) =
-            gauss_newton_step_with(&depth, (&f_ref, None), &f_src, &warps, (c, h, w), params);
+            gauss_newton_step_with(&depth, (&f_ref, false), &f_src, &warps, (c, h, w), params);
         assert!(ss.accepted > 10 && ss.accepted < ss.considered, "{ss:?}");
         assert_eq!((fs.accepted, fs.considered), (ss.accepted, ss.considered));
         for (i, (a, b)) in fast.iter().zip(&slow).enumerate() {
