@@ -1253,25 +1253,26 @@ mod tests {
                 bits(&plain),
                 "upsampled x{f}, {b}x{c}x{hl}x{wl}"
             );
-            // Channels-last output: the planar output transposed.
-            let (last, dims) = conv
-                .forward_direct(&up, (1, None, false), true)
-                .unwrap()
-                .expect("the direct kernel applies");
-            assert_eq!(dims, (b, h, w, o));
-            let planar = conv
-                .forward(&up)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            let transposed = crate::mvs::net::warp::channels_last(&planar, b, o, h * w);
-            assert_eq!(
-                bits(&last),
-                bits(&transposed),
-                "channels-last, {b}x{c}x{h}x{w}"
-            );
+            // Channels-last output: the planar output transposed, with and without the ReLU.
+            for relu in [false, true] {
+                let (last, dims) = conv
+                    .forward_direct(&up, (1, None, relu), true)
+                    .unwrap()
+                    .expect("the direct kernel applies");
+                assert_eq!(dims, (b, h, w, o));
+                let planar = if relu {
+                    conv.forward_relu(&up).unwrap()
+                } else {
+                    conv.forward(&up).unwrap()
+                };
+                let planar = planar.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let transposed = crate::mvs::net::warp::channels_last(&planar, b, o, h * w);
+                assert_eq!(
+                    bits(&last),
+                    bits(&transposed),
+                    "channels-last, relu {relu}, {b}x{c}x{h}x{w}"
+                );
+            }
         }
     }
 

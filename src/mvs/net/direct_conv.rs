@@ -418,7 +418,7 @@ unsafe fn lane_mask_avx2(start: isize, len: usize) -> __m256i {
 
 impl DirectConv<'_> {
     /// `rows` on a CPU with AVX2 and FMA but not AVX-512, at stride 1 (`applies`): blocks of 4 output channels x
-    /// 24 pixels (8 x 8 for channels-last output), masked loads as `_mm256_maskload_ps` (masked-off lanes read
+    /// 24 pixels, masked loads as `_mm256_maskload_ps` (masked-off lanes read
     /// nothing and give 0), the same FMAs in the same (c, ky, kx) order, so the gemm path's bits (tested). The
     /// upsampled rows are made by a plain loop.
     ///
@@ -475,16 +475,15 @@ impl DirectConv<'_> {
                     rows.push(src.as_ptr());
                 }
             }
-            if self.channels_last {
-                self.row_blocks_avx2::<CHANNEL_BLOCK, 1>(&rows, oy, y);
-            } else {
-                self.row_blocks_avx2::<PLANAR_CHANNELS_AVX2, PLANAR_VECTORS_AVX2>(&rows, oy, y);
-            }
+            self.row_blocks_avx2::<PLANAR_CHANNELS_AVX2, PLANAR_VECTORS_AVX2>(&rows, oy, y);
         }
     }
 
     /// One output row of `rows_avx2` from its input rows (in (c, ky) order), in blocks of CB output channels x PB
-    /// vectors of 8 pixels, then the epilogue. Channels-last output takes CB = 8, PB = 1 (one 8 x 8 transpose per block).
+    /// vectors of 8 pixels, then the epilogue. Channels-last output gathers the blocks of each group of 8 channels
+    /// in a tile and writes it through one 8 x 8 transpose per pixel vector: blocks of 8 channels x 1 vector, as it
+    /// had, load a weight per multiply-add (the FPN's last conv ran at 84 against 117 GFLOP/s for the same planar
+    /// 8 -> 8 conv, 640x480).
     ///
     /// # Safety
     /// As for `rows_avx2`; `rows` output row `oy`'s input rows.
@@ -499,7 +498,9 @@ impl DirectConv<'_> {
         let (k, p, w) = (self.k, self.padding as isize, self.w);
         let (ho, wo) = self.out_size();
         let block = PB * LANES_AVX2;
-        debug_assert!(!self.channels_last || (CB == CHANNEL_BLOCK && PB == 1));
+        debug_assert!(!self.channels_last || CHANNEL_BLOCK.is_multiple_of(CB));
+        // Channels-last: the finished blocks of the current group of 8 channels, [channel][pixel vector].
+        let mut tile = [[_mm256_setzero_ps(); PB]; CHANNEL_BLOCK];
         for ox0 in (0..wo).step_by(block) {
             // Per tap column (stride 1): its first index, its masks, and whether all its lanes are inside.
             let mut masks = [[_mm256_setzero_si256(); PB]; MAX_K];
@@ -549,16 +550,27 @@ impl DirectConv<'_> {
                     }
                 }
                 if self.channels_last {
-                    // Per pixel its 8 channels of this block, one store, through an 8 x 8 transpose.
-                    let mut block = [_mm256_setzero_ps(); 8];
-                    for (b, a) in block.iter_mut().zip(&acc) {
-                        *b = a[0];
+                    let g = ob % CHANNEL_BLOCK;
+                    tile[g..g + CB].copy_from_slice(&acc);
+                    if g + CB < CHANNEL_BLOCK {
+                        continue;
                     }
-                    let pixels = crate::mvs::net::warp::transpose8(block);
-                    for (i, px) in pixels.iter().enumerate() {
-                        let ox = ox0 + i;
-                        if ox < wo {
-                            _mm256_storeu_ps(y.add((oy * wo + ox) * self.o + ob), *px);
+                    // Per pixel its group's 8 channels, one store, through an 8 x 8 transpose per vector.
+                    let group = ob + CB - CHANNEL_BLOCK;
+                    for v in 0..PB {
+                        let ox = ox0 + v * LANES_AVX2;
+                        if ox >= wo {
+                            break;
+                        }
+                        let mut block = [_mm256_setzero_ps(); CHANNEL_BLOCK];
+                        for (b, t) in block.iter_mut().zip(&tile) {
+                            *b = t[v];
+                        }
+                        let pixels = crate::mvs::net::warp::transpose8(block);
+                        for (i, px) in pixels.iter().enumerate() {
+                            if ox + i < wo {
+                                _mm256_storeu_ps(y.add((oy * wo + ox + i) * self.o + group), *px);
+                            }
                         }
                     }
                     continue;
