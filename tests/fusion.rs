@@ -250,6 +250,63 @@ fn geometric_filter_removes_outliers_and_keeps_inliers() {
     assert!(removed > 0.95 && kept > 0.8);
 }
 
+/// `confident_threshold`: a pixel whose confidence reaches it needs only `confident_min_views` consistent sources.
+/// On exact depth with confidence 1 everywhere, that is the cloud of min_views = 2; with the confidence below the
+/// threshold it is the strict one.
+#[test]
+fn confident_pixels_need_fewer_consistent_views() {
+    let GtRun {
+        dir: _dir,
+        scene,
+        run,
+        pairs,
+        ..
+    } = gt_run(Preset::Dtu, 8, 33);
+    let cloud = |cfg: &FusionConfig| {
+        fuse(&scene, &pairs, &run, cfg, None, &|| {})
+            .unwrap()
+            .cloud()
+            .positions
+    };
+    let strict = FusionConfig {
+        calibrated: false,
+        conf_threshold: 0.5,
+        min_views: 5,
+        ..Default::default()
+    };
+    let confident = FusionConfig {
+        confident_threshold: 0.9,
+        confident_min_views: 2,
+        ..strict.clone()
+    };
+    let (strict_cloud, confident_cloud) = (cloud(&strict), cloud(&confident));
+    let two_views = cloud(&FusionConfig {
+        min_views: 2,
+        ..strict.clone()
+    });
+    println!(
+        "points: min_views 5 {}, confident pixels 2 {}, min_views 2 {}",
+        strict_cloud.len(),
+        confident_cloud.len(),
+        two_views.len()
+    );
+    assert!(strict_cloud.len() * 11 < confident_cloud.len() * 10);
+    assert_eq!(confident_cloud, two_views);
+    // Confidence 0.8 everywhere: nothing is confident, the strict cloud.
+    for v in 0..scene.len() {
+        let p = run.join(format!("confidence/{v:08}.pfm"));
+        let mut c = read_pfm(&p).unwrap();
+        c.data.iter_mut().for_each(|x| *x = 0.8);
+        write_pfm(&p, &c).unwrap();
+    }
+    assert_eq!(cloud(&confident), cloud(&strict));
+    let bad = FusionConfig {
+        confident_threshold: 1.5,
+        ..Default::default()
+    };
+    assert!(bad.validate().is_err());
+}
+
 #[test]
 fn bad_input_and_empty_results() {
     let GtRun {

@@ -593,6 +593,32 @@ impl<'a> ViewCheck<'a> {
         }
     }
 
+    /// What the photometric filter compares with its threshold at pixel i: the calibrated probability (or the
+    /// confidence) times the texture weight; None for maps with neither a confidence nor the texture filter.
+    #[inline(always)]
+    fn photometric_value(&self, i: usize) -> Option<f32> {
+        if self.conf.is_none() && self.texture.is_none() {
+            return None;
+        }
+        let c = match &self.calibrated {
+            Some(p) => p[i],
+            None => self.conf.map_or(1.0, |c| c.data[i]),
+        };
+        Some(c * self.texture.as_ref().map_or(1.0, |t| t[i]))
+    }
+
+    /// Consistent sources pixel i needs: confident_min_views where its photometric value reaches
+    /// confident_threshold (when that is on), else `min_views`.
+    #[inline(always)]
+    fn views_needed(&self, i: usize, min_views: usize) -> usize {
+        let confident = self.cfg.confident_threshold;
+        if confident > 0.0 && self.photometric_value(i).is_some_and(|v| v >= confident) {
+            self.cfg.confident_min_views
+        } else {
+            min_views
+        }
+    }
+
     /// Marks the tile's pixels with a valid depth and enough confidence; false when there is none.
     #[inline(always)]
     fn photometric_filter(&self, tile: Tile, active: &mut [bool], stats: &mut ViewStats) -> bool {
@@ -606,13 +632,8 @@ impl<'a> ViewCheck<'a> {
                 let mut ok = d > 0.0 && d.is_finite();
                 if ok {
                     stats.valid += 1;
-                    let c = match &self.calibrated {
-                        Some(p) => p[i],
-                        None => self.conf.map_or(1.0, |c| c.data[i]),
-                    };
-                    let t = self.texture.as_ref().map_or(1.0, |t| t[i]);
-                    if self.conf.is_some() || self.texture.is_some() {
-                        ok = c * t > self.cfg.conf_threshold;
+                    if let Some(value) = self.photometric_value(i) {
+                        ok = value > self.cfg.conf_threshold;
                     }
                     ok &= !self.halo.as_ref().is_some_and(|h| h[i]);
                 }
@@ -759,7 +780,7 @@ impl<'a> ViewCheck<'a> {
         for ty in 0..tile.th {
             for tx in 0..tile.tw {
                 let (t, i) = tile.index(tx, ty, w);
-                if !active[t] || (count[t] as usize) < min_views {
+                if !active[t] || (count[t] as usize) < self.views_needed(i, min_views) {
                     continue;
                 }
                 stats.geometric += 1;

@@ -33,6 +33,11 @@ pub struct FusionConfig {
     pub depth_threshold: f64,
     /// ... in at least this many source views.
     pub min_views: usize,
+    /// Pixels whose photometric value (the calibrated probability or confidence, times the texture weight when
+    /// that is on) reaches confident_threshold need only confident_min_views consistent sources (fixed
+    /// thresholds only): a sparse ring sees much of its surface in two sources only. 0 = off.
+    pub confident_threshold: f32,
+    pub confident_min_views: usize,
     /// Use the "dynamic" consistency instead: levels i = 2..10, error < i/4 px and < i/1300 relative, kept when
     /// some level has at least i views agreeing.
     pub dynamic: bool,
@@ -71,6 +76,8 @@ impl Default for FusionConfig {
             pix_threshold: 1.0,
             depth_threshold: 0.01,
             min_views: 3,
+            confident_threshold: 0.0,
+            confident_min_views: 2,
             dynamic: false,
             num_sources: 10,
             voxel_size: 0.0,
@@ -91,6 +98,9 @@ impl FusionConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
         if !(self.pix_threshold > 0.0 && self.depth_threshold > 0.0) {
             return Err("fusion.pix_threshold and fusion.depth_threshold must be positive".into());
+        }
+        if !(0.0..=1.0).contains(&self.confident_threshold) {
+            return Err("fusion.confident_threshold must be in 0..=1 (0 = off)".into());
         }
         if self.num_sources == 0 || self.cache_views < 2 {
             return Err("fusion.num_sources must be >= 1 and fusion.cache_views >= 2".into());
