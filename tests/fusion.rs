@@ -300,11 +300,19 @@ fn confident_pixels_need_fewer_consistent_views() {
         write_pfm(&p, &c).unwrap();
     }
     assert_eq!(cloud(&confident), cloud(&strict));
-    let bad = FusionConfig {
-        confident_threshold: 1.5,
-        ..Default::default()
-    };
-    assert!(bad.validate().is_err());
+    for bad in [
+        FusionConfig {
+            confident_threshold: 1.5,
+            ..Default::default()
+        },
+        FusionConfig {
+            confident_threshold: 0.9,
+            dynamic: true,
+            ..Default::default()
+        },
+    ] {
+        assert!(bad.validate().is_err(), "{bad:?}");
+    }
 }
 
 #[test]

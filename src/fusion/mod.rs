@@ -102,6 +102,12 @@ impl FusionConfig {
         if !(0.0..=1.0).contains(&self.confident_threshold) {
             return Err("fusion.confident_threshold must be in 0..=1 (0 = off)".into());
         }
+        if self.confident_threshold > 0.0 && self.dynamic {
+            return Err(
+                "fusion.confident_threshold works with the fixed thresholds only (dynamic = false)"
+                    .into(),
+            );
+        }
         if self.num_sources == 0 || self.cache_views < 2 {
             return Err("fusion.num_sources must be >= 1 and fusion.cache_views >= 2".into());
         }

@@ -418,9 +418,9 @@ unsafe fn lane_mask_avx2(start: isize, len: usize) -> __m256i {
 
 impl DirectConv<'_> {
     /// `rows` on a CPU with AVX2 and FMA but not AVX-512, at stride 1 (`applies`): blocks of 4 output channels x
-    /// 24 pixels, masked loads as `_mm256_maskload_ps` (masked-off lanes read
-    /// nothing and give 0), the same FMAs in the same (c, ky, kx) order, so the gemm path's bits (tested). The
-    /// upsampled rows are made by a plain loop.
+    /// 24 pixels, masked loads as `_mm256_maskload_ps` (masked-off lanes read nothing and give 0), the same FMAs
+    /// in the same (c, ky, kx) order, so the gemm path's bits (tested). The upsampled rows are made by a plain
+    /// loop.
     ///
     /// # Safety
     /// AVX2 and FMA must be present, and `y` as for `rows`.
