@@ -153,10 +153,11 @@ fn a_cancelled_task_is_redone_alone_and_the_result_is_the_same() {
         return;
     }
     let d = tempfile::tempdir().unwrap();
-    // Four views of 480x384 per task (about 6 s of work), so that a task cancelled as it starts is cancelled mid-run.
-    // (At 320x256, about 3 s, a loaded CI machine once reported the task running only as it finished its last
-    // view: the cancel then came after the work, and nothing was left to resubmit.)
-    let root = common::dtu_scene(d.path(), 12, (480, 384), 82, 4.0);
+    // Four views of 640x512 per task (several seconds of work), so that a task cancelled as it starts is cancelled
+    // mid-run. (A loaded CI machine has reported a task running only as it finished its last view: at 320x256,
+    // and on 2026-12-21 at 480x384 once inference had become about 4x faster. The cancel then came after the
+    // work, and nothing was left to resubmit.)
+    let root = common::dtu_scene(d.path(), 12, (640, 512), 82, 4.0);
     let expected = single_process(&root, &d.path().join("single"));
     let out = d.path().join("cluster");
     common::run_ok(&mut slurm_cmd(&root, &out, 3, false));
