@@ -155,7 +155,7 @@ fn a_cancelled_task_is_redone_alone_and_the_result_is_the_same() {
     let d = tempfile::tempdir().unwrap();
     // Four views of 640x512 per task (several seconds of work), so that a task cancelled as it starts is cancelled
     // mid-run. (A loaded CI machine has reported a task running only as it finished its last view: at 320x256,
-    // and on 2026-12-21 at 480x384 once inference had become about 4x faster. The cancel then came after the
+    // and on 2026-12-21 at 480x384 once inference had become several times faster. The cancel then came after the
     // work, and nothing was left to resubmit.)
     let root = common::dtu_scene(d.path(), 12, (640, 512), 82, 4.0);
     let expected = single_process(&root, &d.path().join("single"));
