@@ -986,7 +986,7 @@ impl CensusCodes {
                         row_rays_avx2(
                             warp,
                             (4 * y + by, x0),
-                            n,
+                            (n, n),
                             &mut rays[by * 3 * n..(by + 1) * 3 * n],
                         );
                     }
@@ -1603,22 +1603,28 @@ unsafe fn nearest_row_avx2(
 }
 
 /// The rays (`ViewWarp::ray`, as `ray_lanes4` makes them) of row v's columns u0..u0 + n through `warp`,
-/// component-major into `rays` (3 x n): they do not depend on the depth, so a row's planes share them.
+/// component by component, `stride` apart in `rays` (3 x n with stride n): they do not depend on the depth, so a
+/// row's planes share them.
 ///
 /// # Safety
-/// The CPU must have AVX2; n must be a multiple of 4 and `rays` 3 n long.
+/// The CPU must have AVX2; n must be a multiple of 4, at most `stride`, and `rays` at least 2 stride + n long.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn row_rays_avx2(warp: &ViewWarp, (v, u0): (usize, usize), n: usize, rays: &mut [f64]) {
+unsafe fn row_rays_avx2(
+    warp: &ViewWarp,
+    (v, u0): (usize, usize),
+    (n, stride): (usize, usize),
+    rays: &mut [f64],
+) {
     use std::arch::x86_64::*;
-    assert!(n.is_multiple_of(4) && rays.len() == 3 * n);
+    assert!(n.is_multiple_of(4) && n <= stride && rays.len() >= 2 * stride + n);
     let vf = v as f64;
     for j in (0..n).step_by(4) {
         let uf = lane_columns4(u0 + j);
         for i in 0..3 {
-            // SAFETY: i n + j + 4 <= 3 n.
+            // SAFETY: i stride + j + 4 <= 2 stride + n.
             _mm256_storeu_pd(
-                rays.as_mut_ptr().add(i * n + j),
+                rays.as_mut_ptr().add(i * stride + j),
                 ray_lanes4(warp, i, uf, vf),
             );
         }
@@ -1805,23 +1811,19 @@ unsafe fn segment_rays_avx2(
     cols: std::ops::Range<usize>,
     rays: &mut Vec<f64>,
 ) {
-    use std::arch::x86_64::*;
     assert!(cols.len() <= WINDOW_SEGMENT);
     rays.resize(6 * RAY_STRIDE, 0.0);
     let n = cols.len();
-    for (row, count) in [(0usize, (n + 1).div_ceil(4) * 4), (1, n.div_ceil(4) * 4)] {
-        let rf = (y + row) as f64;
-        for j in (0..count).step_by(4) {
-            let uf = lane_columns4(cols.start + j);
-            for i in 0..3 {
-                // SAFETY: j + 4 <= (WINDOW_SEGMENT + 1) rounded up to 4 <= RAY_STRIDE.
-                _mm256_storeu_pd(
-                    rays.as_mut_ptr().add((row * 3 + i) * RAY_STRIDE + j),
-                    ray_lanes4(warp, i, uf, rf),
-                );
-            }
-        }
-    }
+    // (WINDOW_SEGMENT + 1) rounded up to 4 is at most RAY_STRIDE.
+    let (this_row, next_row) = rays.split_at_mut(3 * RAY_STRIDE);
+    let count = (n + 1).div_ceil(4) * 4;
+    row_rays_avx2(warp, (y, cols.start), (count, RAY_STRIDE), this_row);
+    row_rays_avx2(
+        warp,
+        (y + 1, cols.start),
+        (n.div_ceil(4) * 4, RAY_STRIDE),
+        next_row,
+    );
 }
 
 /// `local_affine_row` of the columns `cols` (at most `WINDOW_SEGMENT`), four pixels at a time (AVX2), from
