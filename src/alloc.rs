@@ -6,6 +6,9 @@ use mimalloc as _;
 extern "C" {
     /// From the mimalloc library the `mimalloc` crate links (its Rust binding sits behind a feature).
     fn mi_option_set(option: std::ffi::c_int, value: std::ffi::c_long);
+    /// Frees what the calling thread's heap holds empty and, with `force`, decommits every arena range whose
+    /// purge was scheduled, deadline or not.
+    fn mi_collect(force: bool);
 }
 
 /// `mi_option_purge_delay` in mimalloc's v2 and v3 headers (libmimalloc-sys 0.1.49).
@@ -22,15 +25,28 @@ pub fn purge_freed_memory_at_once() {
 /// Inference allocates and frees the same multi-MB tensors plane chunk after plane chunk; freed memory must stay
 /// with the process for the next chunk, or every reuse faults in fresh zeroed (huge) pages. mimalloc v3 (which
 /// libmimalloc-sys 0.1.49 builds) keeps one purge deadline per arena, set by the first free after a purge and not
-/// moved by later ones, so with any finite delay it purges everything free at each deadline, memory freed a
+/// moved by later ones, so with any short delay it purges everything free at each deadline, memory freed a
 /// millisecond before included: with 1000 ms, `bench infer` at 640x512 x 3 views faulted in about 1 GB of huge pages
 /// in two views and `perf` put 45% of its samples in the kernel's `clear_page_erms` (this VM's page faults are
-/// slow). Inference therefore never purges: 540 page faults instead of ~23,000, 2.1-2.2 s per view instead of
-/// 2.4-3.1 (alternating runs), peak 386 MB instead of 328-345. Fusion turns purging back on
-/// (`purge_freed_memory_at_once`).
+/// slow). Never purging gave 540 page faults instead of ~23,000, 2.1-2.2 s per view instead of 2.4-3.1 (alternating
+/// runs), peak 386 MB instead of 328-345. The delay is an hour rather than "never" (-1): mimalloc then still marks
+/// freed ranges as purgeable, so that `return_freed_memory` can give them back at the few points chosen for it.
+/// Fusion turns purging back on (`purge_freed_memory_at_once`).
 pub fn keep_freed_memory() {
-    unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+    unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, 3_600_000) }
 }
+
+/// Gives the memory freed so far back to the system (after `keep_freed_memory`). What a large view's inference
+/// frees in one phase is mostly not reused by the next: at 1600x1200 (dtu_scan65, 8 views, view cache on) the peak
+/// RSS was 280 MB above the peak of live allocations. Called before a view and before its stage 2, it brought the
+/// peak from 1.72 to 1.46 GB (with the smaller stage-2 cost chunks) for 3-7% more time. At 640x480 the same calls
+/// cost 3-10% for 25 MB, so inference calls it for large views only (`LARGE_VIEW_PIXELS`).
+pub fn return_freed_memory() {
+    unsafe { mi_collect(true) }
+}
+
+/// Views of at least this many (padded) pixels return freed memory between phases (`return_freed_memory`).
+pub const LARGE_VIEW_PIXELS: usize = 1 << 20;
 
 /// Turns transparent huge pages off for this process. mimalloc asks the kernel for huge pages
 /// (`madvise(MADV_HUGEPAGE)`), and on a machine whose memory another program has just fragmented (the scorer

@@ -325,7 +325,7 @@ fn reusing_views_between_reference_views_changes_no_map() {
         .map(|v| infer_view(&scene, &net, &cfg, v, &sources(v), &Device::Cpu).unwrap())
         .collect();
     let mut hits = Vec::new();
-    // A 168x128 view holds about 1.5 MiB: 3 MiB keeps two.
+    // A 168x128 view holds about 1.35 MiB: 3 MiB keeps two.
     for budget in [64, 3] {
         let mut cache = ViewCache::new(budget, schedule.clone());
         for (v, want) in plain.iter().enumerate() {

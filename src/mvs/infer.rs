@@ -52,12 +52,26 @@ pub fn prepare_batch(
     Ok((batch, size))
 }
 
-/// One view of a batch as `prepare_batch_with` leaves it: its padded image (its own storage, so that a cache may
-/// keep it without the batch), its cache key, and its features when the cache had them.
+/// One view of a batch as `prepare_batch_with` leaves it: its decoded (and resized) pixels, which a cache keeps
+/// instead of the normalised image (a quarter of the bytes, and the batch's stacked images are the only f32 copy),
+/// its cache key, and its features when the cache had them.
 struct PreparedView {
     key: ((u32, u32), (u32, u32)),
-    image: Tensor,
+    pixels: Arc<image::RgbImage>,
     cached: Option<Arc<ViewFeatures>>,
+}
+
+/// The normalised image of `pixels`, zero-padded (the normalised mean) at the right and bottom to `pw` x `ph`,
+/// which keeps the intrinsics unchanged. A cached view's pixels give the same tensor as decoding it again.
+fn padded_image(
+    pixels: &image::RgbImage,
+    (pw, ph): (u32, u32),
+    device: &Device,
+) -> candle_core::Result<Tensor> {
+    let (w, h) = pixels.dimensions();
+    image_tensor(pixels, device)?
+        .pad_with_zeros(2, 0, (pw - w) as usize)?
+        .pad_with_zeros(1, 0, (ph - h) as usize)
 }
 
 /// `prepare_batch` taking the views `cache` holds from it (not decoded again).
@@ -85,50 +99,47 @@ fn prepare_batch_with(
     let ph = sizes.iter().map(|s| s.1).max().unwrap_or(8).div_ceil(8) * 8;
     let mut cached = Vec::with_capacity(views.len());
     let mut cams: Vec<Camera> = Vec::with_capacity(views.len());
-    let mut tensors: Vec<Option<Tensor>> = Vec::with_capacity(views.len());
+    let mut pixels: Vec<Option<Arc<image::RgbImage>>> = Vec::with_capacity(views.len());
     for (&v, &(w, h)) in views.iter().zip(&sizes) {
         let mut cam = scene.views[v].camera.scaled(w, h);
         cam.width = pw;
         cam.height = ph;
         cams.push(cam);
         let hit = cache.get(v, ((w, h), (pw, ph)));
-        tensors.push(hit.as_ref().map(|(t, _)| t.clone()));
+        pixels.push(hit.as_ref().map(|(p, _)| p.clone()));
         cached.push(hit.map(|(_, f)| f));
     }
-    // The views not kept are decoded side by side (one image's decoding is serial).
-    let decoded: Vec<(usize, Tensor)> = (0..views.len())
-        .filter(|&i| tensors[i].is_none())
-        .collect::<Vec<_>>()
+    // The views not kept are decoded side by side (one image's decoding is serial), and every view normalised.
+    let prepared: Vec<(Arc<image::RgbImage>, Tensor)> = (0..views.len())
         .into_par_iter()
         .map(|i| {
-            let (v, (w, h)) = (views[i], sizes[i]);
-            let view = &scene.views[v];
-            let img = scene.load_image(v)?;
-            if (img.width(), img.height()) != (view.camera.width, view.camera.height) {
-                return Err(Error::format(
-                    &view.image_path,
-                    "image size changed since the scene was loaded",
-                ));
-            }
-            let img = if (w, h) != (img.width(), img.height()) {
-                image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle)
-            } else {
-                img
+            let pixels = match &pixels[i] {
+                Some(p) => p.clone(),
+                None => {
+                    let (v, (w, h)) = (views[i], sizes[i]);
+                    let view = &scene.views[v];
+                    let img = scene.load_image(v)?;
+                    if (img.width(), img.height()) != (view.camera.width, view.camera.height) {
+                        return Err(Error::format(
+                            &view.image_path,
+                            "image size changed since the scene was loaded",
+                        ));
+                    }
+                    Arc::new(if (w, h) != (img.width(), img.height()) {
+                        image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle)
+                    } else {
+                        img
+                    })
+                }
             };
-            let t = image_tensor(&img, device).map_err(|e| Error::Other(e.to_string()))?;
-            // Zero padding (the normalised mean) at the right and bottom keeps the intrinsics unchanged.
-            let t = t
-                .pad_with_zeros(2, 0, (pw - w) as usize)
-                .and_then(|t| t.pad_with_zeros(1, 0, (ph - h) as usize))
-                .map_err(|e| Error::Other(e.to_string()))?;
-            Ok((i, t))
+            let t =
+                padded_image(&pixels, (pw, ph), device).map_err(|e| Error::Other(e.to_string()))?;
+            Ok((pixels, t))
         })
         .collect::<Result<_>>()?;
-    for (i, t) in decoded {
-        tensors[i] = Some(t);
-    }
-    let tensors: Vec<Tensor> = tensors.into_iter().flatten().collect();
+    let (pixels, tensors): (Vec<_>, Vec<_>) = prepared.into_iter().unzip();
     let images = Tensor::stack(&tensors, 0).map_err(|e| Error::Other(e.to_string()))?;
+    drop(tensors);
     Ok((
         ViewBatch {
             images,
@@ -137,13 +148,13 @@ fn prepare_batch_with(
             depth_max: range.max,
         },
         sizes[0],
-        tensors
+        pixels
             .into_iter()
             .zip(cached)
             .zip(&sizes)
-            .map(|((image, cached), &size)| PreparedView {
+            .map(|((pixels, cached), &size)| PreparedView {
                 key: (size, (pw, ph)),
-                image,
+                pixels,
                 cached,
             })
             .collect(),
@@ -161,13 +172,13 @@ pub fn batch_views(v: usize, sources: &[usize], num_views: usize) -> Vec<usize> 
 struct CachedView {
     /// Working size and padded size.
     key: ((u32, u32), (u32, u32)),
-    image: Tensor,
+    pixels: Arc<image::RgbImage>,
     features: Arc<ViewFeatures>,
 }
 
 impl CachedView {
     fn bytes(&self) -> usize {
-        4 * self.image.elem_count() + self.features.bytes()
+        self.pixels.as_raw().len() + self.features.bytes()
     }
 }
 
@@ -209,12 +220,12 @@ impl ViewCache {
         &mut self,
         view: usize,
         key: ((u32, u32), (u32, u32)),
-    ) -> Option<(Tensor, Arc<ViewFeatures>)> {
+    ) -> Option<(Arc<image::RgbImage>, Arc<ViewFeatures>)> {
         let found = self
             .entries
             .get(&view)
             .filter(|e| e.key == key)
-            .map(|e| (e.image.clone(), e.features.clone()));
+            .map(|e| (e.pixels.clone(), e.features.clone()));
         if found.is_some() {
             self.hits += 1;
         } else {
@@ -287,6 +298,12 @@ pub fn infer_view_cached(
         ));
     }
     crate::alloc::keep_freed_memory();
+    let camera = &scene.views[v].camera;
+    let (w, h) = working_size(camera.width, camera.height, cfg.max_dim);
+    if (w * h) as usize >= crate::alloc::LARGE_VIEW_PIXELS {
+        // What the last view freed (its refinement and writing) goes back before this one is decoded.
+        crate::alloc::return_freed_memory();
+    }
     let (batch, (w, h), cached) = timed(Part::Decode, || {
         prepare_batch_with(scene, &views, cfg.max_dim, device, cache)
     })?;
@@ -294,16 +311,17 @@ pub fn infer_view_cached(
     let err = |e: candle_core::Error| Error::Other(format!("view {v}: {e}"));
     let mut features = Vec::with_capacity(views.len());
     let mut kept = Vec::new();
-    for (&view, p) in views.iter().zip(cached) {
+    for (i, (&view, p)) in views.iter().zip(cached).enumerate() {
         features.push(match p.cached {
             Some(f) => f,
             None => {
-                let f = Arc::new(net.view_features(&p.image, cfg).map_err(err)?);
+                let image = batch.images.get(i).map_err(err)?;
+                let f = Arc::new(net.view_features(&image, cfg).map_err(err)?);
                 kept.push((
                     view,
                     CachedView {
                         key: p.key,
-                        image: p.image,
+                        pixels: p.pixels,
                         features: f.clone(),
                     },
                 ));
@@ -403,7 +421,7 @@ mod tests {
     fn entry() -> CachedView {
         CachedView {
             key: ((8, 8), (8, 8)),
-            image: Tensor::zeros((3, 8, 8), candle_core::DType::F32, &Device::Cpu).unwrap(),
+            pixels: Arc::new(image::RgbImage::new(8, 8)),
             features: Arc::new(ViewFeatures {
                 size: (8, 8),
                 channels: 3,

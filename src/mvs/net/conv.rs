@@ -964,6 +964,60 @@ fn phase_weights(w: &[f32], o: usize, c: usize) -> Vec<f32> {
     out
 }
 
+/// The last step of `Conv2d::forward_upsampled_relu_add`: skip (B, O, H, W) += relu(phase + bias), the phases
+/// (B, 4 O, H/2 + 1, W/2 + 1) interleaved into rows, written over the skip's storage.
+struct InterleaveReluAdd {
+    bias: Vec<f32>,
+    /// (O, H, W).
+    dims: (usize, usize, usize),
+}
+
+impl candle_core::InplaceOp2 for InterleaveReluAdd {
+    fn name(&self) -> &'static str {
+        "msder-interleave-relu-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        let (o, h, w) = self.dims;
+        let (hl, wl) = (h / 2, w / 2);
+        let (hp, wp) = (hl + 1, wl + 1);
+        let (CpuStorage::F32(y), CpuStorage::F32(ph)) = (s1, s2) else {
+            candle_core::bail!("interleave: f32 only");
+        };
+        let (Some((y0, y1)), Some((p0, p1))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("interleave: contiguous tensors only");
+        };
+        let (y, ph) = (&mut y[y0..y1], &ph[p0..p1]);
+        let b = y.len() / (o * h * w).max(1);
+        if y.len() != b * o * h * w || ph.len() != b * 4 * o * hp * wp {
+            candle_core::bail!(
+                "interleave: {} outputs, {} phase values for {b}x{o}x{h}x{w}",
+                y.len(),
+                ph.len()
+            );
+        }
+        y.par_chunks_mut(w).enumerate().for_each(|(row, dst)| {
+            let (plane, oy) = (row / h, row % h);
+            let (bi, oc) = (plane / o, plane % o);
+            let (i, a) = (oy / 2, oy % 2);
+            let phase_row = |pb: usize| {
+                let p = (bi * 4 * o + (2 * a + pb) * o + oc) * hp + i + a;
+                &ph[p * wp..(p + 1) * wp]
+            };
+            let (even, odd) = (&phase_row(0)[..wl], &phase_row(1)[1..]);
+            direct_conv::interleave_relu_add(even, odd, self.bias[oc], dst);
+        });
+        Ok(())
+    }
+}
+
 impl Conv2d {
     /// `relu(conv(upsample_nearest2d(x, 2h, 2w))) + skip` for a 3x3, stride-1 conv with a bias, where `skip` is
     /// (B, O, 2h, 2w). At inference it never builds the upsampled input: each of the four output phases is a 2x2
@@ -971,7 +1025,11 @@ impl Conv2d {
     /// multiply-adds), and the bias, ReLU and skip are added as the phases are interleaved. The folded sums
     /// reassociate the additions, so values differ from the plain ops by rounding only. Elsewhere (training, the
     /// stock conv, other shapes) it runs the plain ops.
-    pub fn forward_upsampled_relu_add(&self, x: &Tensor, skip: &Tensor) -> Result<Tensor> {
+    ///
+    /// `skip` is consumed: at inference the result is written over it (when its storage holds just this tensor),
+    /// which keeps one full-resolution activation less alive (58 MB per plane at 1600x1200), so the caller must hold
+    /// no other handle on that storage.
+    pub fn forward_upsampled_relu_add(&self, x: &Tensor, skip: Tensor) -> Result<Tensor> {
         let (b, c, hl, wl) = x.dims4()?;
         let (sb, o, h, w) = skip.dims4()?;
         let (wo, wc, k, _) = self.weight.dims4()?;
@@ -1005,33 +1063,15 @@ impl Conv2d {
         count_flops(x, &folded, 1, 1)?;
         // phases (B, 4 O, h + 1, w + 1): phase 2a + b's output (i, j) is at (i + a, j + b).
         let phases = x.contiguous()?.apply_op2(&folded, geometry)?;
-        let (hp, wp) = (hl + 1, wl + 1);
-        // Every element is written below.
-        let mut y: Vec<f32> = Vec::with_capacity(b * o * h * w);
-        #[allow(clippy::uninit_vec)]
-        unsafe {
-            y.set_len(b * o * h * w)
-        };
-        with_host_values(&phases, |ph| {
-            with_host_values(&skip.contiguous()?, |sk| {
-                y.par_chunks_mut(w)
-                    .zip(sk.par_chunks(w))
-                    .enumerate()
-                    .for_each(|(row, (dst, skip_row))| {
-                        let (plane, oy) = (row / h, row % h);
-                        let (bi, oc) = (plane / o, plane % o);
-                        let (i, a) = (oy / 2, oy % 2);
-                        let phase_row = |pb: usize| {
-                            let p = (bi * 4 * o + (2 * a + pb) * o + oc) * hp + i + a;
-                            &ph[p * wp..(p + 1) * wp]
-                        };
-                        let (even, odd) = (&phase_row(0)[..wl], &phase_row(1)[1..]);
-                        direct_conv::interleave_relu_add(even, odd, bias[oc], skip_row, dst);
-                    });
-                Ok::<(), candle_core::Error>(())
-            })?
-        })??;
-        Tensor::from_vec(y, (b, o, h, w), x.device())
+        let skip = skip.contiguous()?;
+        skip.inplace_op2(
+            &phases,
+            &InterleaveReluAdd {
+                bias,
+                dims: (o, h, w),
+            },
+        )?;
+        Ok(skip)
     }
 }
 
@@ -1298,7 +1338,9 @@ mod tests {
             let wt = Tensor::from_vec(rand_vec(o * c * 9, &mut rng), (o, c, 3, 3), &dev).unwrap();
             let bias = Tensor::from_vec(rand_vec(o, &mut rng), o, &dev).unwrap();
             let conv = Conv2d::new(wt, Some(bias), 1, 1);
-            let fast = conv.forward_upsampled_relu_add(&x, &skip).unwrap();
+            let fast = conv
+                .forward_upsampled_relu_add(&x, skip.copy().unwrap())
+                .unwrap();
             let plain = (conv
                 .stock
                 .forward(&x.upsample_nearest2d(2 * hl, 2 * wl).unwrap())

@@ -730,27 +730,20 @@ impl DirectConv<'_> {
     }
 }
 
-/// One output row of the upsampled convolution from its two column phases: `dst[2j] = max(even[j] + bias, 0) +
-/// skip[2j]`, `dst[2j + 1] = max(odd[j] + bias, 0) + skip[2j + 1]` (16 pairs at a time with AVX-512; the same
-/// operations either way).
-pub(super) fn interleave_relu_add(
-    even: &[f32],
-    odd: &[f32],
-    bias: f32,
-    skip: &[f32],
-    dst: &mut [f32],
-) {
+/// One output row of the upsampled convolution from its two column phases, added to the skip row `dst` in place:
+/// `dst[2j] = max(even[j] + bias, 0) + dst[2j]`, `dst[2j + 1] = max(odd[j] + bias, 0) + dst[2j + 1]` (16 pairs at a
+/// time with AVX-512; the same operations either way).
+pub(super) fn interleave_relu_add(even: &[f32], odd: &[f32], bias: f32, dst: &mut [f32]) {
     let pairs = dst.len() / 2;
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
     if avx512() {
         // SAFETY: AVX-512 F is present.
-        done =
-            unsafe { interleave_relu_add_avx512(&even[..pairs], &odd[..pairs], bias, skip, dst) };
+        done = unsafe { interleave_relu_add_avx512(&even[..pairs], &odd[..pairs], bias, dst) };
     }
     for j in done..pairs {
-        dst[2 * j] = (even[j] + bias).max(0.0) + skip[2 * j];
-        dst[2 * j + 1] = (odd[j] + bias).max(0.0) + skip[2 * j + 1];
+        dst[2 * j] = (even[j] + bias).max(0.0) + dst[2 * j];
+        dst[2 * j + 1] = (odd[j] + bias).max(0.0) + dst[2 * j + 1];
     }
 }
 
@@ -761,7 +754,6 @@ unsafe fn interleave_relu_add_avx512(
     even: &[f32],
     odd: &[f32],
     bias: f32,
-    skip: &[f32],
     dst: &mut [f32],
 ) -> usize {
     let low = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
@@ -778,7 +770,7 @@ unsafe fn interleave_relu_add_avx512(
             let at = 2 * j + half;
             let v = _mm512_add_ps(
                 _mm512_permutex2var_ps(e, pick, o),
-                _mm512_loadu_ps(skip.as_ptr().add(at)),
+                _mm512_loadu_ps(dst.as_ptr().add(at)),
             );
             _mm512_storeu_ps(dst.as_mut_ptr().add(at), v);
         }
@@ -800,8 +792,8 @@ mod tests {
                     .collect::<Vec<_>>()
             };
             let (even, odd, skip) = (v(pairs + 1, 0.0), v(pairs + 1, 3.0), v(2 * pairs, 7.0));
-            let mut fast = vec![0f32; 2 * pairs];
-            interleave_relu_add(&even, &odd, -0.1, &skip, &mut fast);
+            let mut fast = skip.clone();
+            interleave_relu_add(&even, &odd, -0.1, &mut fast);
             let plain: Vec<f32> = (0..2 * pairs)
                 .map(|i| {
                     let p = if i % 2 == 0 { even[i / 2] } else { odd[i / 2] };

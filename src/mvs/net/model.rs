@@ -156,11 +156,12 @@ pub fn image_tensor(img: &image::RgbImage, device: &Device) -> candle_core::Resu
 /// Floats of cost volume the regulariser takes at once (its activations are a few times that).
 const REGULARISER_CHUNK_FLOATS: usize = 8 << 20;
 
-/// Floats of cost volume one variance pass makes (rounded down to whole regulariser chunks): 256 MB, four of
-/// stage 2's planes at 1600x1200. Measured there (`msder bench infer`, dtu_scan65, 5 views): the stage-2 cost
-/// took 1.3-1.5 s instead of 2.7 s (one plane per pass), the stage-1 cost 0.67-0.73 s instead of 0.83-0.85, for
-/// a peak of 1.42 GB instead of 1.19; 128 MB gained less (1.5-2.0 s).
-const COST_CHUNK_FLOATS: usize = 64 << 20;
+/// Floats of cost volume one variance pass makes (rounded down to whole regulariser chunks): 128 MB, two of
+/// stage 2's planes at 1600x1200 (every plane at 640x512). One pass per plane took 2.7 s there, four planes 1.3-1.5 s
+/// (an older build). Today's build (`msder bench infer --scene dtu_scan65 --views 5`): two planes 0.53-0.56 s, four
+/// 0.41 s, but four put a 234 MB tensor on top of the peak, which `msder infer` over 8 views then ran at 1.76 GB
+/// instead of 1.46 (with `alloc::return_freed_memory`).
+const COST_CHUNK_FLOATS: usize = 32 << 20;
 
 /// Planes per chunk so that a chunk of the cost volume holds about `budget` floats (inference only).
 fn plane_chunk(planes: usize, per_plane: usize, budget: usize) -> usize {
@@ -577,6 +578,10 @@ impl MsderNet {
         train: bool,
     ) -> candle_core::Result<StageOutput> {
         let (_, _, hh, ww) = batch.images.dims4()?;
+        if !train && hh * ww >= crate::alloc::LARGE_VIEW_PIXELS {
+            // Stage 1's and the features' freed memory goes back before stage 2's larger tensors.
+            crate::alloc::return_freed_memory();
+        }
         let (h, w) = (hh / 4, ww / 4);
         let dev = batch.images.device();
         let d2 = self.arch.stage2_planes;

@@ -44,7 +44,7 @@ impl CostRegularizer {
         let (d, _, h, w) = cost.dims4()?;
         let x0 = self.s_in.forward_relu(cost)?;
         let x1 = self.s_mid.forward_relu(&self.s_down.forward_relu(&x0)?)?;
-        let up = self.s_up.forward_upsampled_relu_add(&x1, &x0)?;
+        let up = self.s_up.forward_upsampled_relu_add(&x1, x0)?;
         let spatial = self.s_out.forward(&up)?.reshape((d, h, w))?;
         let reduced = self.c_reduce.forward(cost)?.reshape((d, h, w))?;
         Ok((spatial, reduced))
