@@ -742,8 +742,8 @@ pub(super) fn interleave_relu_add(even: &[f32], odd: &[f32], bias: f32, dst: &mu
         done = unsafe { interleave_relu_add_avx512(&even[..pairs], &odd[..pairs], bias, dst) };
     }
     for j in done..pairs {
-        dst[2 * j] = (even[j] + bias).max(0.0) + dst[2 * j];
-        dst[2 * j + 1] = (odd[j] + bias).max(0.0) + dst[2 * j + 1];
+        dst[2 * j] += (even[j] + bias).max(0.0);
+        dst[2 * j + 1] += (odd[j] + bias).max(0.0);
     }
 }
 
