@@ -39,8 +39,9 @@ pub fn keep_freed_memory() {
 /// Gives the memory freed so far back to the system (after `keep_freed_memory`). What a large view's inference
 /// frees in one phase is mostly not reused by the next: at 1600x1200 (dtu_scan65, 8 views, view cache on) the peak
 /// RSS was 280 MB above the peak of live allocations. Called before a view and before its stage 2, it brought the
-/// peak from 1.72 to 1.46 GB (with the smaller stage-2 cost chunks) for 3-7% more time. At 640x480 the same calls
-/// cost 3-10% for 25 MB, so inference calls it for large views only (`LARGE_VIEW_PIXELS`).
+/// maximum resident size from 1,757,448-1,759,892 KiB to 1,427,848-1,451,880 (with the smaller stage-2 cost chunks)
+/// for 5-7% more time. At 640x480 the same calls cost 3-10% for 25 MB, so inference calls it for large views only
+/// (`LARGE_VIEW_PIXELS`).
 pub fn return_freed_memory() {
     unsafe { mi_collect(true) }
 }

@@ -159,8 +159,8 @@ const REGULARISER_CHUNK_FLOATS: usize = 8 << 20;
 /// Floats of cost volume one variance pass makes (rounded down to whole regulariser chunks): 128 MB, two of
 /// stage 2's planes at 1600x1200 (every plane at 640x512). One pass per plane took 2.7 s there, four planes 1.3-1.5 s
 /// (an older build). Today's build (`msder bench infer --scene dtu_scan65 --views 5`): two planes 0.53-0.56 s, four
-/// 0.41 s, but four put a 234 MB tensor on top of the peak, which `msder infer` over 8 views then ran at 1.76 GB
-/// instead of 1.46 (with `alloc::return_freed_memory`).
+/// 0.41 s, but four put a 234 MB tensor on top of the peak: `msder infer` over dtu_scan65's views 0..8 (with
+/// `alloc::return_freed_memory`) reached a maximum resident size of 1,544,160 KiB instead of 1,427,848-1,451,880.
 const COST_CHUNK_FLOATS: usize = 32 << 20;
 
 /// Planes per chunk so that a chunk of the cost volume holds about `budget` floats (inference only).
