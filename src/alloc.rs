@@ -46,8 +46,15 @@ pub fn return_freed_memory() {
     unsafe { mi_collect(true) }
 }
 
-/// Views of at least this many (padded) pixels return freed memory between phases (`return_freed_memory`).
+/// Views of at least this many pixels return freed memory between phases (`return_freed_memory`).
 pub const LARGE_VIEW_PIXELS: usize = 1 << 20;
+
+/// `return_freed_memory` when inference works on a view of `pixels` pixels of at least `LARGE_VIEW_PIXELS`.
+pub fn return_freed_memory_for_view(pixels: usize) {
+    if pixels >= LARGE_VIEW_PIXELS {
+        return_freed_memory()
+    }
+}
 
 /// Turns transparent huge pages off for this process. mimalloc asks the kernel for huge pages
 /// (`madvise(MADV_HUGEPAGE)`), and on a machine whose memory another program has just fragmented (the scorer

@@ -298,12 +298,10 @@ pub fn infer_view_cached(
         ));
     }
     crate::alloc::keep_freed_memory();
+    // What the last view freed (its refinement and writing) goes back before this one is decoded.
     let camera = &scene.views[v].camera;
-    let (w, h) = working_size(camera.width, camera.height, cfg.max_dim);
-    if (w * h) as usize >= crate::alloc::LARGE_VIEW_PIXELS {
-        // What the last view freed (its refinement and writing) goes back before this one is decoded.
-        crate::alloc::return_freed_memory();
-    }
+    let (rw, rh) = working_size(camera.width, camera.height, cfg.max_dim);
+    crate::alloc::return_freed_memory_for_view(rw as usize * rh as usize);
     let (batch, (w, h), cached) = timed(Part::Decode, || {
         prepare_batch_with(scene, &views, cfg.max_dim, device, cache)
     })?;

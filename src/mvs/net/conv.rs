@@ -1026,9 +1026,9 @@ impl Conv2d {
     /// reassociate the additions, so values differ from the plain ops by rounding only. Elsewhere (training, the
     /// stock conv, other shapes) it runs the plain ops.
     ///
-    /// `skip` is consumed: at inference the result is written over it (when its storage holds just this tensor),
-    /// which keeps one full-resolution activation less alive (58 MB per plane at 1600x1200), so the caller must hold
-    /// no other handle on that storage.
+    /// `skip` is consumed: at inference the result is written into its storage (after `contiguous`, which copies
+    /// only a strided tensor), which keeps one full-resolution activation less alive (58 MB per plane at 1600x1200),
+    /// so the caller must hold no other handle on that storage.
     pub fn forward_upsampled_relu_add(&self, x: &Tensor, skip: Tensor) -> Result<Tensor> {
         let (b, c, hl, wl) = x.dims4()?;
         let (sb, o, h, w) = skip.dims4()?;

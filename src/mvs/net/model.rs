@@ -578,9 +578,9 @@ impl MsderNet {
         train: bool,
     ) -> candle_core::Result<StageOutput> {
         let (_, _, hh, ww) = batch.images.dims4()?;
-        if !train && hh * ww >= crate::alloc::LARGE_VIEW_PIXELS {
+        if !train {
             // Stage 1's and the features' freed memory goes back before stage 2's larger tensors.
-            crate::alloc::return_freed_memory();
+            crate::alloc::return_freed_memory_for_view(hh * ww);
         }
         let (h, w) = (hh / 4, ww / 4);
         let dev = batch.images.device();
