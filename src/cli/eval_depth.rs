@@ -115,6 +115,9 @@ pub fn run(args: EvalDepthArgs) -> Result<()> {
             mean(|r| r.within_1pct_network)
         );
     }
+    if !stereo_rows.is_empty() {
+        print_bad_by_kind(&stereo_rows);
+    }
     let mut reliability_json = serde_json::Value::Null;
     if !stereo_rows.is_empty() {
         reliability_json = print_stereo_reliability(&stereo_rows, &cfg.fusion.calibration);
@@ -144,6 +147,88 @@ pub fn run(args: EvalDepthArgs) -> Result<()> {
         msder::io::write_json(&o, &json)?;
     }
     Ok(())
+}
+
+/// Where each pair's bad pixels are (`StereoRow::bad_by_kind`), in % of its GT pixels, and the mean over the pairs:
+/// what part of the bad-2px share matching could win back (textured pixels) and what needs a prior instead.
+fn print_bad_by_kind(rows: &[msder::mvs::eval::StereoRow]) {
+    use msder::mvs::eval::{BadPixelBreakdown, KindShares, OCCLUSION_PX, UNTEXTURED_RATIO};
+    println!(
+        "bad 2px by kind, % of GT pixels (out = outside the right view, occl = occluded in it by > {OCCLUSION_PX} px, \
+         untex = texture ratio < {UNTEXTURED_RATIO} or saturated, text = the rest; near = depth too near):"
+    );
+    println!(
+        "{:<14} {:>29}   {:>35}   {:>35}",
+        "", "GT pixels", "network alone: bad", "completed: bad"
+    );
+    let head = |near: bool| {
+        format!(
+            "{:>6} {:>6} {:>6} {:>6}{}",
+            "out",
+            "occl",
+            "untex",
+            "text",
+            if near {
+                format!(" {:>5}", "near")
+            } else {
+                String::new()
+            }
+        )
+    };
+    println!(
+        "{:<14} {}   {}   {}",
+        "scene",
+        head(false),
+        head(true),
+        head(true)
+    );
+    let cells = |k: &KindShares, near: Option<f64>| {
+        let mut t: String = k
+            .values()
+            .iter()
+            .map(|v| format!("{:>6.1} ", 100.0 * v))
+            .collect();
+        if let Some(n) = near {
+            t.push_str(&format!("{:>5.1}", 100.0 * n));
+        }
+        t
+    };
+    let line = |name: &str, b: &BadPixelBreakdown| {
+        println!(
+            "{:<14} {}  {}  {}",
+            name,
+            cells(&b.pixels, None),
+            cells(&b.network, Some(b.network_too_near)),
+            cells(&b.completed, Some(b.completed_too_near))
+        )
+    };
+    for r in rows {
+        line(&r.scene, &r.bad_by_kind);
+    }
+    let n = rows.len().max(1) as f64;
+    let mean = |f: fn(&BadPixelBreakdown) -> &KindShares| {
+        let mut m = KindShares::default();
+        for r in rows {
+            let k = f(&r.bad_by_kind);
+            m.out_of_view += k.out_of_view / n;
+            m.occluded += k.occluded / n;
+            m.untextured += k.untextured / n;
+            m.textured += k.textured / n;
+        }
+        m
+    };
+    let mean_of =
+        |f: fn(&BadPixelBreakdown) -> f64| rows.iter().map(|r| f(&r.bad_by_kind)).sum::<f64>() / n;
+    line(
+        "all (mean)",
+        &BadPixelBreakdown {
+            pixels: mean(|b| &b.pixels),
+            network: mean(|b| &b.network),
+            completed: mean(|b| &b.completed),
+            network_too_near: mean_of(|b| b.network_too_near),
+            completed_too_near: mean_of(|b| b.completed_too_near),
+        },
+    );
 }
 
 /// The reliability curves of the network maps' raw and calibrated confidence over every pair's GT pixels (real
