@@ -115,11 +115,9 @@ pub fn run(args: EvalDepthArgs) -> Result<()> {
             mean(|r| r.within_1pct_network)
         );
     }
-    if !stereo_rows.is_empty() {
-        print_bad_by_kind(&stereo_rows);
-    }
     let mut reliability_json = serde_json::Value::Null;
     if !stereo_rows.is_empty() {
+        print_bad_by_kind(&stereo_rows);
         reliability_json = print_stereo_reliability(&stereo_rows, &cfg.fusion.calibration);
     }
     let tmp = tempdir_path("eval");
