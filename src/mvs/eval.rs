@@ -55,7 +55,7 @@ pub fn stereo_errors(depth: &[f32], gt: &[f32], fb: f64) -> (usize, f64, f64) {
         }
         n += 1;
         let p = *p as f64;
-        if !(p > 0.0) || (fb / p - fb / g).abs() > 2.0 {
+        if judge_2px(p, g, fb).0 {
             bad += 1;
         }
         if p > 0.0 && (p - g).abs() < 0.01 * g {
@@ -64,6 +64,16 @@ pub fn stereo_errors(depth: &[f32], gt: &[f32], fb: f64) -> (usize, f64, f64) {
     }
     let d = n.max(1) as f64;
     (n, bad as f64 / d, within as f64 / d)
+}
+
+/// Whether a prediction `p` of GT depth `g` is bad at 2 px of disparity (missing counts as bad), and whether it
+/// is more than 2 px too near; `fb` = focal x baseline.
+fn judge_2px(p: f64, g: f64, fb: f64) -> (bool, bool) {
+    if !(p > 0.0) {
+        return (true, false);
+    }
+    let e = fb / p - fb / g;
+    (e.abs() > 2.0, e > 2.0)
 }
 
 /// What a left-view GT pixel is to two-view matching (`pixel_kinds`).
@@ -135,15 +145,16 @@ pub struct BadPixelBreakdown {
 }
 
 /// The kind of each left-view pixel with GT depth (None elsewhere), from both views' GT depth maps (0 = unknown;
-/// a right pixel without GT hides nothing), the left image's texture ratios and saturated pixels.
+/// a right pixel without GT hides nothing), the left image's texture ratios and saturated pixels; `fb` = focal x
+/// baseline.
 pub fn pixel_kinds(
     (left, right): (&crate::camera::Camera, &crate::camera::Camera),
     (gt_left, gt_right): (&[f32], &[f32]),
     (ratio, saturated): (&[f32], &[bool]),
+    fb: f64,
 ) -> Vec<Option<PixelKind>> {
     let (w, h) = (left.width as usize, left.height as usize);
     let (rw, rh) = (right.width as usize, right.height as usize);
-    let fb = left.k[(0, 0)] * (left.center() - right.center()).norm();
     (0..w * h)
         .map(|i| {
             let g = gt_left[i] as f64;
@@ -182,26 +193,17 @@ pub fn bad_pixel_breakdown(
 ) -> BadPixelBreakdown {
     let mut b = BadPixelBreakdown::default();
     let n = kinds.iter().flatten().count().max(1) as f64;
-    // (bad, too near) of a prediction p against GT g.
-    let judge = |p: f32, g: f32| {
-        let (p, g) = (p as f64, g as f64);
-        if !(p > 0.0) {
-            return (true, false);
-        }
-        let e = fb / p - fb / g;
-        (e.abs() > 2.0, e > 2.0)
-    };
     for (i, kind) in kinds.iter().enumerate() {
         let Some(kind) = *kind else { continue };
         b.pixels.add(kind, 1.0 / n);
-        let (bad, near) = judge(network[i], gt[i]);
+        let (bad, near) = judge_2px(network[i] as f64, gt[i] as f64, fb);
         if bad {
             b.network.add(kind, 1.0 / n);
         }
         if near {
             b.network_too_near += 1.0 / n;
         }
-        let (bad, near) = judge(completed[i], gt[i]);
+        let (bad, near) = judge_2px(completed[i] as f64, gt[i] as f64, fb);
         if bad {
             b.completed.add(kind, 1.0 / n);
         }
@@ -274,7 +276,7 @@ pub fn eval_stereo(
     } else {
         vec![0.0; right.depth.len()]
     };
-    let kinds = pixel_kinds((c0, c1), (&gt.data, &gt_right), (&ratio, &saturated));
+    let kinds = pixel_kinds((c0, c1), (&gt.data, &gt_right), (&ratio, &saturated), fb);
     let bad_by_kind = bad_pixel_breakdown(&kinds, (&left.depth, &dense), &gt.data, fb);
     let outcomes = (0..gt.data.len())
         .filter(|&i| gt.data[i] > 0.0 && left.depth[i] > 0.0)
@@ -430,6 +432,8 @@ mod tests {
 
     const W: usize = 40;
     const H: usize = 20;
+    /// Focal x baseline of `scene`'s pair.
+    const FB: f64 = 10.0;
 
     /// A rectified pair (f = 100, the right camera 0.1 to the right: focal x baseline 10) looking at a background
     /// plane at depth 2 (5 px of disparity) with a box at depth 1 (10 px) in left columns 20..26, right 10..16.
@@ -467,7 +471,7 @@ mod tests {
         let mut saturated = vec![false; W * H];
         ratio[3 * W + 30] = 1.0;
         saturated[4 * W + 31] = true;
-        let kinds = pixel_kinds((&l, &r), (&gt_l, &gt_r), (&ratio, &saturated));
+        let kinds = pixel_kinds((&l, &r), (&gt_l, &gt_r), (&ratio, &saturated), FB);
         for y in 0..H {
             for x in 0..W {
                 let expect = if (x, y) == (0, 0) {
@@ -492,7 +496,7 @@ mod tests {
     fn the_breakdown_splits_the_bad_pixels_by_kind_and_sums_to_the_bad_share() {
         let ((l, r), gt_l, gt_r) = scene();
         let (ratio, saturated) = (vec![5.0f32; W * H], vec![false; W * H]);
-        let kinds = pixel_kinds((&l, &r), (&gt_l, &gt_r), (&ratio, &saturated));
+        let kinds = pixel_kinds((&l, &r), (&gt_l, &gt_r), (&ratio, &saturated), FB);
         let mut network = gt_l.clone();
         network[2 * W + 1] = 0.0; // out of view, missing: bad
         network[2 * W + 16] = 3.0; // occluded, 1.67 px too far: within 2 px
@@ -500,8 +504,7 @@ mod tests {
         network[5 * W + 30] = 1.2; // textured, 3.3 px too near: bad
         network[6 * W + 30] = 1.8; // textured, 0.56 px too near: within 2 px
         let completed = gt_l.clone();
-        let fb = 10.0;
-        let b = bad_pixel_breakdown(&kinds, (&network, &completed), &gt_l, fb);
+        let b = bad_pixel_breakdown(&kinds, (&network, &completed), &gt_l, FB);
         let n = (W * H) as f64;
         assert_eq!(
             b.pixels.values().map(|v| (v * n).round()),
@@ -513,7 +516,7 @@ mod tests {
         );
         assert_eq!((b.network_too_near * n).round(), 1.0);
         assert_eq!(b.completed, KindShares::default());
-        let (_, bad2, _) = stereo_errors(&network, &gt_l, fb);
+        let (_, bad2, _) = stereo_errors(&network, &gt_l, FB);
         assert!((b.network.values().iter().sum::<f64>() - bad2).abs() < 1e-12);
     }
 }
