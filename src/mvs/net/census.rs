@@ -635,8 +635,9 @@ impl CensusCodes {
 
     /// One (source, plane) of row y's columns `cols` of `pixel_cost`, four pixels at a time (AVX2): the local
     /// affine maps (`local_affine_from_rays_avx2`, from the segment's rays in `sc.rays`) and per window tap the
-    /// four pixels' source pixels (`TapTerms4::tap`, from registers), then the source's three channel codes
-    /// read, XORed with the reference's (`sc.planar`: rows r0.., channel-planar), counted (`differing_bits4`), summed over the taps
+    /// four pixels' source pixels (`TapTerms4::tap`, from registers), then lane by lane the source's three
+    /// channel codes XORed with the reference's (`sc.planar`: rows r0.., channel-planar) and counted by POPCNT
+    /// in general-purpose registers (the vector pipes are busy with the taps' arithmetic), summed over the taps
     /// per pixel, and added to the pixel's entry at plane k. The last `cols.len() % 4` pixels take the scalar taps
     /// and lookups. Integer sums: the same numbers as the scalar loop.
     ///
@@ -661,8 +662,7 @@ impl CensusCodes {
         debug_assert!(self.channels == 3 && cols.end <= ww);
         local_affine_from_rays_avx2(warp, y, zs, cols.clone(), &sc.rays, &mut sc.affine);
         let a = &sc.affine;
-        let src = self.codes[s + 1].as_ptr() as *const i64;
-        let none = _mm256_set1_epi64x(NONE as i64);
+        let src = self.codes[s + 1].as_ptr();
         let full = cols.start + cols.len() / 4 * 4;
         for j in (cols.start..full).step_by(4) {
             let valid = &a.valid[j..j + 4];
@@ -672,13 +672,14 @@ impl CensusCodes {
             let lane = |i: usize| if valid[i] { -1i32 } else { 0 };
             let ok = _mm_set_epi32(lane(3), lane(2), lane(1), lane(0));
             let terms = Affine4::load(a, j).terms();
-            let (mut sum, mut cnt) = (_mm256_setzero_si256(), _mm256_setzero_si256());
+            let (mut sums, mut cnts) = ([0u32; 4], [0u32; 4]);
             for dy in -1i64..=1 {
                 let wy = y as i64 + dy;
                 if wy < 0 || wy >= hh as i64 {
                     continue;
                 }
-                let row = wy as usize - r0;
+                // The reference's codes of window row wy, channel-planar.
+                let planar = sc.planar[(wy as usize - r0) * 3 * ww..].as_ptr();
                 for dx in -1i64..=1 {
                     // Lanes x = j..j + 4 whose window pixel x + dx is inside the reference.
                     let mut inside = ok;
@@ -688,28 +689,33 @@ impl CensusCodes {
                     if dx > 0 && j + 4 == ww {
                         inside = _mm_and_si128(inside, _mm_set_epi32(0, -1, -1, -1));
                     }
-                    let q = _mm256_cvtepu32_epi64(terms.tap((dx, dy), inside, (hh, ww)));
-                    let seen =
-                        _mm256_xor_si256(_mm256_cmpeq_epi64(q, none), _mm256_set1_epi64x(-1));
-                    if _mm256_testz_si256(seen, seen) == 1 {
-                        continue;
+                    let mut q = [NONE; 4];
+                    _mm_storeu_si128(
+                        q.as_mut_ptr() as *mut __m128i,
+                        terms.tap((dx, dy), inside, (hh, ww)),
+                    );
+                    // Per lane, in general-purpose registers: its source pixel's three codes against the
+                    // reference's at x + dx, counted by POPCNT.
+                    for (i, &qi) in q.iter().enumerate() {
+                        if qi == NONE {
+                            continue;
+                        }
+                        // SAFETY: a seen lane's source pixel qi is below the source's pixel count, and its
+                        // window pixel x + dx lies inside the row (`inside`), whose codes `sc.planar` holds.
+                        let (at, xr) = (
+                            src.add(3 * qi as usize),
+                            (j as i64 + i as i64 + dx) as usize,
+                        );
+                        sums[i] += (*at ^ *planar.add(xr)).count_ones()
+                            + (*at.add(1) ^ *planar.add(ww + xr)).count_ones()
+                            + (*at.add(2) ^ *planar.add(2 * ww + xr)).count_ones();
+                        cnts[i] += 1;
                     }
-                    // Reference pixels x + dx of the lanes that are seen (inside 0..ww); the masked load reads
-                    // no other lane, and the pointer is formed with wrapping arithmetic.
-                    let bits = differing_bits4(src, q, seen, |c| {
-                        let base = sc.planar.as_ptr().wrapping_add((row * 3 + c) * ww + j);
-                        _mm256_maskload_epi64(base.wrapping_offset(dx as isize) as *const i64, seen)
-                    });
-                    sum = _mm256_add_epi64(sum, _mm256_and_si256(bits, seen));
-                    cnt = _mm256_sub_epi64(cnt, seen);
                 }
             }
-            let (mut sums, mut cnts) = ([0u64; 4], [0u64; 4]);
-            _mm256_storeu_si256(sums.as_mut_ptr() as *mut __m256i, sum);
-            _mm256_storeu_si256(cnts.as_mut_ptr() as *mut __m256i, cnt);
             for i in 0..4 {
-                sc.sum[(j + i) * d + k] += sums[i] as u32;
-                sc.cnt[(j + i) * d + k] += cnts[i] as u32;
+                sc.sum[(j + i) * d + k] += sums[i];
+                sc.cnt[(j + i) * d + k] += cnts[i];
             }
         }
         for x in full..cols.end {
