@@ -153,10 +153,11 @@ fn a_cancelled_task_is_redone_alone_and_the_result_is_the_same() {
         return;
     }
     let d = tempfile::tempdir().unwrap();
-    // Four views of 640x512 per task (several seconds of work), so that a task cancelled as it starts is cancelled
-    // mid-run. (A loaded CI machine has reported a task running only as it finished its last view: at 320x256,
-    // and on 2026-12-21 at 480x384 once inference had become several times faster. The cancel then came after the
-    // work, and nothing was left to resubmit.)
+    // Four views of 640x512 per task, and task 1 is cancelled once its first view is stamped done: the cancel then
+    // lands with three views left, however fast inference is. (Cancelling once squeue said RUNNING raced the work:
+    // a loaded CI machine reported the task running only as it finished its last view, at 320x256, on 2026-12-21 at
+    // 480x384 once inference had become several times faster, and on 2026-12-23 at 640x512, in the first CI run after
+    // census stage 2 became faster; nothing was then left to resubmit.)
     let root = common::dtu_scene(d.path(), 12, (640, 512), 82, 4.0);
     let expected = single_process(&root, &d.path().join("single"));
     let out = d.path().join("cluster");
@@ -164,14 +165,24 @@ fn a_cancelled_task_is_redone_alone_and_the_result_is_the_same() {
     let j = jobs(&out);
     let array = j["array_job"].as_str().unwrap().to_string();
     let fusion = j["fusion_jobs"][0].as_str().unwrap().to_string();
-    // Cancel task 1 once it runs.
+    let task1: Vec<u64> = j["tasks"][1]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|s| s["start"].as_u64().unwrap()..s["end"].as_u64().unwrap())
+        .collect();
+    assert!(task1.len() >= 2, "task 1 has views {task1:?}");
+    let stamped = || {
+        task1
+            .iter()
+            .filter(|v| out.join("depth").join(format!("{v:08}.stamp")).exists())
+            .count()
+    };
+    // Cancel task 1 once one of its views is done.
     let task = format!("{array}_1");
     let mut cancelled = false;
-    for _ in 0..600 {
-        if squeue(&array)
-            .iter()
-            .any(|(id, st)| *id == task && st == "RUNNING")
-        {
+    for _ in 0..2400 {
+        if stamped() > 0 {
             let mut c = Command::new("scancel");
             c.arg(&task);
             if let Some(conf) = slurm_conf() {
@@ -183,18 +194,12 @@ fn a_cancelled_task_is_redone_alone_and_the_result_is_the_same() {
         }
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
-    assert!(cancelled, "task 1 never ran");
+    assert!(cancelled, "no view of task 1 was done within 2 minutes");
     wait_until_gone(&format!("{array},{fusion}"));
     assert!(
         !out.join("fused.ply").exists(),
         "fusion must not run on an incomplete scene"
     );
-    let task1: Vec<u64> = j["tasks"][1]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|s| s["start"].as_u64().unwrap()..s["end"].as_u64().unwrap())
-        .collect();
     // The same command again: only task 1's unfinished views are submitted, and the cloud is the same.
     common::run_ok(&mut slurm_cmd(&root, &out, 4, true));
     let again: Vec<u64> = jobs(&out)["tasks"]
