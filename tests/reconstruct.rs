@@ -221,6 +221,10 @@ fn killed_run_resumes_to_the_same_cloud() {
         }
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
+    // Stopped (SIGSTOP) while the refused runs below start, so that it cannot finish its last views meanwhile: at
+    // 160x128 the whole test takes about 1.5 s, so the margin without it was small and shrank as inference sped up.
+    // SAFETY: a plain kill(2) of our own child, which is still running (it has views left).
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGSTOP) }, 0);
     // While it runs, a second run on its folder is refused (a --views shard too), naming the one that holds it.
     for views in [None, Some("0..2")] {
         let mut second = msder();
