@@ -427,9 +427,6 @@ impl CensusCodes {
                     // sources' codes a segment's window reads at row y are most of those it reads at row y + 1,
                     // and those of every source stay in the L2 cache (a whole row's, read source after source, did
                     // not at 1600 pixels with four sources).
-                    let nrows = rows.len() / (ww * d);
-                    let r0 = y0.saturating_sub(1);
-                    self.planar_rows(r0, (y0 + nrows + 1).min(hh) - r0, &mut sc.planar);
                     for x0 in (0..ww).step_by(WINDOW_SEGMENT) {
                         let cols = x0..(x0 + WINDOW_SEGMENT).min(ww);
                         for (i, row) in rows.chunks_exact_mut(ww * d).enumerate() {
@@ -447,13 +444,12 @@ impl CensusCodes {
                                     let zs = &hyps[k * n + y * ww..k * n + (y + 1) * ww];
                                     #[cfg(target_arch = "x86_64")]
                                     // SAFETY: `kernels` offers Avx2 only on a CPU with AVX2 and for images of
-                                    // fewer than 2^31 pixels; the columns are inside the row, and `sc.planar`
-                                    // holds rows r0.. to y + 1.
+                                    // fewer than 2^31 pixels; the columns are inside the row.
                                     unsafe {
                                         self.window_sums_avx2(
                                             s,
                                             warp,
-                                            (y, r0),
+                                            y,
                                             zs,
                                             cols.clone(),
                                             sc,
@@ -635,15 +631,14 @@ impl CensusCodes {
 
     /// One (source, plane) of row y's columns `cols` of `pixel_cost`, four pixels at a time (AVX2): the local
     /// affine maps (`local_affine_from_rays_avx2`, from the segment's rays in `sc.rays`) and per window tap the
-    /// four pixels' source pixels (`TapTerms4::tap`, from registers), then lane by lane the source's three
-    /// channel codes XORed with the reference's (`sc.planar`: rows r0.., channel-planar) and counted by POPCNT
-    /// in general-purpose registers (the vector pipes are busy with the taps' arithmetic), summed over the taps
-    /// per pixel, and added to the pixel's entry at plane k. The last `cols.len() % 4` pixels take the scalar taps
-    /// and lookups. Integer sums: the same numbers as the scalar loop.
+    /// four pixels' source pixels (`TapTerms4::tap`, from registers), then lane by lane the Hamming distance of
+    /// the seen lanes (`hamming_at`'s three POPCNTs in general-purpose registers, while the vector pipes are busy
+    /// with the taps' arithmetic; unchecked reads, since `hamming_at`'s bounds checks made census stage 2 about
+    /// 1.3x slower), summed over the taps per pixel, and added to the pixel's entry at plane k. The last
+    /// `cols.len() % 4` pixels take the scalar taps. Integer sums: the same numbers as the scalar loop.
     ///
     /// # Safety
-    /// The CPU must have AVX2; three channels, fewer than 2^31 pixels, `cols` inside the row, and `sc.planar`
-    /// filled by `planar_rows(r0, ..)` with the rows y - 1 ..= y + 1 that exist.
+    /// The CPU must have AVX2; three channels, fewer than 2^31 pixels, and `cols` inside the row.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     #[allow(clippy::too_many_arguments)]
@@ -651,7 +646,7 @@ impl CensusCodes {
         &self,
         s: usize,
         warp: &ViewWarp,
-        (y, r0): (usize, usize),
+        y: usize,
         zs: &[f32],
         cols: std::ops::Range<usize>,
         sc: &mut WindowScratch,
@@ -662,7 +657,7 @@ impl CensusCodes {
         debug_assert!(self.channels == 3 && cols.end <= ww);
         local_affine_from_rays_avx2(warp, y, zs, cols.clone(), &sc.rays, &mut sc.affine);
         let a = &sc.affine;
-        let src = self.codes[s + 1].as_ptr();
+        let (reference, src) = (self.codes[0].as_ptr(), self.codes[s + 1].as_ptr());
         let full = cols.start + cols.len() / 4 * 4;
         for j in (cols.start..full).step_by(4) {
             let valid = &a.valid[j..j + 4];
@@ -678,8 +673,6 @@ impl CensusCodes {
                 if wy < 0 || wy >= hh as i64 {
                     continue;
                 }
-                // The reference's codes of window row wy, channel-planar.
-                let planar = sc.planar[(wy as usize - r0) * 3 * ww..].as_ptr();
                 for dx in -1i64..=1 {
                     // Lanes x = j..j + 4 whose window pixel x + dx is inside the reference.
                     let mut inside = ok;
@@ -694,22 +687,20 @@ impl CensusCodes {
                         q.as_mut_ptr() as *mut __m128i,
                         terms.tap((dx, dy), inside, (hh, ww)),
                     );
-                    // Per lane, in general-purpose registers: its source pixel's three codes against the
-                    // reference's at x + dx, counted by POPCNT.
                     for (i, &qi) in q.iter().enumerate() {
-                        if qi == NONE {
-                            continue;
+                        if qi != NONE {
+                            // SAFETY: a seen lane's window pixel x + dx is inside the row (`inside`), and its
+                            // source pixel qi inside the source (`TapTerms4::tap`).
+                            let wx = (j as i64 + i as i64 + dx) as usize;
+                            let (r, c) = (
+                                reference.add(3 * (wy as usize * ww + wx)),
+                                src.add(3 * qi as usize),
+                            );
+                            sums[i] += (*r ^ *c).count_ones()
+                                + (*r.add(1) ^ *c.add(1)).count_ones()
+                                + (*r.add(2) ^ *c.add(2)).count_ones();
+                            cnts[i] += 1;
                         }
-                        // SAFETY: a seen lane's source pixel qi is below the source's pixel count, and its
-                        // window pixel x + dx lies inside the row (`inside`), whose codes `sc.planar` holds.
-                        let (at, xr) = (
-                            src.add(3 * qi as usize),
-                            (j as i64 + i as i64 + dx) as usize,
-                        );
-                        sums[i] += (*at ^ *planar.add(xr)).count_ones()
-                            + (*at.add(1) ^ *planar.add(ww + xr)).count_ones()
-                            + (*at.add(2) ^ *planar.add(2 * ww + xr)).count_ones();
-                        cnts[i] += 1;
                     }
                 }
             }
