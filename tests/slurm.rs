@@ -172,17 +172,16 @@ fn a_cancelled_task_is_redone_alone_and_the_result_is_the_same() {
         .flat_map(|s| s["start"].as_u64().unwrap()..s["end"].as_u64().unwrap())
         .collect();
     assert!(task1.len() >= 2, "task 1 has views {task1:?}");
-    let stamped = || {
+    let one_done = || {
         task1
             .iter()
-            .filter(|v| out.join("depth").join(format!("{v:08}.stamp")).exists())
-            .count()
+            .any(|v| out.join("depth").join(format!("{v:08}.stamp")).exists())
     };
     // Cancel task 1 once one of its views is done.
     let task = format!("{array}_1");
     let mut cancelled = false;
     for _ in 0..2400 {
-        if stamped() > 0 {
+        if one_done() {
             let mut c = Command::new("scancel");
             c.arg(&task);
             if let Some(conf) = slurm_conf() {
