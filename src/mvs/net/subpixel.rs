@@ -84,7 +84,7 @@ pub fn refine_on_images(
         })
         .collect();
     let rho0: Vec<f32> = depth
-        .iter()
+        .par_iter()
         .map(|&z| {
             if z > 0.0 {
                 (1.0 / z as f64) as f32
@@ -105,7 +105,7 @@ pub fn refine_on_images(
     let mut scratch = vec![0f32; c * n];
     // How far a neighbour's inverse depth may be from the centre's, per pixel of distance.
     let tolerance: Vec<f32> = motion
-        .iter()
+        .par_iter()
         .map(|&m| {
             if m > 0.0 {
                 params.edge_px as f32 / m
@@ -166,11 +166,14 @@ pub fn refine_on_images(
             }
         });
     }
-    for ((o, &q), &q0) in out.iter_mut().zip(&rho).zip(&rho0) {
-        if q != q0 {
-            *o = (1.0 / q as f64) as f32;
-        }
-    }
+    out.par_iter_mut()
+        .zip(&rho)
+        .zip(&rho0)
+        .for_each(|((o, &q), &q0)| {
+            if q != q0 {
+                *o = (1.0 / q as f64) as f32;
+            }
+        });
     out
 }
 
@@ -222,26 +225,36 @@ fn sample_source(
                 *du = (-(a[0] * p[2] - p[0] * a[2]) * z2) as f32;
                 *dv = (-(a[1] * p[2] - p[1] * a[2]) * z2) as f32;
             }
+            // Each pixel's taps and weights, then the channels one plane at a time.
+            let (mut taps, mut fxs, mut fys) = (vec![0usize; w], vec![0f32; w], vec![0f32; w]);
             for (x, seen) in seen.iter_mut().enumerate() {
                 let (u, v) = (us[x], vs[x]);
                 *seen = u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64;
                 let (uc, vc) = (u.clamp(0.0, (w - 1) as f64), v.clamp(0.0, (h - 1) as f64));
-                let (du, dv) = (dus[x], dvs[x]);
                 // Taps (x0, y0) .. (x0 + 1, y0 + 1), x0 <= w - 2 and y0 <= h - 2 (w, h >= 2).
                 let x0 = (uc as usize).min(w - 2);
                 let y0 = (vc as usize).min(h - 2);
-                let (fx, fy) = ((uc - x0 as f64) as f32, (vc - y0 as f64) as f32);
-                let i00 = y0 * w + x0;
-                for ch in 0..c {
-                    let s = &src[ch * n + i00..ch * n + i00 + w + 2];
+                (fxs[x], fys[x]) = ((uc - x0 as f64) as f32, (vc - y0 as f64) as f32);
+                taps[x] = y0 * w + x0;
+            }
+            for ch in 0..c {
+                let plane = &src[ch * n..(ch + 1) * n];
+                let reference = &reference[ch * n + y * w..ch * n + (y + 1) * w];
+                for x in 0..w {
+                    let (i00, fx, fy) = (taps[x], fxs[x], fys[x]);
+                    let s = &plane[i00..i00 + w + 2];
                     let (a, b, cc, d) = (s[0], s[1], s[w], s[w + 1]);
                     let top = a + fx * (b - a);
                     let bottom = cc + fx * (d - cc);
-                    diff[x * c + ch] = top + fy * (bottom - top) - reference[ch * n + y * w + x];
+                    diff[x * c + ch] = top + fy * (bottom - top) - reference[x];
                     // The exact derivatives of the bilinear interpolant.
                     let gu = (1.0 - fy) * (b - a) + fy * (d - cc);
                     let gv = bottom - top;
-                    jac[x * c + ch] = if *seen { gu * du + gv * dv } else { 0.0 };
+                    jac[x * c + ch] = if seen[x] {
+                        gu * dus[x] + gv * dvs[x]
+                    } else {
+                        0.0
+                    };
                 }
             }
         });
