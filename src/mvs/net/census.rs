@@ -216,6 +216,12 @@ pub fn view_codes(planes: &[&[f32]], (hh, ww): (usize, usize)) -> Vec<u64> {
     codes
 }
 
+/// Differing bits between two pixels' three-channel codes: three POPCNTs, no loop.
+#[inline(always)]
+fn hamming3(a: &[u64; 3], b: &[u64; 3]) -> u32 {
+    (a[0] ^ b[0]).count_ones() + (a[1] ^ b[1]).count_ones() + (a[2] ^ b[2]).count_ones()
+}
+
 impl CensusCodes {
     /// From `views[i][channel]` planes of hh x ww pixels (reference first).
     pub fn new(views: &[Vec<&[f32]>], size: (usize, usize)) -> Self {
@@ -632,7 +638,7 @@ impl CensusCodes {
     /// One (source, plane) of row y's columns `cols` of `pixel_cost`, four pixels at a time (AVX2): the local
     /// affine maps (`local_affine_from_rays_avx2`, from the segment's rays in `sc.rays`) and per window tap the
     /// four pixels' source pixels (`TapTerms4::tap`, from registers), then lane by lane the Hamming distance of
-    /// the seen lanes (`hamming_at`'s three POPCNTs in general-purpose registers, while the vector pipes are busy
+    /// the seen lanes (`hamming3`'s three POPCNTs in general-purpose registers, while the vector pipes are busy
     /// with the taps' arithmetic; unchecked reads, since `hamming_at`'s bounds checks made census stage 2 about
     /// 1.3x slower), summed over the taps per pixel, and added to the pixel's entry at plane k. The last
     /// `cols.len() % 4` pixels take the scalar taps. Integer sums: the same numbers as the scalar loop.
@@ -692,13 +698,10 @@ impl CensusCodes {
                             // SAFETY: a seen lane's window pixel x + dx is inside the row (`inside`), and its
                             // source pixel qi inside the source (`TapTerms4::tap`).
                             let wx = (j as i64 + i as i64 + dx) as usize;
-                            let (r, c) = (
-                                reference.add(3 * (wy as usize * ww + wx)),
-                                src.add(3 * qi as usize),
-                            );
-                            sums[i] += (*r ^ *c).count_ones()
-                                + (*r.add(1) ^ *c.add(1)).count_ones()
-                                + (*r.add(2) ^ *c.add(2)).count_ones();
+                            let r =
+                                &*(reference.add(3 * (wy as usize * ww + wx)) as *const [u64; 3]);
+                            let c = &*(src.add(3 * qi as usize) as *const [u64; 3]);
+                            sums[i] += hamming3(r, c);
                             cnts[i] += 1;
                         }
                     }
@@ -785,12 +788,9 @@ impl CensusCodes {
     fn hamming_at(&self, s: usize, p: usize, q: usize) -> u32 {
         let c = self.channels;
         if c == 3 {
-            // Fixed-size reads: three POPCNTs, no loop.
             let a: &[u64; 3] = self.codes[0][p * 3..p * 3 + 3].try_into().unwrap();
             let b: &[u64; 3] = self.codes[s + 1][q * 3..q * 3 + 3].try_into().unwrap();
-            return (a[0] ^ b[0]).count_ones()
-                + (a[1] ^ b[1]).count_ones()
-                + (a[2] ^ b[2]).count_ones();
+            return hamming3(a, b);
         }
         self.codes[0][p * c..p * c + c]
             .iter()
