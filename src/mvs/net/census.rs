@@ -1671,7 +1671,7 @@ unsafe fn nearest4(
     let x2 = _mm256_add_pd(_mm256_mul_pd(ray[2], zv), _mm256_set1_pd(b[2]));
     let coord = |i: usize| {
         let n = _mm256_add_pd(_mm256_mul_pd(ray[i], zv), _mm256_set1_pd(b[i]));
-        round_half_away4(_mm256_div_pd(n, x2))
+        half_away4(_mm256_div_pd(n, x2))
     };
     let ahead = _mm256_cmp_pd::<_CMP_GT_OQ>(x2, _mm256_set1_pd(1e-9));
     pixel_index4(coord(0), coord(1), ahead, size)
@@ -1707,8 +1707,8 @@ unsafe fn lane_columns4(j: usize) -> std::arch::x86_64::__m256d {
     _mm256_add_pd(_mm256_set1_pd(j as f64), _mm256_set_pd(3.0, 2.0, 1.0, 0.0))
 }
 
-/// `round_half_away` in four lanes (AVX2).
-#[cfg(target_arch = "x86_64")]
+/// `round_half_away` in four lanes (AVX2); the kernels take `half_away4`, which gives the same integers.
+#[cfg(all(test, target_arch = "x86_64"))]
 #[target_feature(enable = "avx2")]
 #[inline]
 unsafe fn round_half_away4(x: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
@@ -1716,6 +1716,19 @@ unsafe fn round_half_away4(x: std::arch::x86_64::__m256d) -> std::arch::x86_64::
     let sign = _mm256_and_pd(x, _mm256_set1_pd(-0.0));
     let half = _mm256_or_pd(sign, _mm256_set1_pd(0.49999999999999994));
     _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(_mm256_add_pd(x, half))
+}
+
+/// `round_half_away4` without its final truncation: x + copysign(0.5 - 2^-54, x), for callers that convert the
+/// result with truncation (`pixel_index4_lanes`'s VCVTTPD2DQ). The conversion truncates toward zero exactly as
+/// the rounding did, and a sum beyond the i32 range (or NaN) stays beyond it, so the integers are the same; the
+/// skipped VROUNDPD was one of the few vector operations of every stage-2 window tap and stage-1 projection.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn half_away4(x: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
+    use std::arch::x86_64::*;
+    let sign = _mm256_and_pd(x, _mm256_set1_pd(-0.0));
+    _mm256_add_pd(x, _mm256_or_pd(sign, _mm256_set1_pd(0.49999999999999994)))
 }
 
 /// `pixel_index` in four lanes (AVX2; `ok` a lane mask of all-ones or zero lanes): `pixel_index4_lanes` with
@@ -1981,8 +1994,8 @@ impl TapTerms4 {
     ) -> std::arch::x86_64::__m128i {
         use std::arch::x86_64::*;
         let (ix, iy) = ((dx + 1) as usize, (dy + 1) as usize);
-        let su = round_half_away4(_mm256_add_pd(self.xu[ix], self.yu[iy]));
-        let sv = round_half_away4(_mm256_add_pd(self.xv[ix], self.yv[iy]));
+        let su = half_away4(_mm256_add_pd(self.xu[ix], self.yu[iy]));
+        let sv = half_away4(_mm256_add_pd(self.xv[ix], self.yv[iy]));
         pixel_index4_lanes(su, sv, ok, size)
     }
 }
@@ -2703,6 +2716,44 @@ mod tests {
                 for (g, x) in got.iter().zip(lanes) {
                     assert_eq!(g.to_bits(), x.round().to_bits(), "round({x:e})");
                 }
+            }
+            // The kernels skip the truncation: the truncating conversion gives the same integers, at the i32
+            // limits, NaN and infinities included.
+            let mut xs = rounding_cases();
+            for k in [2f64.powi(31), 2f64.powi(31) - 1.0, 2f64.powi(31) + 1.0] {
+                for h in [k, k + 0.5, k - 0.5, -k, -k + 0.5, -k - 0.5] {
+                    xs.extend([
+                        h,
+                        f64::from_bits(h.to_bits() - 1),
+                        f64::from_bits(h.to_bits() + 1),
+                    ]);
+                }
+            }
+            let mut state = 7u64;
+            for _ in 0..4000 {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                xs.push(((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 4000.0);
+            }
+            while xs.len() % 4 != 0 {
+                xs.push(0.5);
+            }
+            for lanes in xs.chunks_exact(4) {
+                let (mut got, mut want) = ([0i32; 4], [0i32; 4]);
+                // SAFETY: AVX2 checked above; four lanes in and out.
+                unsafe {
+                    let x = _mm256_loadu_pd(lanes.as_ptr());
+                    _mm_storeu_si128(
+                        got.as_mut_ptr() as *mut __m128i,
+                        _mm256_cvttpd_epi32(half_away4(x)),
+                    );
+                    _mm_storeu_si128(
+                        want.as_mut_ptr() as *mut __m128i,
+                        _mm256_cvttpd_epi32(round_half_away4(x)),
+                    );
+                }
+                assert_eq!(got, want, "{lanes:?}");
             }
             // Whole rows with tails (widths 3, 13: not a multiple of 4), through warps that see, shift and
             // look away; the affine maps over the whole row, tail included.
