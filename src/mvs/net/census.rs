@@ -2736,7 +2736,7 @@ mod tests {
                     .wrapping_add(1442695040888963407);
                 xs.push(((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 4000.0);
             }
-            while xs.len() % 4 != 0 {
+            while !xs.len().is_multiple_of(4) {
                 xs.push(0.5);
             }
             for lanes in xs.chunks_exact(4) {
