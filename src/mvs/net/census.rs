@@ -1713,9 +1713,7 @@ unsafe fn lane_columns4(j: usize) -> std::arch::x86_64::__m256d {
 #[inline]
 unsafe fn round_half_away4(x: std::arch::x86_64::__m256d) -> std::arch::x86_64::__m256d {
     use std::arch::x86_64::*;
-    let sign = _mm256_and_pd(x, _mm256_set1_pd(-0.0));
-    let half = _mm256_or_pd(sign, _mm256_set1_pd(0.49999999999999994));
-    _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(_mm256_add_pd(x, half))
+    _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(half_away4(x))
 }
 
 /// `round_half_away4` without its final truncation: x + copysign(0.5 - 2^-54, x), for callers that convert the
@@ -2729,13 +2727,9 @@ mod tests {
                     ]);
                 }
             }
-            let mut state = 7u64;
-            for _ in 0..4000 {
-                state = state
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                xs.push(((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 4000.0);
-            }
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+            xs.extend((0..4000).map(|_| rng.random_range(-2000.0..2000.0)));
             while !xs.len().is_multiple_of(4) {
                 xs.push(0.5);
             }
