@@ -80,6 +80,38 @@ pub(super) fn taps_major(wt: &[f32], o: usize, ckk: usize) -> Vec<f32> {
     t
 }
 
+thread_local! {
+    static ROW_SCRATCH: std::cell::Cell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::Cell::new((Vec::new(), Vec::new())) };
+}
+
+/// A thread's row buffers for `rows_avx2`, kept between tasks: fresh ones were zeroed (memset) for every task,
+/// about 60 KB per task for the FPN's upsampling conv at 640 pixels wide.
+struct RowScratch {
+    /// Zeros only (never written, so it stays zero): the rows above and below the image.
+    zeros: Vec<f32>,
+    /// Stale contents: the caller writes every element it reads.
+    rows: Vec<f32>,
+}
+
+impl RowScratch {
+    /// This thread's buffers (taken out of it until `give_back`), with at least `zeros` zeros and `n` floats.
+    fn take(zeros: usize, n: usize) -> Self {
+        let (mut z, mut rows) = ROW_SCRATCH.take();
+        if z.len() < zeros {
+            z.resize(zeros, 0.0);
+        }
+        if rows.len() < n {
+            rows.resize(n, 0.0);
+        }
+        Self { zeros: z, rows }
+    }
+
+    fn give_back(self) {
+        ROW_SCRATCH.set((self.zeros, self.rows));
+    }
+}
+
 /// One image's geometry and data: input (C, H, W), taps-major weights, kernel k, stride, padding.
 pub(super) struct DirectConv<'a> {
     pub x: &'a [f32],
@@ -432,7 +464,6 @@ impl DirectConv<'_> {
             self.stride, 1,
             "direct convolution: the AVX2 kernel is for stride 1"
         );
-        let zero_row = vec![0f32; w];
         let f = self.upsample.max(1);
         debug_assert!(f == 1 || (h.is_multiple_of(f) && w.is_multiple_of(f)));
         debug_assert!(!self.channels_last || self.epilogue.skip.is_none());
@@ -440,8 +471,11 @@ impl DirectConv<'_> {
         // Upsampled rows by low-resolution row ly, every channel, in slot ly % k: an output row's k input rows
         // span at most k consecutive low-resolution rows, and a task's rows come in order, so each is expanded
         // once per task, not once per output row and kernel row (k f times as often: at 1600x1200 the FPN's
-        // up_conv took 1.45x the time of detail1, the same 8 -> 8 conv without upsampling; 1.1x since).
-        let mut expanded = vec![0f32; if f > 1 { self.c * k * w } else { 0 }];
+        // up_conv took 1.45x the time of detail1, the same 8 -> 8 conv without upsampling; 1.1x since). The
+        // zero row and the expanded rows are this thread's, kept between tasks (`RowScratch`); no closure here, so
+        // that `row_blocks_avx2` can still be inlined.
+        let mut scratch = RowScratch::take(w, if f > 1 { self.c * k * w } else { 0 });
+        let (zero_row, expanded) = (&scratch.zeros[..w], &mut scratch.rows[..]);
         let mut slot_rows = vec![usize::MAX; k];
         let mut rows: Vec<*const f32> = Vec::with_capacity(self.c * k);
         for oy in r0..r1 {
@@ -451,7 +485,7 @@ impl DirectConv<'_> {
                 for ky in 0..k {
                     let iy = (oy + ky) as isize - p;
                     let src = if iy < 0 || iy as usize >= h {
-                        &zero_row[..]
+                        zero_row
                     } else if f > 1 {
                         let ly = iy as usize / f;
                         let slot = ly % k;
@@ -477,6 +511,7 @@ impl DirectConv<'_> {
             }
             self.row_blocks_avx2::<PLANAR_CHANNELS_AVX2, PLANAR_VECTORS_AVX2>(&rows, oy, y);
         }
+        scratch.give_back();
     }
 
     /// One output row of `rows_avx2` from its input rows (in (c, ky) order), in blocks of CB output channels x PB

@@ -2,7 +2,7 @@
 //! costs, aggregation, regularisation, regression), the Gauss-Newton refinement; and its architecture (what a
 //! weights file must match).
 
-use super::aggregate::{semi_global_logits_tensor, Aggregation};
+use super::aggregate::{semi_global_logits_host, semi_global_logits_tensor, Aggregation};
 use super::census;
 use super::features::FeatureNet;
 use super::refine::{gauss_newton_step_channels_last, gauss_newton_step_tensor, GnParams};
@@ -200,7 +200,7 @@ impl MsderNet {
         warps: &[ViewWarp],
         train: bool,
         sgm: Option<Aggregation>,
-        extra_cost: Option<Tensor>,
+        extra_cost: Option<(Vec<f32>, f64)>,
         (cost_part, reg_part): (Part, Part),
     ) -> candle_core::Result<(Tensor, Tensor)> {
         let (d, h, w) = hyps.dims3()?;
@@ -245,31 +245,57 @@ impl MsderNet {
                 reg.combine(&Tensor::cat(&sp, 0)?, &Tensor::cat(&red, 0)?)
             })?
         };
-        let logits = match extra_cost {
-            Some(c) => (logits - c)?,
-            None => logits,
-        };
-        let logits = match sgm {
-            Some(agg) => timed(Part::Aggregation, || {
-                semi_global_logits_tensor(&logits, agg)
-            })?,
-            None => logits,
-        };
-        timed(Part::Regression, || {
-            if train {
+        // The extra cost weighted as `Tensor * f64` does it (candle's affine: c * weight + 0).
+        let extra = extra_cost.map(|(mut c, weight)| {
+            let weight = weight as f32;
+            c.par_iter_mut().for_each(|v| *v = *v * weight + 0.0);
+            c
+        });
+        let dev = logits.device().clone();
+        if train {
+            let logits = match extra {
+                Some(c) => (logits - Tensor::from_vec(c, (d, h, w), &dev)?)?,
+                None => logits,
+            };
+            let logits = match sgm {
+                Some(agg) => timed(Part::Aggregation, || {
+                    semi_global_logits_tensor(&logits, agg)
+                })?,
+                None => logits,
+            };
+            return timed(Part::Regression, || {
                 let prob = probabilities(&logits)?;
                 let depth = expected_depth(&prob, hyps)?;
-                return Ok((prob, depth));
-            }
-            let (prob, depth) = with_host_values(&logits, |l| {
+                Ok((prob, depth))
+            });
+        }
+        // Inference: the subtraction, the aggregation and the regression on the host, in the tensor ops' order.
+        let aggregated = match &sgm {
+            Some(agg) => Some(timed(Part::Aggregation, || {
+                with_host_values(&logits, |l| {
+                    semi_global_logits_host(l, extra.as_deref(), (d, h, w), agg)
+                })
+            })?),
+            None => None,
+        };
+        let (prob, depth) = timed(Part::Regression, || {
+            with_host_values(&logits, |l| {
+                let subtracted;
+                let l = match (&aggregated, &extra) {
+                    (Some(a), _) => &a[..],
+                    (None, Some(c)) => {
+                        subtracted = subtract_host(l, c);
+                        &subtracted[..]
+                    }
+                    (None, None) => l,
+                };
                 with_host_values(hyps, |hy| probabilities_and_depth_host(l, hy, d))
-            })??;
-            let dev = logits.device();
-            Ok((
-                Tensor::from_vec(prob, (d, h, w), dev)?,
-                Tensor::from_vec(depth, (h, w), dev)?,
-            ))
-        })
+            })
+        })??;
+        Ok((
+            Tensor::from_vec(prob, (d, h, w), &dev)?,
+            Tensor::from_vec(depth, (h, w), &dev)?,
+        ))
     }
 
     /// The stage-1 aggregation for this batch: None when off; guided by the reference image averaged over 4x4
@@ -529,7 +555,7 @@ impl MsderNet {
         let census = match codes {
             Some(codes) if cfg.census_weight > 0.0 => {
                 let cost = timed(Part::CensusStage1, || codes.stage1_cost(warps, &planes));
-                Some((Tensor::from_vec(cost, (d1, h, w), dev)? * cfg.census_weight)?)
+                Some((cost, cfg.census_weight))
             }
             _ => None,
         };
@@ -609,7 +635,7 @@ impl MsderNet {
         let census2 = match &codes {
             Some(codes) if cfg.census_weight_stage2 > 0.0 => {
                 let c = timed(Part::CensusStage2, || codes.pixel_cost(warps, &hyp2, d2));
-                Some((Tensor::from_vec(c, (d2, hh, ww), dev)? * cfg.census_weight_stage2)?)
+                Some((c, cfg.census_weight_stage2))
             }
             _ => None,
         };
@@ -761,6 +787,16 @@ fn refine(
     Ok(refined)
 }
 
+/// `l - c` elementwise (candle's `Sub` on two tensors of one shape), in parallel.
+fn subtract_host(l: &[f32], c: &[f32]) -> Vec<f32> {
+    assert_eq!(l.len(), c.len(), "subtract: shapes");
+    let mut out = vec![0f32; l.len()];
+    out.par_iter_mut()
+        .zip(l.par_iter().zip(c))
+        .for_each(|(o, (a, b))| *o = a - b);
+    out
+}
+
 /// The confidence at full resolution: sqrt(stage-1 confidence (upsampled) x stage-2 confidence).
 fn fused_confidence(
     prob1: &Tensor,
@@ -768,13 +804,10 @@ fn fused_confidence(
     (d1, h, w): (usize, usize, usize),
     (d2, hh, ww): (usize, usize, usize),
 ) -> candle_core::Result<Vec<f32>> {
-    let c1 = confidence(&prob1.detach().flatten_all()?.to_vec1::<f32>()?, d1, h * w);
+    // The probabilities are read where they are (a copy of stage 2's was 10 MB at 640x480).
+    let c1 = with_host_values(prob1, |p| confidence(p, d1, h * w))?;
     let c1_up = upsample4(&c1, h, w);
-    let c2 = confidence(
-        &prob2.detach().flatten_all()?.to_vec1::<f32>()?,
-        d2,
-        hh * ww,
-    );
+    let c2 = with_host_values(prob2, |p| confidence(p, d2, hh * ww))?;
     Ok(c1_up
         .par_iter()
         .zip(&c2)

@@ -1113,6 +1113,9 @@ mod tests {
             // Rows of several column segments, the last one partial, and a tail.
             (8, 3, 2 * VARIANCE_SEGMENT + 21, 2),
             (16, 2, VARIANCE_SEGMENT + 9, 3),
+            // Stage 2's eight planes, and the most planes a segment task takes.
+            (8, 3, VARIANCE_SEGMENT + 17, 8),
+            (16, 2, 40, VARIANCE_SEGMENT_PLANES),
             // More planes than segments are made for: a task per row and plane.
             (8, 2, VARIANCE_SEGMENT + 3, VARIANCE_SEGMENT_PLANES + 1),
         ] {
