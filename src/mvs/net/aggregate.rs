@@ -403,29 +403,23 @@ pub fn semi_global_logits_tensor(logits: &Tensor, agg: Aggregation) -> candle_co
     cost.apply_op1(SemiGlobal(agg))?.to_device(&dev)?.neg()
 }
 
-/// `semi_global_logits_tensor` on the host for inference (no gradient): logits (D, h, w) plane-major, minus
-/// `extra` where given (another cost of the same shape, as the tensor path subtracts it first), -> aggregated
-/// logits, plane-major. The per-pixel log-softmax is candle's arithmetic in candle's order (the maximum over the
+/// `semi_global_logits_tensor` on the host for inference (no gradient): logits (D, h, w) plane-major ->
+/// aggregated logits, plane-major. The per-pixel log-softmax is candle's arithmetic in candle's order (the maximum over the
 /// planes, the differences, a sum of their exps from 0 in plane order, its log, the differences minus it, then
 /// negated), so the result is the tensor path's bits (tested), made in parallel and pixel-major at once, where
 /// the tensor path ran eight single-threaded passes over the volume and a transpose.
 pub fn semi_global_logits_host(
     logits: &[f32],
-    extra: Option<&[f32]>,
     (planes, h, w): (usize, usize, usize),
     agg: &Aggregation,
 ) -> Vec<f32> {
     let n = h * w;
     assert_eq!(logits.len(), planes * n, "semi-global: logits");
-    assert!(extra.is_none_or(|e| e.len() == planes * n), "semi-global: extra cost");
     let mut cost = vec![0f32; planes * n];
     if planes > 0 {
         cost.par_chunks_mut(planes).enumerate().for_each(|(p, px)| {
             for (k, o) in px.iter_mut().enumerate() {
-                *o = match extra {
-                    Some(e) => logits[k * n + p] - e[k * n + p],
-                    None => logits[k * n + p],
-                };
+                *o = logits[k * n + p];
             }
             let mut max = px[0];
             for &v in px.iter() {
@@ -680,9 +674,8 @@ mod tests {
         }
     }
 
-    /// The inference path (`semi_global_logits_host`) is the tensor path's bits: with and without an extra cost
-    /// subtracted first, constant and guided penalties, 48 planes (stage 1's) and a few, logits far apart (exps that
-    /// underflow) and ties at the maximum.
+    /// The inference path (`semi_global_logits_host`) is the tensor path's bits: constant and guided penalties,
+    /// 48 planes (stage 1's) and a few, logits far apart (exps that underflow) and ties at the maximum.
     #[test]
     fn host_inference_path_is_the_tensor_path_bit_for_bit() {
         use candle_core::{Device, Tensor};
@@ -695,13 +688,11 @@ mod tests {
         };
         for (planes, h, w) in [(48, 7, 9), (5, 3, 11), (1, 2, 2)] {
             let n = planes * h * w;
-            let mut logits: Vec<f32> = (0..n).map(|_| rng.random_range(-60.0..20.0)).collect();
+            let mut logits: Vec<f32> = (0..n).map(|_| rng.random_range(-90.0..20.0)).collect();
             if planes > 1 {
                 logits[h * w] = logits[0];
             }
-            let extra: Vec<f32> = (0..n).map(|_| rng.random_range(0.0..90.0)).collect();
             let guide: Vec<f32> = (0..3 * h * w).map(|_| rng.random_range(0.0..1.0)).collect();
-            let guided = SgmPenalties { edge: 0.2, ..pen };
             let aggs = [
                 Aggregation::constant(pen),
                 Aggregation::constant(SgmPenalties {
@@ -709,26 +700,19 @@ mod tests {
                     p2: 1.1,
                     edge: 0.0,
                 }),
-                Aggregation::guided(guided, guide.clone(), 3),
+                Aggregation::guided(SgmPenalties { edge: 0.2, ..pen }, guide, 3),
             ];
-            for (agg, extra) in aggs
-                .iter()
-                .flat_map(|a| [(a, Some(&extra[..])), (a, None)])
-            {
-                let dev = Device::Cpu;
-                let mut t = Tensor::from_vec(logits.clone(), (planes, h, w), &dev).unwrap();
-                if let Some(e) = extra {
-                    t = (t - Tensor::from_vec(e.to_vec(), (planes, h, w), &dev).unwrap()).unwrap();
-                }
+            for agg in aggs {
+                let t = Tensor::from_vec(logits.clone(), (planes, h, w), &Device::Cpu).unwrap();
                 let want = semi_global_logits_tensor(&t, agg.clone_for_test())
                     .unwrap()
                     .flatten_all()
                     .unwrap()
                     .to_vec1::<f32>()
                     .unwrap();
-                let got = semi_global_logits_host(&logits, extra, (planes, h, w), agg);
+                let got = semi_global_logits_host(&logits, (planes, h, w), &agg);
                 let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                assert_eq!(bits(&got), bits(&want), "{planes}x{h}x{w}, extra {}", extra.is_some());
+                assert_eq!(bits(&got), bits(&want), "{planes}x{h}x{w}");
             }
         }
     }

@@ -205,56 +205,14 @@ impl MsderNet {
     ) -> candle_core::Result<(Tensor, Tensor)> {
         let (d, h, w) = hyps.dims3()?;
         let c = f_ref.dim(0)?;
-        let logits = if train {
+        let dev = hyps.device().clone();
+        if train {
             let Sources::Tensor(f_src) = f_src else {
                 candle_core::bail!("training needs the source features as a tensor");
             };
-            reg.forward(&variance_cost(f_ref, f_src, hyps, warps)?)?
-        } else {
-            // The cost is made several regulariser chunks at a time: one pass over a pixel's planes finds their
-            // source taps in cache (they are a pixel or so apart), where a pass per plane fetched them again.
-            let reg_chunk = plane_chunk(d, c * h * w, REGULARISER_CHUNK_FLOATS);
-            let chunk =
-                (plane_chunk(d, c * h * w, COST_CHUNK_FLOATS) / reg_chunk).max(1) * reg_chunk;
-            let built;
-            let sources = match f_src {
-                Sources::Tensor(t) => {
-                    built = timed(cost_part, || SourceFeatures::new(t))?;
-                    &built
-                }
-                Sources::ChannelsLast(s) => s,
-            };
-            let (mut sp, mut red) = (Vec::new(), Vec::new());
-            let mut start = 0;
-            while start < d {
-                let n = chunk.min(d - start);
-                let cost = timed(cost_part, || {
-                    variance_cost_inference(f_ref, sources, &hyps.narrow(0, start, n)?, warps)
-                })?;
-                let mut k = 0;
-                while k < n {
-                    let m = reg_chunk.min(n - k);
-                    let (s, r) = timed(reg_part, || reg.planes_forward(&cost.narrow(0, k, m)?))?;
-                    sp.push(s);
-                    red.push(r);
-                    k += m;
-                }
-                start += n;
-            }
-            timed(reg_part, || {
-                reg.combine(&Tensor::cat(&sp, 0)?, &Tensor::cat(&red, 0)?)
-            })?
-        };
-        // The extra cost weighted as `Tensor * f64` does it (candle's affine: c * weight + 0).
-        let extra = extra_cost.map(|(mut c, weight)| {
-            let weight = weight as f32;
-            c.par_iter_mut().for_each(|v| *v = *v * weight + 0.0);
-            c
-        });
-        let dev = logits.device().clone();
-        if train {
-            let logits = match extra {
-                Some(c) => (logits - Tensor::from_vec(c, (d, h, w), &dev)?)?,
+            let logits = reg.forward(&variance_cost(f_ref, f_src, hyps, warps)?)?;
+            let logits = match extra_cost {
+                Some((c, weight)) => (logits - (Tensor::from_vec(c, (d, h, w), &dev)? * weight)?)?,
                 None => logits,
             };
             let logits = match sgm {
@@ -269,29 +227,57 @@ impl MsderNet {
                 Ok((prob, depth))
             });
         }
-        // Inference: the subtraction, the aggregation and the regression on the host, in the tensor ops' order.
-        let aggregated = match &sgm {
-            Some(agg) => Some(timed(Part::Aggregation, || {
-                with_host_values(&logits, |l| {
-                    semi_global_logits_host(l, extra.as_deref(), (d, h, w), agg)
-                })
-            })?),
-            None => None,
+        // The cost is made several regulariser chunks at a time: one pass over a pixel's planes finds their
+        // source taps in cache (they are a pixel or so apart), where a pass per plane fetched them again.
+        let reg_chunk = plane_chunk(d, c * h * w, REGULARISER_CHUNK_FLOATS);
+        let chunk = (plane_chunk(d, c * h * w, COST_CHUNK_FLOATS) / reg_chunk).max(1) * reg_chunk;
+        let built;
+        let sources = match f_src {
+            Sources::Tensor(t) => {
+                built = timed(cost_part, || SourceFeatures::new(t))?;
+                &built
+            }
+            Sources::ChannelsLast(s) => s,
+        };
+        let (mut sp, mut red) = (Vec::new(), Vec::new());
+        let mut start = 0;
+        while start < d {
+            let n = chunk.min(d - start);
+            let cost = timed(cost_part, || {
+                variance_cost_inference(f_ref, sources, &hyps.narrow(0, start, n)?, warps)
+            })?;
+            let mut k = 0;
+            while k < n {
+                let m = reg_chunk.min(n - k);
+                let (s, r) = timed(reg_part, || reg.planes_forward(&cost.narrow(0, k, m)?))?;
+                sp.push(s);
+                red.push(r);
+                k += m;
+            }
+            start += n;
+        }
+        // From here on the host does what the tensor ops of the training path do, in their order and so to the
+        // same bits: the spatial and depth-context logits added, the extra cost weighted and subtracted, the
+        // aggregation, the regression. One parallel pass each instead of single-threaded candle ops (and the
+        // concatenation of the spatial chunks is not needed).
+        let logits = timed(reg_part, || {
+            let context = reg.context(&Tensor::cat(&red, 0)?)?;
+            combined_logits_host(
+                &sp,
+                &context,
+                extra_cost.as_ref().map(|(c, w)| (&c[..], *w)),
+            )
+        })?;
+        drop(sp);
+        let logits = match &sgm {
+            Some(agg) => timed(Part::Aggregation, || {
+                semi_global_logits_host(&logits, (d, h, w), agg)
+            }),
+            None => logits,
         };
         let (prob, depth) = timed(Part::Regression, || {
-            with_host_values(&logits, |l| {
-                let subtracted;
-                let l = match (&aggregated, &extra) {
-                    (Some(a), _) => &a[..],
-                    (None, Some(c)) => {
-                        subtracted = subtract_host(l, c);
-                        &subtracted[..]
-                    }
-                    (None, None) => l,
-                };
-                with_host_values(hyps, |hy| probabilities_and_depth_host(l, hy, d))
-            })
-        })??;
+            with_host_values(hyps, |hy| probabilities_and_depth_host(&logits, hy, d))
+        })?;
         Ok((
             Tensor::from_vec(prob, (d, h, w), &dev)?,
             Tensor::from_vec(depth, (h, w), &dev)?,
@@ -787,14 +773,52 @@ fn refine(
     Ok(refined)
 }
 
-/// `l - c` elementwise (candle's `Sub` on two tensors of one shape), in parallel.
-fn subtract_host(l: &[f32], c: &[f32]) -> Vec<f32> {
-    assert_eq!(l.len(), c.len(), "subtract: shapes");
-    let mut out = vec![0f32; l.len()];
-    out.par_iter_mut()
-        .zip(l.par_iter().zip(c))
-        .for_each(|(o, (a, b))| *o = a - b);
-    out
+/// The regulariser's logits on the host: the spatial chunks (concatenated over the planes) plus the depth
+/// context, minus `extra` x weight where given. The same f32 operations in the same order as the tensor path's
+/// `spatial + context` (candle's add), `Tensor * weight` (candle's affine: c * weight + 0) and the subtraction.
+fn combined_logits_host(
+    spatial: &[Tensor],
+    context: &Tensor,
+    extra: Option<(&[f32], f64)>,
+) -> candle_core::Result<Vec<f32>> {
+    let total = context.elem_count();
+    if let Some((e, _)) = extra {
+        if e.len() != total {
+            candle_core::bail!("extra cost of {} values for logits of {total}", e.len());
+        }
+    }
+    let mut out = vec![0f32; total];
+    with_host_values(context, |ctx| {
+        let mut at = 0;
+        for s in spatial {
+            with_host_values(s, |sv| -> candle_core::Result<()> {
+                let end = at + sv.len();
+                if end > total {
+                    candle_core::bail!("spatial logits larger than the context's {total}");
+                }
+                let (o, c) = (&mut out[at..end], &ctx[at..end]);
+                match extra {
+                    Some((e, weight)) => {
+                        let (e, weight) = (&e[at..end], weight as f32);
+                        o.par_iter_mut()
+                            .zip(sv.par_iter().zip(c.par_iter().zip(e)))
+                            .for_each(|(o, (a, (b, x)))| *o = (a + b) - (x * weight + 0.0));
+                    }
+                    None => o
+                        .par_iter_mut()
+                        .zip(sv.par_iter().zip(c))
+                        .for_each(|(o, (a, b))| *o = a + b),
+                }
+                at = end;
+                Ok(())
+            })??;
+        }
+        if at != total {
+            candle_core::bail!("spatial logits of {at} values for a context of {total}");
+        }
+        Ok(())
+    })??;
+    Ok(out)
 }
 
 /// The confidence at full resolution: sqrt(stage-1 confidence (upsampled) x stage-2 confidence).
@@ -813,4 +837,48 @@ fn fused_confidence(
         .zip(&c2)
         .map(|(a, b)| (a.max(0.0) * b.max(0.0)).sqrt())
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The host combination of the regulariser's logits is the training path's tensor ops bit for bit: spatial
+    /// chunks of uneven sizes plus the context, with and without a weighted extra cost subtracted.
+    #[test]
+    fn host_logits_are_the_tensor_ops_bit_for_bit() {
+        use candle_core::Device;
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(23);
+        let (d, h, w) = (7, 5, 9);
+        let n = h * w;
+        let dev = Device::Cpu;
+        let mut random = |len: usize, lo: f32, hi: f32| -> Vec<f32> {
+            (0..len).map(|_| rng.random_range(lo..hi)).collect()
+        };
+        let spatial = random(d * n, -30.0, 30.0);
+        let context = Tensor::from_vec(random(d * n, -30.0, 30.0), (d, h, w), &dev).unwrap();
+        let extra = random(d * n, 0.0, 1.0);
+        // Chunks of 3, 3 and 1 planes, as the regulariser makes them.
+        let chunks: Vec<Tensor> = [(0, 3), (3, 3), (6, 1)]
+            .iter()
+            .map(|&(k, m)| {
+                Tensor::from_vec(spatial[k * n..(k + m) * n].to_vec(), (m, h, w), &dev).unwrap()
+            })
+            .collect();
+        let whole = Tensor::cat(&chunks, 0).unwrap();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let host = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let plain = (&whole + &context).unwrap();
+        let got = combined_logits_host(&chunks, &context, None).unwrap();
+        assert_eq!(bits(&got), bits(&host(plain.clone())));
+        for weight in [128.0, 0.37] {
+            let e = (Tensor::from_vec(extra.clone(), (d, h, w), &dev).unwrap() * weight).unwrap();
+            let want = host((&plain - e).unwrap());
+            let got = combined_logits_host(&chunks, &context, Some((&extra, weight))).unwrap();
+            assert_eq!(bits(&got), bits(&want), "weight {weight}");
+        }
+        // Chunks that do not cover the context are an error, not a short result.
+        assert!(combined_logits_host(&chunks[..2], &context, None).is_err());
+    }
 }

@@ -52,15 +52,19 @@ impl CostRegularizer {
 
     /// Combines the chunks: logits (D, h, w) = spatial + depth-context(reduced).
     pub fn combine(&self, spatial: &Tensor, reduced: &Tensor) -> Result<Tensor> {
+        spatial + self.context(reduced)?
+    }
+
+    /// The depth-context logits (D, h, w) of the reduced planes (D, h, w): 2D convs across the plane channels.
+    pub fn context(&self, reduced: &Tensor) -> Result<Tensor> {
         let (d, h, w) = reduced.dims3()?;
         if d != self.planes {
             candle_core::bail!("regulariser built for {} planes, got {d}", self.planes);
         }
         let r = reduced.reshape((1, d, h, w))?;
-        let ctx = self.c_mix[1]
+        self.c_mix[1]
             .forward(&self.c_mix[0].forward_relu(&r)?)?
-            .reshape((d, h, w))?;
-        spatial + ctx
+            .reshape((d, h, w))
     }
 
     /// The whole cost at once (training).
