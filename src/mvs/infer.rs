@@ -2,7 +2,7 @@
 //! previews. Images are optionally downsized (`max_dim`), padded to the multiple of 8 the network needs, and
 //! the outputs cropped back; cameras follow every resize.
 
-use super::net::{image_tensor, MsderNet, ViewBatch, ViewFeatures};
+use super::net::{normalized_image_into, MsderNet, ViewBatch, ViewFeatures};
 use super::DepthConfig;
 use crate::camera::Camera;
 use crate::error::{Error, Result};
@@ -61,19 +61,6 @@ struct PreparedView {
     cached: Option<Arc<ViewFeatures>>,
 }
 
-/// The normalised image of `pixels`, zero-padded (the normalised mean) at the right and bottom to `pw` x `ph`,
-/// which keeps the intrinsics unchanged. A cached view's pixels give the same tensor as decoding it again.
-fn padded_image(
-    pixels: &image::RgbImage,
-    (pw, ph): (u32, u32),
-    device: &Device,
-) -> candle_core::Result<Tensor> {
-    let (w, h) = pixels.dimensions();
-    image_tensor(pixels, device)?
-        .pad_with_zeros(2, 0, (pw - w) as usize)?
-        .pad_with_zeros(1, 0, (ph - h) as usize)
-}
-
 /// `prepare_batch` taking the views `cache` holds from it (not decoded again).
 fn prepare_batch_with(
     scene: &Scene,
@@ -109,10 +96,19 @@ fn prepare_batch_with(
         pixels.push(hit.as_ref().map(|(p, _)| p.clone()));
         cached.push(hit.map(|(_, f)| f));
     }
-    // The views not kept are decoded side by side (one image's decoding is serial), and every view normalised.
-    let prepared: Vec<(Arc<image::RgbImage>, Tensor)> = (0..views.len())
-        .into_par_iter()
-        .map(|i| {
+    // The views not kept are decoded side by side (one image's decoding is serial), and every view normalised
+    // straight into its place in the batch.
+    let per_view = 3 * ph as usize * pw as usize;
+    let mut all: Vec<f32> = Vec::with_capacity(views.len() * per_view);
+    #[allow(clippy::uninit_vec)]
+    // SAFETY: `normalized_image_into` writes every element of each view's part.
+    unsafe {
+        all.set_len(views.len() * per_view)
+    };
+    let pixels: Vec<Arc<image::RgbImage>> = all
+        .par_chunks_mut(per_view.max(1))
+        .enumerate()
+        .map(|(i, out)| {
             let pixels = match &pixels[i] {
                 Some(p) => p.clone(),
                 None => {
@@ -132,14 +128,12 @@ fn prepare_batch_with(
                     })
                 }
             };
-            let t =
-                padded_image(&pixels, (pw, ph), device).map_err(|e| Error::Other(e.to_string()))?;
-            Ok((pixels, t))
+            normalized_image_into(&pixels, (pw as usize, ph as usize), out);
+            Ok(pixels)
         })
         .collect::<Result<_>>()?;
-    let (pixels, tensors): (Vec<_>, Vec<_>) = prepared.into_iter().unzip();
-    let images = Tensor::stack(&tensors, 0).map_err(|e| Error::Other(e.to_string()))?;
-    drop(tensors);
+    let images = Tensor::from_vec(all, (views.len(), 3, ph as usize, pw as usize), device)
+        .map_err(|e| Error::Other(e.to_string()))?;
     Ok((
         ViewBatch {
             images,
@@ -414,6 +408,40 @@ fn write_view_files(out: &Path, scene: &Scene, r: &ViewDepth) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The reference for `normalized_image_into`: `image_tensor` zero-padded (the normalised mean) at the right
+    /// and bottom to `pw` x `ph` with candle's ops, as batches were made before.
+    fn padded_image(
+        pixels: &image::RgbImage,
+        (pw, ph): (u32, u32),
+        device: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let (w, h) = pixels.dimensions();
+        crate::mvs::net::image_tensor(pixels, device)?
+            .pad_with_zeros(2, 0, (pw - w) as usize)?
+            .pad_with_zeros(1, 0, (ph - h) as usize)
+    }
+
+    /// A view normalised in place in the batch is `image_tensor` then `pad_with_zeros`, bit for bit: padded on both
+    /// sides, on one, and not at all.
+    #[test]
+    fn images_normalised_in_place_are_the_padded_tensors() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(31);
+        for ((w, h), (pw, ph)) in [((13, 7), (16, 8)), ((16, 5), (16, 8)), ((8, 8), (8, 8))] {
+            let img = image::RgbImage::from_fn(w, h, |_, _| image::Rgb(rng.random::<[u8; 3]>()));
+            let want = padded_image(&img, (pw, ph), &Device::Cpu)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let mut got = vec![f32::NAN; 3 * (pw * ph) as usize];
+            normalized_image_into(&img, (pw as usize, ph as usize), &mut got);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "{w}x{h} into {pw}x{ph}");
+        }
+    }
 
     /// A cache entry of 1 MiB of level-2 features (and a few bytes besides).
     fn entry() -> CachedView {

@@ -19,7 +19,9 @@ pub mod upsample;
 pub mod warp;
 pub mod weights;
 
-pub use model::{image_tensor, Architecture, MsderNet, NetOutput, ViewBatch, ViewFeatures};
+pub use model::{
+    image_tensor, normalized_image_into, Architecture, MsderNet, NetOutput, ViewBatch, ViewFeatures,
+};
 pub use weights::Weights;
 
 /// Runs `f` on the f32 values of `t` (row-major), in place when `t` is a contiguous CPU tensor (the large

@@ -132,25 +132,45 @@ pub struct MsderNet {
 pub fn image_tensor(img: &image::RgbImage, device: &Device) -> candle_core::Result<Tensor> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let mut data = vec![0f32; 3 * h * w];
-    for (i, px) in img.pixels().enumerate() {
-        for c in 0..3 {
-            data[c * h * w + i] = px.0[c] as f32 / 255.0;
+    normalized_image_into(img, (w, h), &mut data);
+    Tensor::from_vec(data, (3, h, w), device)
+}
+
+/// `image_tensor`'s values, zero-padded (the normalised mean) at the right and bottom to `pw` x `ph`, which keeps
+/// the intrinsics unchanged, written into `out` (3 x ph x pw, every element written): the same values as
+/// `image_tensor` followed by candle's `pad_with_zeros`, made in place so that a batch's images need not be
+/// stacked (a copy of the whole batch). A cached view's pixels give the same values as decoding it again.
+pub fn normalized_image_into(img: &image::RgbImage, (pw, ph): (usize, usize), out: &mut [f32]) {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    assert!(
+        pw >= w && ph >= h && out.len() == 3 * ph * pw,
+        "normalised image: {w}x{h} into {pw}x{ph}"
+    );
+    let raw = img.as_raw();
+    for c in 0..3 {
+        let plane = &mut out[c * ph * pw..(c + 1) * ph * pw];
+        for y in 0..h {
+            let row = &mut plane[y * pw..(y + 1) * pw];
+            for (x, v) in row[..w].iter_mut().enumerate() {
+                *v = raw[(y * w + x) * 3 + c] as f32 / 255.0;
+            }
+            row[w..].fill(0.0);
+        }
+        plane[h * pw..].fill(0.0);
+        // The statistics over the image's own pixels, summed in its row-major order.
+        let pixels = || (0..h).flat_map(|y| (y * pw..y * pw + w).map(move |i| i));
+        let mean = pixels().map(|i| plane[i] as f64).sum::<f64>() / (h * w) as f64;
+        let var = pixels()
+            .map(|i| (plane[i] as f64 - mean).powi(2))
+            .sum::<f64>()
+            / (h * w) as f64;
+        let inv = 1.0 / (var.sqrt() + 1e-3);
+        for y in 0..h {
+            plane[y * pw..y * pw + w]
+                .iter_mut()
+                .for_each(|v| *v = ((*v as f64 - mean) * inv) as f32);
         }
     }
-    for c in 0..3 {
-        let plane = &mut data[c * h * w..(c + 1) * h * w];
-        let mean = plane.iter().map(|&v| v as f64).sum::<f64>() / plane.len() as f64;
-        let var = plane
-            .iter()
-            .map(|&v| (v as f64 - mean).powi(2))
-            .sum::<f64>()
-            / plane.len() as f64;
-        let inv = 1.0 / (var.sqrt() + 1e-3);
-        plane
-            .iter_mut()
-            .for_each(|v| *v = ((*v as f64 - mean) * inv) as f32);
-    }
-    Tensor::from_vec(data, (3, h, w), device)
 }
 
 /// Floats of cost volume the regulariser takes at once (its activations are a few times that).
