@@ -2034,19 +2034,49 @@ fn block_costs(out: &mut [f32], sum: impl Fn(usize) -> f32, count: &[u32], bits:
 }
 
 /// (pixels, planes) -> (planes, pixels): the costs are accumulated pixel by pixel, the network wants planes.
+/// Blocks of pixels in parallel (a serial pass over stage 2's 10 MB at 640x480 took a few ms of one core).
 fn plane_major(per_pixel: &[f32], n: usize, d: usize) -> Vec<f32> {
+    assert_eq!(per_pixel.len(), n * d, "census: costs");
+    const BLOCK: usize = 2048;
     let mut out = vec![0f32; d * n];
-    for p in 0..n {
-        for k in 0..d {
-            out[k * n + p] = per_pixel[p * d + k];
-        }
-    }
+    let dst = super::conv::SharedMut(out.as_mut_ptr());
+    per_pixel
+        .par_chunks(BLOCK * d.max(1))
+        .enumerate()
+        .for_each(|(b, block)| {
+            let p0 = b * BLOCK;
+            for (i, px) in block.chunks_exact(d.max(1)).enumerate() {
+                for (k, &v) in px.iter().enumerate() {
+                    // SAFETY: block b alone writes pixels p0.. of every plane, all inside d x n.
+                    unsafe { *dst.get().add(k * n + p0 + i) = v };
+                }
+            }
+        });
     out
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The parallel transpose puts every pixel's plane costs where the serial one did (blocks and a remainder).
+    #[test]
+    fn plane_major_is_the_transpose() {
+        for (n, d) in [(5000, 8), (2048, 48), (3, 1), (0, 8)] {
+            let per: Vec<f32> = (0..n * d).map(|i| i as f32 * 0.5 - 7.0).collect();
+            let got = plane_major(&per, n, d);
+            assert_eq!(got.len(), n * d);
+            for p in 0..n {
+                for k in 0..d {
+                    assert_eq!(
+                        got[k * n + p].to_bits(),
+                        per[p * d + k].to_bits(),
+                        "{n} x {d}"
+                    );
+                }
+            }
+        }
+    }
     use crate::camera::Camera;
     use nalgebra::{Matrix3, Vector3};
 
