@@ -158,7 +158,7 @@ pub fn normalized_image_into(img: &image::RgbImage, (pw, ph): (usize, usize), ou
         }
         plane[h * pw..].fill(0.0);
         // The statistics over the image's own pixels, summed in its row-major order.
-        let pixels = || (0..h).flat_map(|y| (y * pw..y * pw + w).map(move |i| i));
+        let pixels = || (0..h).flat_map(|y| y * pw..y * pw + w);
         let mean = pixels().map(|i| plane[i] as f64).sum::<f64>() / (h * w) as f64;
         let var = pixels()
             .map(|i| (plane[i] as f64 - mean).powi(2))
