@@ -4,7 +4,8 @@
 This machine is noisy (a 1024^3 gemm reads 97-185 GFLOP/s from one minute to the next), so a change is judged
 the way DESIGN.md asks: the two binaries alternate, round after round (the order swapped every round), and a
 part is compared through its ratio to a control part of the same run, which the change does not touch and the
-machine's phase moves alike. The binaries' md5 sums are printed first: a binary built in another checkout with a
+machine's phase moves alike. Last, each part's fastest run over all rounds and their sum: noise only adds time,
+so in a noisy phase these move least. The binaries' md5 sums are printed first: a binary built in another checkout with a
 shared target directory can silently be the old one (DESIGN.md, "A/B binaries").
 
 Usage:
@@ -79,6 +80,15 @@ def main():
             rel = {n: [res["parts_median_s"][key] / res["parts_median_s"][a.control] for res in results[n]]
                    for n in "AB"}
             print(f"{'  / ' + a.control:24s} A {summary(rel['A'])}   B {summary(rel['B'])}")
+    # Noise on a shared machine only ever adds time: each part's fastest run over all rounds, and their sum, are
+    # the steadiest view of what a change saved (the medians above are the figures to quote).
+    if "parts_min_s" in results["A"][0]:
+        fastest = {n: {p: min(res["parts_min_s"][p] for res in results[n]) for p in parts} for n in "AB"}
+        total = {n: sum(fastest[n].values()) for n in "AB"}
+        print(f"{'sum of part minima':24s} A {total['A']:.4f}   B {total['B']:.4f}   B/A {total['B'] / total['A']:.3f}")
+        for p in parts:
+            print(f"  {p:22s} fastest A {fastest['A'][p]:.4f}   B {fastest['B'][p]:.4f}   "
+                  f"B/A {fastest['B'][p] / fastest['A'][p]:.3f}")
 
 
 if __name__ == "__main__":
