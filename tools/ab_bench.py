@@ -5,8 +5,8 @@ This machine is noisy (a 1024^3 gemm reads 97-185 GFLOP/s from one minute to the
 the way DESIGN.md asks: the two binaries alternate, round after round (the order swapped every round), and a
 part is compared through its ratio to a control part of the same run, which the change does not touch and the
 machine's phase moves alike. Last, each part's fastest run over all rounds and their sum: noise only adds time,
-so in a noisy phase these move least. The binaries' md5 sums are printed first: a binary built in another checkout with a
-shared target directory can silently be the old one (DESIGN.md, "A/B binaries").
+so in a noisy phase these move least. The binaries' md5 sums are printed first: a binary built in another
+checkout with a shared target directory can silently be the old one (DESIGN.md, "A/B binaries").
 
 Usage:
   python3 tools/ab_bench.py --a /tmp/msder-before --b /tmp/msder-after --rounds 5 \\
