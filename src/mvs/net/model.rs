@@ -288,11 +288,16 @@ impl MsderNet {
                 extra_cost.as_ref().map(|(c, w)| (&c[..], *w)),
             )
         })?;
-        drop(sp);
+        // What the regression does not read goes first (the peak at 1600x1200 is a few of these volumes).
+        drop((sp, red, extra_cost));
         let logits = match &sgm {
-            Some(agg) => timed(Part::Aggregation, || {
-                semi_global_logits_host(&logits, (d, h, w), agg)
-            }),
+            Some(agg) => {
+                let aggregated = timed(Part::Aggregation, || {
+                    semi_global_logits_host(&logits, (d, h, w), agg)
+                });
+                drop(logits);
+                aggregated
+            }
             None => logits,
         };
         let (prob, depth) = timed(Part::Regression, || {
