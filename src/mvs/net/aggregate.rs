@@ -404,10 +404,10 @@ pub fn semi_global_logits_tensor(logits: &Tensor, agg: Aggregation) -> candle_co
 }
 
 /// `semi_global_logits_tensor` on the host for inference (no gradient): logits (D, h, w) plane-major ->
-/// aggregated logits, plane-major. The per-pixel log-softmax is candle's arithmetic in candle's order (the maximum over the
-/// planes, the differences, a sum of their exps from 0 in plane order, its log, the differences minus it, then
-/// negated), so the result is the tensor path's bits (tested), made in parallel and pixel-major at once, where
-/// the tensor path ran eight single-threaded passes over the volume and a transpose.
+/// aggregated logits, plane-major. The per-pixel log-softmax is candle's arithmetic in candle's order (the
+/// maximum over the planes, the differences, a sum of their exps from 0 in plane order, its log, the differences
+/// minus it, then negated), so the result is the tensor path's bits (tested), made in parallel and pixel-major at
+/// once, where the tensor path ran eight single-threaded passes over the volume and a transpose.
 pub fn semi_global_logits_host(
     logits: &[f32],
     (planes, h, w): (usize, usize, usize),

@@ -2058,6 +2058,8 @@ fn plane_major(per_pixel: &[f32], n: usize, d: usize) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::camera::Camera;
+    use nalgebra::{Matrix3, Vector3};
 
     /// The parallel transpose puts every pixel's plane costs where the serial one did (blocks and a remainder).
     #[test]
@@ -2077,8 +2079,6 @@ mod tests {
             }
         }
     }
-    use crate::camera::Camera;
-    use nalgebra::{Matrix3, Vector3};
 
     fn camera(tx: f64, w: u32, h: u32) -> Camera {
         Camera::new(
