@@ -335,16 +335,25 @@ fn to_pixel_major(src: &[f32], planes: usize, n: usize) -> Vec<f32> {
     out
 }
 
-fn to_plane_major(src: &[f32], planes: usize, n: usize) -> Vec<f32> {
+/// (pixels, planes) -> (planes, pixels), in parallel blocks of pixels: each block reads its pixels' planes once
+/// and writes a run of every plane (a task per plane read the whole volume strided, once per plane). The census
+/// costs, accumulated pixel by pixel, take it too.
+pub(super) fn to_plane_major(src: &[f32], planes: usize, n: usize) -> Vec<f32> {
+    assert_eq!(src.len(), planes * n, "to_plane_major: sizes");
+    const BLOCK: usize = 2048;
     let mut out = vec![0f32; src.len()];
-    if n == 0 {
-        return out;
-    }
-    out.par_chunks_mut(n).enumerate().for_each(|(d, plane)| {
-        for (p, o) in plane.iter_mut().enumerate() {
-            *o = src[p * planes + d];
-        }
-    });
+    let dst = super::conv::SharedMut(out.as_mut_ptr());
+    src.par_chunks(BLOCK * planes.max(1))
+        .enumerate()
+        .for_each(|(b, block)| {
+            let p0 = b * BLOCK;
+            for (i, px) in block.chunks_exact(planes.max(1)).enumerate() {
+                for (d, &v) in px.iter().enumerate() {
+                    // SAFETY: block b alone writes pixels p0.. of every plane, all inside planes x n.
+                    unsafe { *dst.get().add(d * n + p0 + i) = v };
+                }
+            }
+        });
     out
 }
 
@@ -458,30 +467,6 @@ mod tests {
             .collect()
     }
 
-    /// Host-side reference of `semi_global_logits_tensor`: logits (D, h, w) -> minus the path mean of the costs
-    /// -log softmax(logits), computed without candle.
-    fn semi_global_logits(
-        logits: &[f32],
-        planes: usize,
-        h: usize,
-        w: usize,
-        agg: &Aggregation,
-    ) -> Vec<f32> {
-        let n = h * w;
-        assert_eq!(logits.len(), planes * n, "logits must be (D, h, w)");
-        let mut cost = to_pixel_major(logits, planes, n);
-        for row in cost.chunks_mut(planes) {
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let lse = max + row.iter().map(|&c| (c - max).exp()).sum::<f32>().ln();
-            row.iter_mut().for_each(|c| *c = lse - *c);
-        }
-        let total = aggregate_pixel_major(&cost, planes, h, w, agg);
-        to_plane_major(&total, planes, n)
-            .iter()
-            .map(|t| -t)
-            .collect()
-    }
-
     /// The host reference with constant penalties p1 = 0.2, p2 = 1.
     fn constant_aggregation(logits: &[f32], planes: usize, h: usize, w: usize) -> Vec<f32> {
         let pen = SgmPenalties {
@@ -489,7 +474,7 @@ mod tests {
             p2: 1.0,
             edge: 0.0,
         };
-        semi_global_logits(logits, planes, h, w, &Aggregation::constant(pen))
+        semi_global_logits_host(logits, (planes, h, w), &Aggregation::constant(pen))
     }
 
     fn argmax_at(logits: &[f32], planes: usize, n: usize, p: usize) -> usize {
@@ -536,7 +521,7 @@ mod tests {
             edge: 0.2,
         };
         let agg = || Aggregation::guided(pen, guide.clone(), 3);
-        let host = semi_global_logits(&logits, planes, h, w, &agg());
+        let host = semi_global_logits_host(&logits, (planes, h, w), &agg());
         let dev = Device::Cpu;
         let x = Var::from_vec(logits.clone(), (planes, h, w), &dev).unwrap();
         let y = semi_global_logits_tensor(x.as_tensor(), agg()).unwrap();
@@ -557,7 +542,7 @@ mod tests {
             .to_vec1::<f32>()
             .unwrap();
         let f = |v: &[f32]| -> f64 {
-            semi_global_logits(v, planes, h, w, &agg())
+            semi_global_logits_host(v, (planes, h, w), &agg())
                 .iter()
                 .zip(&weights)
                 .map(|(a, b)| *a as f64 * *b as f64)
@@ -671,6 +656,25 @@ mod tests {
                 logits,
                 "round trip"
             );
+        }
+    }
+
+    /// The parallel transpose puts every pixel's plane costs where the serial one did (blocks and a remainder).
+    #[test]
+    fn plane_major_is_the_transpose() {
+        for (n, d) in [(5000, 8), (2048, 48), (3, 1), (0, 8)] {
+            let per: Vec<f32> = (0..n * d).map(|i| i as f32 * 0.5 - 7.0).collect();
+            let got = to_plane_major(&per, d, n);
+            assert_eq!(got.len(), n * d);
+            for p in 0..n {
+                for k in 0..d {
+                    assert_eq!(
+                        got[k * n + p].to_bits(),
+                        per[p * d + k].to_bits(),
+                        "{n} x {d}"
+                    );
+                }
+            }
         }
     }
 

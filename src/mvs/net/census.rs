@@ -7,6 +7,7 @@
 //! - edge-aware upsampling (`edge_tolerance`) of the stage-1 depth into stage 2's plane centres;
 //! - stage 2 (`census_weight_stage2`): over each pixel's 3x3 window at its own planes.
 
+use super::aggregate::to_plane_major;
 use super::upsample::{upsample4, upsample4_taps};
 use crate::camera::ViewWarp;
 use rayon::prelude::*;
@@ -524,7 +525,7 @@ impl CensusCodes {
                 window_costs(row, &sc.sum, &sc.cnt, bits);
             },
         );
-        plane_major(&per, n, d)
+        to_plane_major(&per, d, n)
     }
 
     /// Asks the cache for source `s`'s codes at pixel `q` (a lookup PREFETCH_AHEAD pixels ahead): the row's
@@ -928,7 +929,7 @@ impl CensusCodes {
                     }
                 },
             );
-        plane_major(&per_pixel, h * w, d)
+        to_plane_major(&per_pixel, d, h * w)
     }
 
     /// `stage1_cost`'s block rows y0.. (as many as `rows` holds, each w x d costs), AVX2: segment by segment of
@@ -2033,52 +2034,11 @@ fn block_costs(out: &mut [f32], sum: impl Fn(usize) -> f32, count: &[u32], bits:
     }
 }
 
-/// (pixels, planes) -> (planes, pixels): the costs are accumulated pixel by pixel, the network wants planes.
-/// Blocks of pixels in parallel (a serial pass over stage 2's 10 MB at 640x480 took a few ms of one core).
-fn plane_major(per_pixel: &[f32], n: usize, d: usize) -> Vec<f32> {
-    assert_eq!(per_pixel.len(), n * d, "census: costs");
-    const BLOCK: usize = 2048;
-    let mut out = vec![0f32; d * n];
-    let dst = super::conv::SharedMut(out.as_mut_ptr());
-    per_pixel
-        .par_chunks(BLOCK * d.max(1))
-        .enumerate()
-        .for_each(|(b, block)| {
-            let p0 = b * BLOCK;
-            for (i, px) in block.chunks_exact(d.max(1)).enumerate() {
-                for (k, &v) in px.iter().enumerate() {
-                    // SAFETY: block b alone writes pixels p0.. of every plane, all inside d x n.
-                    unsafe { *dst.get().add(k * n + p0 + i) = v };
-                }
-            }
-        });
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::camera::Camera;
     use nalgebra::{Matrix3, Vector3};
-
-    /// The parallel transpose puts every pixel's plane costs where the serial one did (blocks and a remainder).
-    #[test]
-    fn plane_major_is_the_transpose() {
-        for (n, d) in [(5000, 8), (2048, 48), (3, 1), (0, 8)] {
-            let per: Vec<f32> = (0..n * d).map(|i| i as f32 * 0.5 - 7.0).collect();
-            let got = plane_major(&per, n, d);
-            assert_eq!(got.len(), n * d);
-            for p in 0..n {
-                for k in 0..d {
-                    assert_eq!(
-                        got[k * n + p].to_bits(),
-                        per[p * d + k].to_bits(),
-                        "{n} x {d}"
-                    );
-                }
-            }
-        }
-    }
 
     fn camera(tx: f64, w: u32, h: u32) -> Camera {
         Camera::new(
@@ -2224,7 +2184,7 @@ mod tests {
                     }
                 }
             });
-            plane_major(&per, n, d)
+            to_plane_major(&per, d, n)
         }
 
         /// Census cost (d, H/4, W/4) in [0, 1], row-major: the Hamming distance between the reference's codes and
@@ -2271,7 +2231,7 @@ mod tests {
                         block_costs(&mut row[x * d..(x + 1) * d], |k| sum[k], &count, bits);
                     }
                 });
-            plane_major(&per_pixel, h * w, d)
+            to_plane_major(&per_pixel, d, h * w)
         }
     }
 

@@ -522,7 +522,11 @@ thread_local! {
 
 /// Runs `f` on this thread's two scratch buffers of `na` and `nb` floats (stale contents: callers overwrite them).
 /// `f` must not re-enter rayon (a stolen task would borrow the same buffers).
-fn with_scratch<R>(na: usize, nb: usize, f: impl FnOnce(&mut [f32], &mut [f32]) -> R) -> R {
+pub(super) fn with_scratch<R>(
+    na: usize,
+    nb: usize,
+    f: impl FnOnce(&mut [f32], &mut [f32]) -> R,
+) -> R {
     SCRATCH.with(|cell| {
         let mut bufs = cell.borrow_mut();
         let (a, b) = &mut *bufs;

@@ -80,38 +80,6 @@ pub(super) fn taps_major(wt: &[f32], o: usize, ckk: usize) -> Vec<f32> {
     t
 }
 
-thread_local! {
-    static ROW_SCRATCH: std::cell::Cell<(Vec<f32>, Vec<f32>)> =
-        const { std::cell::Cell::new((Vec::new(), Vec::new())) };
-}
-
-/// A thread's row buffers for `rows_avx2`, kept between tasks: fresh ones were zeroed (memset) for every task,
-/// about 60 KB per task for the FPN's upsampling conv at 640 pixels wide.
-struct RowScratch {
-    /// Zeros only (never written, so it stays zero): the rows above and below the image.
-    zeros: Vec<f32>,
-    /// Stale contents: the caller writes every element it reads.
-    rows: Vec<f32>,
-}
-
-impl RowScratch {
-    /// This thread's buffers (taken out of it until `give_back`), with at least `zeros` zeros and `n` floats.
-    fn take(zeros: usize, n: usize) -> Self {
-        let (mut z, mut rows) = ROW_SCRATCH.take();
-        if z.len() < zeros {
-            z.resize(zeros, 0.0);
-        }
-        if rows.len() < n {
-            rows.resize(n, 0.0);
-        }
-        Self { zeros: z, rows }
-    }
-
-    fn give_back(self) {
-        ROW_SCRATCH.set((self.zeros, self.rows));
-    }
-}
-
 /// One image's geometry and data: input (C, H, W), taps-major weights, kernel k, stride, padding.
 pub(super) struct DirectConv<'a> {
     pub x: &'a [f32],
@@ -472,46 +440,48 @@ impl DirectConv<'_> {
         // span at most k consecutive low-resolution rows, and a task's rows come in order, so each is expanded
         // once per task, not once per output row and kernel row (k f times as often: at 1600x1200 the FPN's
         // up_conv took 1.45x the time of detail1, the same 8 -> 8 conv without upsampling; 1.1x since). The
-        // zero row and the expanded rows are this thread's, kept between tasks (`RowScratch`); no closure here, so
-        // that `row_blocks_avx2` can still be inlined.
-        let mut scratch = RowScratch::take(w, if f > 1 { self.c * k * w } else { 0 });
-        let (zero_row, expanded) = (&scratch.zeros[..w], &mut scratch.rows[..]);
-        let mut slot_rows = vec![usize::MAX; k];
-        let mut rows: Vec<*const f32> = Vec::with_capacity(self.c * k);
-        for oy in r0..r1 {
-            // This output row's input rows, in (c, ky) order; zeros above or below the image.
-            rows.clear();
-            for ci in 0..self.c {
-                for ky in 0..k {
-                    let iy = (oy + ky) as isize - p;
-                    let src = if iy < 0 || iy as usize >= h {
-                        zero_row
-                    } else if f > 1 {
-                        let ly = iy as usize / f;
-                        let slot = ly % k;
-                        if slot_rows[slot] != ly {
-                            for cj in 0..self.c {
-                                let start = (cj * hl + ly) * wl;
-                                let dst = &mut expanded[(slot * self.c + cj) * w..][..w];
-                                for (chunk, v) in
-                                    dst.chunks_exact_mut(f).zip(&self.x[start..start + wl])
-                                {
-                                    chunk.fill(*v);
+        // zero row and the expanded rows are in this thread's scratch buffers (fresh ones were zeroed for every
+        // task, 60 KB at 640 pixels wide); only the zero row is cleared.
+        let expanded_len = if f > 1 { self.c * k * w } else { 0 };
+        super::conv::with_scratch(w, expanded_len, |zero_row, expanded| {
+            zero_row.fill(0.0);
+            let zero_row = &*zero_row;
+            let mut slot_rows = vec![usize::MAX; k];
+            let mut rows: Vec<*const f32> = Vec::with_capacity(self.c * k);
+            for oy in r0..r1 {
+                // This output row's input rows, in (c, ky) order; zeros above or below the image.
+                rows.clear();
+                for ci in 0..self.c {
+                    for ky in 0..k {
+                        let iy = (oy + ky) as isize - p;
+                        let src = if iy < 0 || iy as usize >= h {
+                            zero_row
+                        } else if f > 1 {
+                            let ly = iy as usize / f;
+                            let slot = ly % k;
+                            if slot_rows[slot] != ly {
+                                for cj in 0..self.c {
+                                    let start = (cj * hl + ly) * wl;
+                                    let dst = &mut expanded[(slot * self.c + cj) * w..][..w];
+                                    for (chunk, v) in
+                                        dst.chunks_exact_mut(f).zip(&self.x[start..start + wl])
+                                    {
+                                        chunk.fill(*v);
+                                    }
                                 }
+                                slot_rows[slot] = ly;
                             }
-                            slot_rows[slot] = ly;
-                        }
-                        &expanded[(slot * self.c + ci) * w..][..w]
-                    } else {
-                        let start = (ci * h + iy as usize) * w;
-                        &self.x[start..start + w]
-                    };
-                    rows.push(src.as_ptr());
+                            &expanded[(slot * self.c + ci) * w..][..w]
+                        } else {
+                            let start = (ci * h + iy as usize) * w;
+                            &self.x[start..start + w]
+                        };
+                        rows.push(src.as_ptr());
+                    }
                 }
+                self.row_blocks_avx2::<PLANAR_CHANNELS_AVX2, PLANAR_VECTORS_AVX2>(&rows, oy, y);
             }
-            self.row_blocks_avx2::<PLANAR_CHANNELS_AVX2, PLANAR_VECTORS_AVX2>(&rows, oy, y);
-        }
-        scratch.give_back();
+        })
     }
 
     /// One output row of `rows_avx2` from its input rows (in (c, ky) order), in blocks of CB output channels x PB
