@@ -33,6 +33,9 @@ pub struct DepthConfig {
     pub subpixel_sources: usize,
     /// Views per inference (reference + sources).
     pub num_views: usize,
+    /// At inference, stage 1's depth is the expected depth over the planes within this many of the most probable
+    /// one (`regress::windowed_depth_host`) instead of over all of them; 0 = all (what training regresses).
+    pub stage1_window: usize,
     /// Sample stage-1 planes uniformly in inverse depth (a plane step moves a projection by about the same number of
     /// pixels at every depth; see pipeline.toml for how it was chosen).
     pub inverse_depth: bool,
@@ -80,6 +83,7 @@ impl Default for DepthConfig {
             subpixel_edge_px: 2.0,
             subpixel_sources: 2,
             num_views: 5,
+            stage1_window: 2,
             inverse_depth: true,
             stage2_local_interval: true,
             max_dim: 0,

@@ -6,7 +6,9 @@ use super::aggregate::{semi_global_logits_host, semi_global_logits_tensor, Aggre
 use super::census;
 use super::features::FeatureNet;
 use super::refine::{gauss_newton_step_channels_last, gauss_newton_step_tensor, GnParams};
-use super::regress::{confidence, expected_depth, probabilities, probabilities_and_depth_host};
+use super::regress::{
+    confidence, expected_depth, probabilities, probabilities_and_depth_host, windowed_depth_host,
+};
 use super::regularize::CostRegularizer;
 use super::subpixel;
 use super::upsample::upsample4;
@@ -593,6 +595,19 @@ impl MsderNet {
             census,
             (Part::Stage1Cost, Part::Regularize1),
         )?;
+        // At inference the depth comes from the most probable plane's window (training regresses over all planes).
+        let depth = if train || cfg.stage1_window == 0 {
+            depth
+        } else {
+            timed(Part::Regression, || {
+                let z = with_host_values(&prob, |p| {
+                    with_host_values(&hyps1, |hy| {
+                        windowed_depth_host(p, hy, d1, cfg.stage1_window)
+                    })
+                })??;
+                Tensor::from_vec(z, (h, w), dev)
+            })?
+        };
         Ok(StageOutput {
             prob,
             depth,

@@ -80,6 +80,37 @@ pub fn probabilities_and_depth_host(
     (prob, depth)
 }
 
+/// Depth from the planes within `radius` of each pixel's most probable plane (the first of equal maxima): their
+/// probability-weighted depths summed in plane order, over their probability (f32, as `expected_depth`). Over
+/// all planes the soft-argmin of a two-peaked distribution lies between the peaks, where stage 2's narrow search
+/// then finds neither; the mode's window keeps the stronger peak (Tulyakov et al. 2018's sub-pixel MAP).
+/// `prob` and `hyps` are (D, n), the depth (n).
+pub fn windowed_depth_host(prob: &[f32], hyps: &[f32], d: usize, radius: usize) -> Vec<f32> {
+    assert!(
+        d > 0 && prob.len().is_multiple_of(d) && hyps.len() == prob.len(),
+        "windowed regression: shapes"
+    );
+    let n = prob.len() / d;
+    (0..n)
+        .into_par_iter()
+        .with_min_len(1024)
+        .map(|p| {
+            let mut mode = 0;
+            for k in 1..d {
+                if prob[k * n + p] > prob[mode * n + p] {
+                    mode = k;
+                }
+            }
+            let (mut mass, mut weighted) = (0f32, 0f32);
+            for k in mode.saturating_sub(radius)..=(mode + radius).min(d - 1) {
+                mass += prob[k * n + p];
+                weighted += prob[k * n + p] * hyps[k * n + p];
+            }
+            weighted / mass
+        })
+        .collect()
+}
+
 /// Confidence = probability mass of the 4 planes around the expected plane index (as MVSNet), per pixel.
 /// `prob` is (D, h*w) flattened on the host.
 pub fn confidence(prob: &[f32], planes: usize, pixels: usize) -> Vec<f32> {
