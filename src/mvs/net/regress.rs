@@ -161,6 +161,46 @@ mod tests {
         }
     }
 
+    /// The mode's window: a two-peaked pixel takes the stronger peak's depth (the full soft-argmin lies between
+    /// the peaks), a one-peaked pixel whose mass lies inside the window keeps its expected depth, the window is cut
+    /// at the first and last planes, and the first of equal maxima is the mode.
+    #[test]
+    fn windowed_depth_keeps_the_stronger_peak() {
+        let (d, n) = (10, 4);
+        let hyps: Vec<f32> = (0..d * n).map(|i| 100.0 + 10.0 * (i / n) as f32).collect();
+        let mut prob = vec![0f32; d * n];
+        let mut set = |k: usize, p: usize, v: f32| prob[k * n + p] = v;
+        // Pixel 0: 0.5 at plane 2 and 0.1 either side, 0.3 at plane 8.
+        set(1, 0, 0.1);
+        set(2, 0, 0.5);
+        set(3, 0, 0.1);
+        set(8, 0, 0.3);
+        // Pixel 1: all of it within planes 4..=6.
+        set(4, 1, 0.25);
+        set(5, 1, 0.5);
+        set(6, 1, 0.25);
+        // Pixel 2: the mode at plane 0, mass at planes 0, 1, 2 and 3.
+        set(0, 2, 0.4);
+        set(1, 2, 0.3);
+        set(2, 2, 0.2);
+        set(3, 2, 0.1);
+        // Pixel 3: equal maxima at planes 1 and 7.
+        set(1, 3, 0.5);
+        set(7, 3, 0.5);
+        let z = windowed_depth_host(&prob, &hyps, d, 2);
+        let full = |p: usize| (0..d).map(|k| prob[k * n + p] * hyps[k * n + p]).sum::<f32>();
+        assert!((full(0) - 138.0).abs() < 1e-3, "the soft-argmin is between the peaks");
+        assert!((z[0] - 120.0).abs() < 1e-4, "{z:?}");
+        assert!((z[1] - full(1)).abs() < 1e-4 && (z[1] - 150.0).abs() < 1e-4, "{z:?}");
+        assert!((z[2] - (0.4 * 100.0 + 0.3 * 110.0 + 0.2 * 120.0) / 0.9).abs() < 1e-3, "{z:?}");
+        assert!((z[3] - 110.0).abs() < 1e-4, "{z:?}");
+        // A window as wide as the planes is the expected depth normalised by the mass (here 1).
+        let all = windowed_depth_host(&prob, &hyps, d, d);
+        for p in 0..n {
+            assert!((all[p] - full(p)).abs() < 1e-3, "pixel {p}: {all:?}");
+        }
+    }
+
     #[test]
     fn confidence_of_a_peaked_distribution_is_high() {
         // 6 planes, 2 pixels: one peaked at plane 3, one uniform.
