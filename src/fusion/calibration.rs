@@ -32,11 +32,11 @@ impl Default for Calibration {
     /// `msder calibrate` with the shipped model and the default [depth] settings (see pipeline.toml).
     fn default() -> Self {
         Calibration {
-            confidence_logit: 0.5509441427757011,
-            texture_log: 1.5484126860525003,
-            texture_log_sq: -0.1684706924985442,
-            saturated: 3.2168407561719587,
-            bias: -4.871785381929663,
+            confidence_logit: 0.5294548482327516,
+            texture_log: 1.5487981346713133,
+            texture_log_sq: -0.16839923881082253,
+            saturated: 3.181073368754168,
+            bias: -4.7345239969520225,
         }
     }
 }
