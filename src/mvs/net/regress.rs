@@ -169,30 +169,45 @@ mod tests {
         let (d, n) = (10, 4);
         let hyps: Vec<f32> = (0..d * n).map(|i| 100.0 + 10.0 * (i / n) as f32).collect();
         let mut prob = vec![0f32; d * n];
-        let mut set = |k: usize, p: usize, v: f32| prob[k * n + p] = v;
-        // Pixel 0: 0.5 at plane 2 and 0.1 either side, 0.3 at plane 8.
-        set(1, 0, 0.1);
-        set(2, 0, 0.5);
-        set(3, 0, 0.1);
-        set(8, 0, 0.3);
-        // Pixel 1: all of it within planes 4..=6.
-        set(4, 1, 0.25);
-        set(5, 1, 0.5);
-        set(6, 1, 0.25);
-        // Pixel 2: the mode at plane 0, mass at planes 0, 1, 2 and 3.
-        set(0, 2, 0.4);
-        set(1, 2, 0.3);
-        set(2, 2, 0.2);
-        set(3, 2, 0.1);
-        // Pixel 3: equal maxima at planes 1 and 7.
-        set(1, 3, 0.5);
-        set(7, 3, 0.5);
+        // (plane, pixel, probability). Pixel 0: 0.5 at plane 2 and 0.1 either side, 0.3 at plane 8. Pixel 1: all
+        // of it within planes 4..=6. Pixel 2: the mode at plane 0, mass at planes 0 to 3. Pixel 3: equal maxima at
+        // planes 1 and 7.
+        for (k, p, v) in [
+            (1, 0, 0.1),
+            (2, 0, 0.5),
+            (3, 0, 0.1),
+            (8, 0, 0.3),
+            (4, 1, 0.25),
+            (5, 1, 0.5),
+            (6, 1, 0.25),
+            (0, 2, 0.4),
+            (1, 2, 0.3),
+            (2, 2, 0.2),
+            (3, 2, 0.1),
+            (1, 3, 0.5),
+            (7, 3, 0.5),
+        ] {
+            prob[k * n + p] = v;
+        }
         let z = windowed_depth_host(&prob, &hyps, d, 2);
-        let full = |p: usize| (0..d).map(|k| prob[k * n + p] * hyps[k * n + p]).sum::<f32>();
-        assert!((full(0) - 138.0).abs() < 1e-3, "the soft-argmin is between the peaks");
+        let full = |p: usize| {
+            (0..d)
+                .map(|k| prob[k * n + p] * hyps[k * n + p])
+                .sum::<f32>()
+        };
+        assert!(
+            (full(0) - 138.0).abs() < 1e-3,
+            "the soft-argmin is between the peaks"
+        );
         assert!((z[0] - 120.0).abs() < 1e-4, "{z:?}");
-        assert!((z[1] - full(1)).abs() < 1e-4 && (z[1] - 150.0).abs() < 1e-4, "{z:?}");
-        assert!((z[2] - (0.4 * 100.0 + 0.3 * 110.0 + 0.2 * 120.0) / 0.9).abs() < 1e-3, "{z:?}");
+        assert!(
+            (z[1] - full(1)).abs() < 1e-4 && (z[1] - 150.0).abs() < 1e-4,
+            "{z:?}"
+        );
+        assert!(
+            (z[2] - (0.4 * 100.0 + 0.3 * 110.0 + 0.2 * 120.0) / 0.9).abs() < 1e-3,
+            "{z:?}"
+        );
         assert!((z[3] - 110.0).abs() < 1e-4, "{z:?}");
         // A window as wide as the planes is the expected depth normalised by the mass (here 1).
         let all = windowed_depth_host(&prob, &hyps, d, d);
