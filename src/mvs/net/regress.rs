@@ -91,24 +91,36 @@ pub fn windowed_depth_host(prob: &[f32], hyps: &[f32], d: usize, radius: usize) 
         "windowed regression: shapes"
     );
     let n = prob.len() / d;
-    (0..n)
-        .into_par_iter()
-        .with_min_len(1024)
-        .map(|p| {
-            let mut mode = 0;
+    const BLOCK: usize = 2048;
+    let mut depth = vec![0f32; n];
+    depth
+        .par_chunks_mut(BLOCK)
+        .enumerate()
+        .for_each(|(b, out)| {
+            let p0 = b * BLOCK;
+            let m = out.len();
+            // The modes of a block of pixels, plane by plane (contiguous rows, so the comparisons vectorise).
+            let mut best = prob[p0..p0 + m].to_vec();
+            let mut mode = vec![0u32; m];
             for k in 1..d {
-                if prob[k * n + p] > prob[mode * n + p] {
-                    mode = k;
+                let row = &prob[k * n + p0..k * n + p0 + m];
+                for ((bv, md), &v) in best.iter_mut().zip(mode.iter_mut()).zip(row) {
+                    let higher = v > *bv;
+                    *bv = if higher { v } else { *bv };
+                    *md = if higher { k as u32 } else { *md };
                 }
             }
-            let (mut mass, mut weighted) = (0f32, 0f32);
-            for k in mode.saturating_sub(radius)..=(mode + radius).min(d - 1) {
-                mass += prob[k * n + p];
-                weighted += prob[k * n + p] * hyps[k * n + p];
+            for (i, (o, &md)) in out.iter_mut().zip(&mode).enumerate() {
+                let (p, md) = (p0 + i, md as usize);
+                let (mut mass, mut weighted) = (0f32, 0f32);
+                for k in md.saturating_sub(radius)..=(md + radius).min(d - 1) {
+                    mass += prob[k * n + p];
+                    weighted += prob[k * n + p] * hyps[k * n + p];
+                }
+                *o = weighted / mass;
             }
-            weighted / mass
-        })
-        .collect()
+        });
+    depth
 }
 
 /// Confidence = probability mass of the 4 planes around the expected plane index (as MVSNet), per pixel.
@@ -209,6 +221,18 @@ mod tests {
             "{z:?}"
         );
         assert!((z[3] - 110.0).abs() < 1e-4, "{z:?}");
+        // More pixels than a block: the same per pixel.
+        let big = 5000;
+        let mut pb = vec![0f32; d * big];
+        let mut hb = vec![0f32; d * big];
+        for p in 0..big {
+            for k in 0..d {
+                pb[k * big + p] = prob[k * n + p % n];
+                hb[k * big + p] = hyps[k * n + p % n];
+            }
+        }
+        let zb = windowed_depth_host(&pb, &hb, d, 2);
+        assert!((0..big).all(|p| zb[p].to_bits() == z[p % n].to_bits()));
         // A window as wide as the planes is the expected depth normalised by the mass (here 1).
         let all = windowed_depth_host(&prob, &hyps, d, d);
         for p in 0..n {
