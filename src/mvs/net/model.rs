@@ -6,9 +6,7 @@ use super::aggregate::{semi_global_logits_host, semi_global_logits_tensor, Aggre
 use super::census;
 use super::features::FeatureNet;
 use super::refine::{gauss_newton_step_channels_last, gauss_newton_step_tensor, GnParams};
-use super::regress::{
-    confidence, expected_depth, probabilities, probabilities_and_depth_host, windowed_depth_host,
-};
+use super::regress::{confidence, expected_depth, probabilities, probabilities_and_depth_host};
 use super::regularize::CostRegularizer;
 use super::subpixel;
 use super::upsample::upsample4;
@@ -223,6 +221,7 @@ impl MsderNet {
         train: bool,
         sgm: Option<Aggregation>,
         extra_cost: Option<(Vec<f32>, f64)>,
+        window: usize,
         (cost_part, reg_part): (Part, Part),
     ) -> candle_core::Result<(Tensor, Tensor)> {
         let (d, h, w) = hyps.dims3()?;
@@ -303,7 +302,9 @@ impl MsderNet {
             None => logits,
         };
         let (prob, depth) = timed(Part::Regression, || {
-            with_host_values(hyps, |hy| probabilities_and_depth_host(&logits, hy, d))
+            with_host_values(hyps, |hy| {
+                probabilities_and_depth_host(&logits, hy, d, window)
+            })
         })?;
         Ok((
             Tensor::from_vec(prob, (d, h, w), &dev)?,
@@ -593,21 +594,10 @@ impl MsderNet {
             train,
             Self::aggregation(cfg, &batch.images, (h, w))?,
             census,
+            // At inference the depth comes from the most probable plane's window (training regresses over all).
+            cfg.stage1_window,
             (Part::Stage1Cost, Part::Regularize1),
         )?;
-        // At inference the depth comes from the most probable plane's window (training regresses over all planes).
-        let depth = if train || cfg.stage1_window == 0 {
-            depth
-        } else {
-            timed(Part::Regression, || {
-                let z = with_host_values(&prob, |p| {
-                    with_host_values(&hyps1, |hy| {
-                        windowed_depth_host(p, hy, d1, cfg.stage1_window)
-                    })
-                })??;
-                Tensor::from_vec(z, (h, w), dev)
-            })?
-        };
         Ok(StageOutput {
             prob,
             depth,
@@ -679,6 +669,7 @@ impl MsderNet {
             train,
             None,
             census2,
+            0,
             (Part::Stage2Cost, Part::Regularize2),
         )?;
         Ok(StageOutput {

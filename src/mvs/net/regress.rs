@@ -18,10 +18,17 @@ pub fn expected_depth(prob: &Tensor, hypotheses: &Tensor) -> Result<Tensor> {
 /// of pixels: logits and hypotheses (D, n) -> probabilities (D, n) and depth (n). candle's ops run on one thread;
 /// this does their arithmetic in their order (max over the planes, exp of the difference, a sum from 0 in plane
 /// order, a division; then the products summed from 0 in plane order), so the results are the same bits.
+///
+/// With `window` > 0 the depth is instead taken over the planes within `window` of each pixel's most probable plane
+/// (the first of equal maxima): their probability-weighted depths summed in plane order, over their probability.
+/// Over all planes the soft-argmin of a two-peaked distribution lies between the peaks, where stage 2's narrow
+/// search then finds neither; the mode's window keeps the stronger peak (Tulyakov et al. 2018's sub-pixel MAP).
+/// The probabilities are the same either way.
 pub fn probabilities_and_depth_host(
     logits: &[f32],
     hyps: &[f32],
     d: usize,
+    window: usize,
 ) -> (Vec<f32>, Vec<f32>) {
     assert!(
         d > 0 && logits.len().is_multiple_of(d) && hyps.len() == logits.len(),
@@ -66,6 +73,10 @@ pub fn probabilities_and_depth_host(
             out.iter_mut().for_each(|v| *v = 0.0);
             for k in 0..d {
                 let row = plane(k);
+                if window > 0 {
+                    row.iter_mut().zip(&sum).for_each(|(o, &s)| *o /= s);
+                    continue;
+                }
                 for (((o, &s), &hy), dep) in row
                     .iter_mut()
                     .zip(&sum)
@@ -76,51 +87,31 @@ pub fn probabilities_and_depth_host(
                     *dep += *o * hy;
                 }
             }
+            if window > 0 {
+                // The modes, plane by plane (contiguous rows, so the comparisons vectorise), then each window.
+                let mut best = plane(0).to_vec();
+                let mut mode = vec![0u32; m];
+                for k in 1..d {
+                    for ((bv, md), &v) in best.iter_mut().zip(mode.iter_mut()).zip(plane(k).iter())
+                    {
+                        let higher = v > *bv;
+                        *bv = if higher { v } else { *bv };
+                        *md = if higher { k as u32 } else { *md };
+                    }
+                }
+                for (i, (o, &md)) in out.iter_mut().zip(&mode).enumerate() {
+                    let md = md as usize;
+                    let (mut mass, mut weighted) = (0f32, 0f32);
+                    for k in md.saturating_sub(window)..=(md + window).min(d - 1) {
+                        let pk = plane(k)[i];
+                        mass += pk;
+                        weighted += pk * hyps[k * n + p0 + i];
+                    }
+                    *o = weighted / mass;
+                }
+            }
         });
     (prob, depth)
-}
-
-/// Depth from the planes within `radius` of each pixel's most probable plane (the first of equal maxima): their
-/// probability-weighted depths summed in plane order, over their probability (f32, as `expected_depth`). Over
-/// all planes the soft-argmin of a two-peaked distribution lies between the peaks, where stage 2's narrow search
-/// then finds neither; the mode's window keeps the stronger peak (Tulyakov et al. 2018's sub-pixel MAP).
-/// `prob` and `hyps` are (D, n), the depth (n).
-pub fn windowed_depth_host(prob: &[f32], hyps: &[f32], d: usize, radius: usize) -> Vec<f32> {
-    assert!(
-        d > 0 && prob.len().is_multiple_of(d) && hyps.len() == prob.len(),
-        "windowed regression: shapes"
-    );
-    let n = prob.len() / d;
-    const BLOCK: usize = 2048;
-    let mut depth = vec![0f32; n];
-    depth
-        .par_chunks_mut(BLOCK)
-        .enumerate()
-        .for_each(|(b, out)| {
-            let p0 = b * BLOCK;
-            let m = out.len();
-            // The modes of a block of pixels, plane by plane (contiguous rows, so the comparisons vectorise).
-            let mut best = prob[p0..p0 + m].to_vec();
-            let mut mode = vec![0u32; m];
-            for k in 1..d {
-                let row = &prob[k * n + p0..k * n + p0 + m];
-                for ((bv, md), &v) in best.iter_mut().zip(mode.iter_mut()).zip(row) {
-                    let higher = v > *bv;
-                    *bv = if higher { v } else { *bv };
-                    *md = if higher { k as u32 } else { *md };
-                }
-            }
-            for (i, (o, &md)) in out.iter_mut().zip(&mode).enumerate() {
-                let (p, md) = (p0 + i, md as usize);
-                let (mut mass, mut weighted) = (0f32, 0f32);
-                for k in md.saturating_sub(radius)..=(md + radius).min(d - 1) {
-                    mass += prob[k * n + p];
-                    weighted += prob[k * n + p] * hyps[k * n + p];
-                }
-                *o = weighted / mass;
-            }
-        });
-    depth
 }
 
 /// Confidence = probability mass of the 4 planes around the expected plane index (as MVSNet), per pixel.
@@ -165,7 +156,7 @@ mod tests {
             let depth = expected_depth(&prob, &ht).unwrap();
             let want_p = prob.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             let want_d = depth.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let (got_p, got_d) = probabilities_and_depth_host(&logits, &hyps, d);
+            let (got_p, got_d) = probabilities_and_depth_host(&logits, &hyps, d, 0);
             let same =
                 |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
             assert!(same(&got_p, &want_p), "probabilities, d = {d}");
@@ -175,12 +166,13 @@ mod tests {
 
     /// The mode's window: a two-peaked pixel takes the stronger peak's depth (the full soft-argmin lies between
     /// the peaks), a one-peaked pixel whose mass lies inside the window keeps its expected depth, the window is cut
-    /// at the first and last planes, and the first of equal maxima is the mode.
+    /// at the first and last planes, and the first of equal maxima is the mode. The logits are the probabilities'
+    /// logarithms (a plane without mass gets 1e-12), and the probabilities are those of the full regression.
     #[test]
     fn windowed_depth_keeps_the_stronger_peak() {
         let (d, n) = (10, 4);
         let hyps: Vec<f32> = (0..d * n).map(|i| 100.0 + 10.0 * (i / n) as f32).collect();
-        let mut prob = vec![0f32; d * n];
+        let mut given = vec![1e-12f32; d * n];
         // (plane, pixel, probability). Pixel 0: 0.5 at plane 2 and 0.1 either side, 0.3 at plane 8. Pixel 1: all
         // of it within planes 4..=6. Pixel 2: the mode at plane 0, mass at planes 0 to 3. Pixel 3: equal maxima at
         // planes 1 and 7.
@@ -199,9 +191,11 @@ mod tests {
             (1, 3, 0.5),
             (7, 3, 0.5),
         ] {
-            prob[k * n + p] = v;
+            given[k * n + p] = v;
         }
-        let z = windowed_depth_host(&prob, &hyps, d, 2);
+        let logits: Vec<f32> = given.iter().map(|p| p.ln()).collect();
+        let (prob, z) = probabilities_and_depth_host(&logits, &hyps, d, 2);
+        assert_eq!(prob, probabilities_and_depth_host(&logits, &hyps, d, 0).0);
         let full = |p: usize| {
             (0..d)
                 .map(|k| prob[k * n + p] * hyps[k * n + p])
@@ -223,18 +217,18 @@ mod tests {
         assert!((z[3] - 110.0).abs() < 1e-4, "{z:?}");
         // More pixels than a block: the same per pixel.
         let big = 5000;
-        let mut pb = vec![0f32; d * big];
+        let mut lb = vec![0f32; d * big];
         let mut hb = vec![0f32; d * big];
         for p in 0..big {
             for k in 0..d {
-                pb[k * big + p] = prob[k * n + p % n];
+                lb[k * big + p] = logits[k * n + p % n];
                 hb[k * big + p] = hyps[k * n + p % n];
             }
         }
-        let zb = windowed_depth_host(&pb, &hb, d, 2);
+        let (_, zb) = probabilities_and_depth_host(&lb, &hb, d, 2);
         assert!((0..big).all(|p| zb[p].to_bits() == z[p % n].to_bits()));
         // A window as wide as the planes is the expected depth normalised by the mass (here 1).
-        let all = windowed_depth_host(&prob, &hyps, d, d);
+        let (_, all) = probabilities_and_depth_host(&logits, &hyps, d, d);
         for p in 0..n {
             assert!((all[p] - full(p)).abs() < 1e-3, "pixel {p}: {all:?}");
         }
