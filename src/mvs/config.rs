@@ -34,7 +34,8 @@ pub struct DepthConfig {
     /// Views per inference (reference + sources).
     pub num_views: usize,
     /// At inference, stage 1's depth is the expected depth over the planes within this many of the most probable
-    /// one (`regress::windowed_depth_host`) instead of over all of them; 0 = all (what training regresses).
+    /// one (`regress::probabilities_and_depth_host`'s window) instead of over all of them; 0 = all (what training
+    /// regresses).
     pub stage1_window: usize,
     /// Sample stage-1 planes uniformly in inverse depth (a plane step moves a projection by about the same number of
     /// pixels at every depth; see pipeline.toml for how it was chosen).
