@@ -228,28 +228,29 @@ impl ViewCache {
         found
     }
 
-    /// After `batch`: keeps the views it computed (`kept`) that fit in the budget, and advances the schedule when
-    /// the batch is its next one.
-    fn keep(&mut self, kept: Vec<(usize, CachedView)>, batch: &[usize]) {
-        if self.schedule.get(self.done).is_some_and(|b| b == batch) {
-            self.done += 1;
-        }
-        if self.budget == 0 {
-            self.entries.clear();
-            return;
-        }
-        self.entries.extend(kept);
-        // Views no later batch uses go first, then the one needed furthest ahead.
-        let next_use = |v: usize| {
-            self.schedule[self.done.min(self.schedule.len())..]
-                .iter()
-                .position(|b| b.contains(&v))
-                .unwrap_or(usize::MAX)
-        };
-        let mut order: Vec<(usize, usize)> =
-            self.entries.keys().map(|&v| (next_use(v), v)).collect();
+    /// The batch of the schedule a view is next used in, from the current one on (`usize::MAX`: none).
+    fn next_use(&self, v: usize) -> usize {
+        self.schedule[self.done.min(self.schedule.len())..]
+            .iter()
+            .position(|b| b.contains(&v))
+            .unwrap_or(usize::MAX)
+    }
+
+    fn held(&self) -> usize {
+        self.entries.values().map(CachedView::bytes).sum()
+    }
+
+    /// Evicts the views `pinned` does not hold, those needed furthest ahead first, until the cache is within its
+    /// budget (or only `pinned` views are left), and every view no later batch needs.
+    fn evict(&mut self, pinned: &[usize]) {
+        let mut order: Vec<(usize, usize)> = self
+            .entries
+            .keys()
+            .filter(|v| !pinned.contains(v))
+            .map(|&v| (self.next_use(v), v))
+            .collect();
         order.sort_unstable_by(|a, b| b.cmp(a));
-        let mut held: usize = self.entries.values().map(CachedView::bytes).sum();
+        let mut held = self.held();
         for (next, v) in order {
             if held <= self.budget && next != usize::MAX {
                 break;
@@ -258,6 +259,34 @@ impl ViewCache {
                 held -= e.bytes();
             }
         }
+    }
+
+    /// Keeps a view just computed for `batch`. The budget counts the batch's views, which are in memory anyway:
+    /// the other views go first (furthest needed first) to make room, so that the views in memory take at most
+    /// the budget or the batch, whichever is more. Counting only the views kept let a run of dtu_scan65 hold 512
+    /// MiB of other views beside a batch of five new ones (115 MiB each at 1600x1200).
+    fn insert(&mut self, view: usize, entry: CachedView, batch: &[usize]) {
+        if self.budget == 0 {
+            return;
+        }
+        self.entries.insert(view, entry);
+        self.evict(batch);
+    }
+
+    /// After `batch`'s views are computed: advances the schedule when the batch is its next one, then keeps what
+    /// fits in the budget, the views needed soonest (the batch's own included).
+    fn finish(&mut self, batch: &[usize]) {
+        if self.schedule.get(self.done).is_some_and(|b| b == batch) {
+            self.done += 1;
+        }
+        self.evict(&[]);
+        log::debug!(
+            "view cache after batch {batch:?}: {} MiB in {} views; {} views reused, {} computed so far",
+            self.held() >> 20,
+            self.entries.len(),
+            self.hits,
+            self.misses
+        );
     }
 }
 
@@ -302,26 +331,23 @@ pub fn infer_view_cached(
     let pw = batch.cameras[0].width as usize;
     let err = |e: candle_core::Error| Error::Other(format!("view {v}: {e}"));
     let mut features = Vec::with_capacity(views.len());
-    let mut kept = Vec::new();
     for (i, (&view, p)) in views.iter().zip(cached).enumerate() {
         features.push(match p.cached {
             Some(f) => f,
             None => {
                 let image = batch.images.get(i).map_err(err)?;
                 let f = Arc::new(net.view_features(&image, cfg).map_err(err)?);
-                kept.push((
-                    view,
-                    CachedView {
-                        key: p.key,
-                        pixels: p.pixels,
-                        features: f.clone(),
-                    },
-                ));
+                let entry = CachedView {
+                    key: p.key,
+                    pixels: p.pixels,
+                    features: f.clone(),
+                };
+                cache.insert(view, entry, &views);
                 f
             }
         });
     }
-    cache.keep(kept, &views);
+    cache.finish(&views);
     let out = net.forward_inference(&batch, cfg, features).map_err(err)?;
     let full = out
         .refined
@@ -458,8 +484,12 @@ mod tests {
         }
     }
 
-    fn entries(views: &[usize]) -> Vec<(usize, CachedView)> {
-        views.iter().map(|&v| (v, entry())).collect()
+    /// A batch as inference runs it: each of `computed` inserted, then the batch finished.
+    fn run_batch(cache: &mut ViewCache, computed: &[usize], batch: &[usize]) {
+        for &v in computed {
+            cache.insert(v, entry(), batch);
+        }
+        cache.finish(batch);
     }
 
     fn held(cache: &ViewCache) -> Vec<usize> {
@@ -473,7 +503,7 @@ mod tests {
         let schedule = vec![vec![0, 1, 2], vec![0, 3, 4], vec![1, 5, 6], vec![3, 0]];
         // Room for two entries, not three.
         let mut cache = ViewCache::new(3, schedule.clone());
-        cache.keep(entries(&[0, 1, 2]), &schedule[0]);
+        run_batch(&mut cache, &[0, 1, 2], &schedule[0]);
         // View 2 is never used again; 0 and 1 fit.
         assert_eq!(held(&cache), [0, 1]);
         assert!(cache.get(0, ((8, 8), (8, 8))).is_some());
@@ -481,21 +511,35 @@ mod tests {
             cache.get(0, ((8, 8), (16, 8))).is_none(),
             "another padded size"
         );
-        cache.keep(entries(&[3, 4]), &schedule[1]);
-        // Next: [1, 5, 6] then [3, 0]. 4 is never used again; of 0 and 3 (both needed two batches ahead) one goes;
-        // 1, needed next, stays.
-        assert_eq!(held(&cache), [0, 1]);
+        // Batch [0, 3, 4] finds 0. The budget counts the batch's own views: 1 (needed next) goes to make room for 3,
+        // though keeping it would have saved computing it again; nothing is left to go for 4, which is in memory
+        // anyway. Then 4 (never used again) goes, and 0 and 3 (both needed by [3, 0]) fit.
+        cache.insert(3, entry(), &schedule[1]);
+        assert_eq!(held(&cache), [0, 3]);
+        cache.insert(4, entry(), &schedule[1]);
+        assert_eq!(
+            held(&cache),
+            [0, 3, 4],
+            "over the budget with the batch's own views"
+        );
+        cache.finish(&schedule[1]);
+        assert_eq!(held(&cache), [0, 3]);
         assert_eq!((cache.hits, cache.misses), (1, 1));
-        cache.keep(entries(&[5, 6]), &schedule[2]);
-        // Only [3, 0] is left: everything else goes, whatever the room.
-        assert_eq!(held(&cache), [0]);
+        // Batch [1, 5, 6]: 3 and 0 (needed last) make room for 1 and 5, then go; only [3, 0] is left, so nothing
+        // stays, whatever the room.
+        cache.insert(1, entry(), &schedule[2]);
+        assert_eq!(held(&cache), [0, 1]);
+        cache.insert(5, entry(), &schedule[2]);
+        assert_eq!(held(&cache), [1, 5]);
+        run_batch(&mut cache, &[6], &schedule[2]);
+        assert!(held(&cache).is_empty());
     }
 
     #[test]
     fn a_cache_of_no_bytes_keeps_nothing() {
         let schedule = vec![vec![0, 1], vec![1, 0]];
         let mut cache = ViewCache::new(0, schedule.clone());
-        cache.keep(entries(&[0, 1]), &schedule[0]);
+        run_batch(&mut cache, &[0, 1], &schedule[0]);
         assert!(cache.entries.is_empty());
     }
 }
