@@ -512,7 +512,7 @@ impl MsderNet {
         } else {
             // Stage 2's freed memory goes back first: the step's 200 MB of buffers at 1600x1200 did not fit the
             // holes stage 2 left, and the maximum resident size over dtu_scan65's 49 views was set here
-            // (1,461,744-1,470,776 KiB; 1,422,308-1,424,952 with this, for 0-3% more time).
+            // (1,461,744-1,470,776 KiB; 1,422,308-1,437,568 with this, for 0-3% more time).
             crate::alloc::return_freed_memory_for_view(hh * ww);
             timed(Part::Subpixel, || {
                 let d = refined.flatten_all()?.to_vec1::<f32>()?;
