@@ -673,6 +673,7 @@ impl MsderNet {
             train,
             None,
             census2,
+            // Stage 2's depth over all its planes (they span about one stage-1 interval).
             0,
             (Part::Stage2Cost, Part::Regularize2),
         )?;
