@@ -40,7 +40,8 @@ pub fn keep_freed_memory() {
 /// frees in one phase is mostly not reused by the next: at 1600x1200 (dtu_scan65, 8 views, view cache on) the peak
 /// RSS was 280 MB above the peak of live allocations. Called before a view and before its stage 2, it brought the
 /// maximum resident size from 1,757,448-1,759,892 KiB to 1,427,848-1,451,880 (with the smaller stage-2 cost chunks)
-/// for 5-7% more time; inference also calls it before the sub-pixel refinement (`MsderNet::forward_inference`).
+/// for 5-7% more time. Inference now calls it before a view's stage 2 and before its sub-pixel refinement
+/// (`MsderNet::forward_inference`); the call before each view went once the other two held the peak without it.
 /// At 640x480 the same calls cost 3-10% for 25 MB, so inference calls it for large views only
 /// (`LARGE_VIEW_PIXELS`).
 pub fn return_freed_memory() {

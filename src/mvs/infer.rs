@@ -320,11 +320,10 @@ pub fn infer_view_cached(
              with at least select.min_disparity_px of disparity that sees the same scene)",
         ));
     }
+    // What the last view freed stays for this one's features and stage 1 (the hand-backs before stage 2 and the
+    // sub-pixel step hold the peak; one before the view as well did not lower it over dtu_scan65's 49 views,
+    // 1,427,756 KiB without it, 1,440,884 with it, and it made the kernel fault in 41% more huge pages).
     crate::alloc::keep_freed_memory();
-    // What the last view freed (its refinement and writing) goes back before this one is decoded.
-    let camera = &scene.views[v].camera;
-    let (rw, rh) = working_size(camera.width, camera.height, cfg.max_dim);
-    crate::alloc::return_freed_memory_for_view(rw as usize * rh as usize);
     let (batch, (w, h), cached) = timed(Part::Decode, || {
         prepare_batch_with(scene, &views, cfg.max_dim, device, cache)
     })?;
