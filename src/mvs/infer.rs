@@ -322,7 +322,7 @@ pub fn infer_view_cached(
     }
     // What the last view freed stays for this one's features and stage 1 (the hand-backs before stage 2 and the
     // sub-pixel step hold the peak; one before the view as well did not lower it over dtu_scan65's 49 views,
-    // 1,427,756 KiB without it, 1,440,884 with it, and it made the kernel fault in 41% more huge pages).
+    // 1,427,756 KiB without it, 1,440,884 with it, and with it the kernel faulted in 1.7x the huge pages).
     crate::alloc::keep_freed_memory();
     let (batch, (w, h), cached) = timed(Part::Decode, || {
         prepare_batch_with(scene, &views, cfg.max_dim, device, cache)
