@@ -320,9 +320,8 @@ pub fn infer_view_cached(
              with at least select.min_disparity_px of disparity that sees the same scene)",
         ));
     }
-    // What the last view freed stays for this one's features and stage 1 (the hand-backs before stage 2 and the
-    // sub-pixel step hold the peak; one before the view as well did not lower it over dtu_scan65's 49 views,
-    // 1,427,756 KiB without it, 1,440,884 with it, and with it the kernel faulted in 1.7x the huge pages).
+    // What the last view freed stays for this one's features and stage 1: the hand-backs before stage 2 and the
+    // sub-pixel step hold the peak, and one before each view did not lower it (DESIGN.md, the memory bullet).
     crate::alloc::keep_freed_memory();
     let (batch, (w, h), cached) = timed(Part::Decode, || {
         prepare_batch_with(scene, &views, cfg.max_dim, device, cache)
