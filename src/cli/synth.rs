@@ -30,6 +30,10 @@ pub struct SynthArgs {
     /// Share of the surfaces (all but one weakly textured object) that take a photo texture.
     #[arg(long, default_value_t = 0.5)]
     pub photo_share: f64,
+    /// Gaussian sensor noise in every image, standard deviation in grey levels; 0 = the preset's own (the
+    /// dark ring's 1, none otherwise).
+    #[arg(long, default_value_t = 0.0)]
+    pub sensor_noise: f64,
 }
 
 pub fn run(args: SynthArgs) -> Result<()> {
@@ -42,7 +46,13 @@ pub fn run(args: SynthArgs) -> Result<()> {
         gt_spacing,
         texture_dirs,
         photo_share,
+        sensor_noise,
     } = args;
+    if !(sensor_noise >= 0.0 && sensor_noise.is_finite()) {
+        return Err(msder::Error::Other(format!(
+            "--sensor-noise {sensor_noise}: need a finite standard deviation >= 0"
+        )));
+    }
     let photos = msder::synth::PhotoBank::load_dirs(&texture_dirs)?;
     let options = SynthOptions {
         photos,
@@ -55,6 +65,7 @@ pub fn run(args: SynthArgs) -> Result<()> {
         gt_spacing,
         lighting_jitter: 1.0,
         exposure: 1.0,
+        sensor_noise,
     };
     let s = write_scene(&options, &out)?;
     println!(

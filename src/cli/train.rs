@@ -21,6 +21,10 @@ pub struct TrainArgs {
     /// Share of the surfaces (all but one weakly textured object) that take a photo texture.
     #[arg(long, default_value_t = 0.5)]
     pub photo_share: f64,
+    /// Gaussian sensor noise in the generated samples: a standard deviation drawn per sample from 0 to this
+    /// many grey levels (renders have none, photographs do); 0 = none.
+    #[arg(long, default_value_t = 0.0)]
+    pub sensor_noise: f64,
     /// The model file to write (a checkpoint with optimizer state goes beside it).
     #[arg(long)]
     pub out: PathBuf,
@@ -98,6 +102,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         config,
         texture_dirs,
         photo_share,
+        sensor_noise,
         unlabeled,
         unlabeled_share,
         pseudo_rounds,
@@ -108,10 +113,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
         photometric_best,
         smoothness_weight,
     } = args;
+    if !(sensor_noise >= 0.0 && sensor_noise.is_finite()) {
+        return Err(msder::Error::Other(format!(
+            "--sensor-noise {sensor_noise}: need a finite standard deviation >= 0"
+        )));
+    }
     let cfg = PipelineConfig::load_or_default(config.as_deref())?;
     let opts = TrainOptions {
         texture_dirs,
         photo_share,
+        sensor_noise,
         data,
         out: out.clone(),
         resume,

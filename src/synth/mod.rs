@@ -60,6 +60,10 @@ pub struct SynthOptions {
     /// Exposure: the rendered radiance is multiplied by this before the 8-bit clip, so that above 1 bright
     /// surfaces saturate as in an over-exposed photograph (`msder calibrate` renders some scenes so).
     pub exposure: f64,
+    /// Standard deviation in grey levels of Gaussian sensor noise in every image (one sample per pixel, the same
+    /// in the three channels); 0 = the preset's own (the dark ring's 1 grey level, none otherwise). Training
+    /// draws it per sample (`msder train --sensor-noise`), since photographs have noise and renders do not.
+    pub sensor_noise: f64,
 }
 
 impl Default for SynthOptions {
@@ -75,6 +79,7 @@ impl Default for SynthOptions {
             photos: None,
             photo_share: 0.5,
             exposure: 1.0,
+            sensor_noise: 0.0,
         }
     }
 }
@@ -315,12 +320,17 @@ impl SynthScene {
         let (w, h) = (cam.width as usize, cam.height as usize);
         let centre = cam.center();
         let axis = cam.axis();
+        let sigma = match (self.options.sensor_noise, self.options.preset) {
+            (s, _) if s > 0.0 => s,
+            (_, Preset::DarkRing) => DARK_NOISE,
+            _ => 0.0,
+        };
         type Row = (Vec<[u8; 3]>, Vec<f32>, Vec<u32>);
         let rows: Vec<Row> = (0..h)
             .into_par_iter()
             .map(|y| {
-                // Sensor noise (dark ring only), from a stream per view and row: the same at any thread count.
-                let mut noise = (self.options.preset == Preset::DarkRing).then(|| {
+                // Sensor noise, from a stream per view and row: the same at any thread count.
+                let mut noise = (sigma > 0.0).then(|| {
                     ChaCha8Rng::seed_from_u64(
                         self.options.seed ^ 0x6e6f_6973_6500_0000 ^ ((i as u64) << 24) ^ y as u64,
                     )
@@ -352,8 +362,7 @@ impl SynthScene {
                         // Box-Muller: one Gaussian sample per pixel, the same in the three channels.
                         Some(rng) => {
                             let (u1, u2): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random());
-                            DARK_NOISE
-                                * (-2.0 * u1.ln()).sqrt()
+                            sigma * (-2.0 * u1.ln()).sqrt()
                                 * (std::f64::consts::TAU * u2).cos()
                         }
                         None => 0.0,
@@ -742,5 +751,52 @@ mod tests {
         })
         .unwrap();
         assert!(ring.objects[0].is_table);
+    }
+
+    #[test]
+    fn sensor_noise_adds_the_asked_deviation_to_any_preset() {
+        let o = SynthOptions {
+            preset: Preset::Dtu,
+            views: 3,
+            width: 96,
+            height: 80,
+            seed: 6,
+            gt_spacing: 8.0,
+            ..Default::default()
+        };
+        let clean = SynthScene::build(&o).unwrap().render(0);
+        let noisy = SynthScene::build(&SynthOptions {
+            sensor_noise: 3.0,
+            ..o.clone()
+        })
+        .unwrap()
+        .render(0);
+        assert_eq!(clean.depth.data, noisy.depth.data);
+        // Pixels away from the 8-bit clip, where the noise is not cut off.
+        let diff: Vec<f64> = clean
+            .rgb
+            .pixels()
+            .zip(noisy.rgb.pixels())
+            .filter(|(c, _)| c.0.iter().all(|&v| (12..=243).contains(&v)))
+            .map(|(c, n)| n[1] as f64 - c[1] as f64)
+            .collect();
+        assert!(diff.len() > 3000, "{} pixels", diff.len());
+        let n = diff.len() as f64;
+        let mean = diff.iter().sum::<f64>() / n;
+        let sd = (diff.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+        // Rounding to 8 bits adds about 1/12 of a grey level squared.
+        assert!(mean.abs() < 0.15 && (sd - 3.0).abs() < 0.2, "{mean} {sd}");
+        // The same noise in the three channels (one sample per pixel).
+        let same = clean
+            .rgb
+            .pixels()
+            .zip(noisy.rgb.pixels())
+            .filter(|(c, _)| c.0.iter().all(|&v| (12..=243).contains(&v)))
+            .filter(|(c, n)| {
+                let d = |k: usize| n[k] as i32 - c[k] as i32;
+                (d(0) - d(1)).abs() <= 1 && (d(1) - d(2)).abs() <= 1
+            })
+            .count();
+        assert_eq!(same, diff.len());
     }
 }

@@ -34,10 +34,13 @@ pub fn synthetic_sample(
     views: usize,
     device: &Device,
 ) -> Result<Sample> {
-    synthetic_sample_with(seed, width, height, views, None, 0.0, device)
+    synthetic_sample_with(seed, width, height, views, None, 0.0, 0.0, device)
 }
 
-/// `synthetic_sample` whose surfaces may also be textured with crops of `photos` (`--texture-dir`).
+/// `synthetic_sample` whose surfaces may also be textured with crops of `photos` (`--texture-dir`), and whose
+/// images have sensor noise of a standard deviation drawn uniformly from 0 to `sensor_noise_max` grey levels
+/// (`--sensor-noise`; 0 = none, and then the sample is the same as without the option).
+#[allow(clippy::too_many_arguments)]
 pub fn synthetic_sample_with(
     seed: u64,
     width: u32,
@@ -45,6 +48,7 @@ pub fn synthetic_sample_with(
     views: usize,
     photos: Option<&Arc<PhotoBank>>,
     photo_share: f64,
+    sensor_noise_max: f64,
     device: &Device,
 ) -> Result<Sample> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5151_7a7a);
@@ -70,6 +74,13 @@ pub fn synthetic_sample_with(
     } else {
         views
     };
+    // Drawn from its own stream, so that the rest of the sample is the same at any noise level.
+    let sensor_noise = if sensor_noise_max > 0.0 {
+        let mut noise_rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6e6f_6973_7973_6d70);
+        noise_rng.random_range(0.0..sensor_noise_max)
+    } else {
+        0.0
+    };
     let opts = SynthOptions {
         preset,
         views: n_cams,
@@ -81,6 +92,7 @@ pub fn synthetic_sample_with(
         photos: photos.cloned(),
         photo_share,
         exposure: 1.0,
+        sensor_noise,
     };
     let mut scene = SynthScene::build(&opts)?;
     if preset == Preset::Stereo {
@@ -355,4 +367,28 @@ pub fn resize_nearest(d: &FloatImage, w: usize, h: usize) -> Vec<f32> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn images(s: &Sample) -> Vec<f32> {
+        s.batch.images.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    #[test]
+    fn sensor_noise_changes_the_images_and_nothing_else() {
+        let dev = Device::Cpu;
+        let plain = synthetic_sample(11, 64, 48, 3, &dev).unwrap();
+        let zero = synthetic_sample_with(11, 64, 48, 3, None, 0.0, 0.0, &dev).unwrap();
+        let noisy = synthetic_sample_with(11, 64, 48, 3, None, 0.0, 4.0, &dev).unwrap();
+        assert_eq!(images(&plain), images(&zero));
+        assert_eq!(plain.gt, noisy.gt);
+        assert_eq!(plain.batch.depth_min, noisy.batch.depth_min);
+        assert_eq!(plain.batch.cameras.len(), noisy.batch.cameras.len());
+        let (a, b) = (images(&plain), images(&noisy));
+        let changed = a.iter().zip(&b).filter(|(x, y)| x != y).count();
+        assert!(changed > a.len() / 4, "{changed} of {} values", a.len());
+    }
 }

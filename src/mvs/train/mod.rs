@@ -48,6 +48,9 @@ pub struct TrainOptions {
     pub texture_dirs: Vec<PathBuf>,
     /// Share of the surfaces that take a photo texture when `texture_dirs` is given.
     pub photo_share: f64,
+    /// Generated samples get Gaussian sensor noise of a standard deviation drawn per sample from 0 to this
+    /// (grey levels); 0 = none.
+    pub sensor_noise: f64,
     /// Real scenes without ground truth, trained on with pseudo-labels (`unlabeled`).
     pub unlabeled: Vec<PathBuf>,
     /// Share of the samples drawn from them.
@@ -85,6 +88,7 @@ impl Default for TrainOptions {
             validation_samples: 4,
             texture_dirs: Vec::new(),
             photo_share: 0.5,
+            sensor_noise: 0.0,
             unlabeled: Vec::new(),
             unlabeled_share: 0.5,
             pseudo: Default::default(),
@@ -391,6 +395,7 @@ pub fn train(
                     opts.views,
                     photos.as_ref(),
                     opts.photo_share,
+                    opts.sensor_noise,
                     &device,
                 ),
                 (Some(f), _) => {
