@@ -46,12 +46,24 @@ pub struct CalibrateArgs {
     /// Use every N-th pixel of each depth map.
     #[arg(long, default_value_t = 4)]
     pub stride: usize,
+    /// Gaussian sensor noise in the generated scenes' images, standard deviation in grey levels; 0 = each
+    /// preset's own (the dark ring's 1, none otherwise). The default is about the noise of the photographs the
+    /// project has (DTU's 1.0, the Middlebury pairs' median 0.9), at which the fit is also best calibrated on
+    /// those pairs; renders without noise make a textured pixel look surer than it is in a photograph.
+    #[arg(long, default_value_t = 1.0)]
+    pub sensor_noise: f64,
     /// Write the fit and the reliability curves here as JSON.
     #[arg(short, long)]
     pub out: Option<PathBuf>,
 }
 
 pub fn run(args: CalibrateArgs) -> Result<()> {
+    if !(args.sensor_noise >= 0.0 && args.sensor_noise.is_finite()) {
+        return Err(msder::Error::Other(format!(
+            "--sensor-noise {}: need a finite standard deviation >= 0",
+            args.sensor_noise
+        )));
+    }
     let cfg = PipelineConfig::load_or_default(args.config.as_deref())?;
     let src = args
         .model
@@ -73,6 +85,7 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
                     seed: base + i as u64,
                     gt_spacing: 10.0,
                     exposure,
+                    sensor_noise: args.sensor_noise,
                     ..Default::default()
                 };
                 let o = generated_outcomes(

@@ -32,11 +32,11 @@ impl Default for Calibration {
     /// `msder calibrate` with the shipped model and the default [depth] settings (see pipeline.toml).
     fn default() -> Self {
         Calibration {
-            confidence_logit: 0.5294548482327516,
-            texture_log: 1.5487981346713133,
-            texture_log_sq: -0.16839923881082253,
-            saturated: 3.181073368754168,
-            bias: -4.7345239969520225,
+            confidence_logit: 0.5289204972560896,
+            texture_log: 2.865423703849847,
+            texture_log_sq: -0.5456976687395538,
+            saturated: 3.693076632160818,
+            bias: -5.244868082033586,
         }
     }
 }

@@ -362,8 +362,7 @@ impl SynthScene {
                         // Box-Muller: one Gaussian sample per pixel, the same in the three channels.
                         Some(rng) => {
                             let (u1, u2): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random());
-                            sigma * (-2.0 * u1.ln()).sqrt()
-                                * (std::f64::consts::TAU * u2).cos()
+                            sigma * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
                         }
                         None => 0.0,
                     };
