@@ -48,8 +48,9 @@ pub struct CalibrateArgs {
     pub stride: usize,
     /// Gaussian sensor noise in the generated scenes' images, standard deviation in grey levels; 0 = each
     /// preset's own (the dark ring's 1, none otherwise). The default is about the noise of the photographs the
-    /// project has (DTU's 1.0, the Middlebury pairs' median 0.9), at which the fit is also best calibrated on
-    /// those pairs; renders without noise make a textured pixel look surer than it is in a photograph.
+    /// project has (DTU's 1.0, the Middlebury pairs' median 0.9), and of the levels tried (0-2) it and 1.5 give
+    /// the fit best calibrated on those pairs; renders without noise make a textured pixel look surer than it is
+    /// in a photograph.
     #[arg(long, default_value_t = 1.0)]
     pub sensor_noise: f64,
     /// Write the fit and the reliability curves here as JSON.
