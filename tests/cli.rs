@@ -68,6 +68,21 @@ fn synth_writes_a_loadable_scene_and_bad_input_fails_cleanly() {
         .output()
         .unwrap();
     assert!(!bad.status.success());
+    // A sensor noise that is no standard deviation: refused by name, for every command that takes one.
+    for (cmd, value) in [("synth", "-1"), ("train", "nan"), ("calibrate", "inf")] {
+        let r = msder()
+            .args([cmd, &format!("--sensor-noise={value}"), "--out"])
+            .arg(d.path().join("unused"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(
+            !r.status.success()
+                && err.contains("--sensor-noise")
+                && err.contains("standard deviation"),
+            "{cmd}: {err}"
+        );
+    }
     // A broken cam file: non-zero exit, message naming it, no panic.
     std::fs::write(out.join("cams/00000001_cam.txt"), "extrinsic\n1 2 3\n").unwrap();
     let r = msder().arg("select-views").arg(&out).output().unwrap();

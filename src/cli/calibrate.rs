@@ -1,7 +1,7 @@
 //! `msder calibrate`: Fit fusion's calibrated confidence (`[fusion.calibration]`) on generated scenes with exact
 //! ground truth, and print the reliability curves of the raw and the calibrated confidence.
 
-use super::common::{parse_size, tempdir_path};
+use super::common::{parse_sensor_noise, parse_size, tempdir_path};
 use msder::config::PipelineConfig;
 use msder::fusion::calibration::{calibration_error, features, reliability, Calibration};
 use msder::mvs::eval::{generated_outcomes, PixelOutcome};
@@ -51,7 +51,7 @@ pub struct CalibrateArgs {
     /// project has (DTU's 1.0, the Middlebury pairs' median 0.9), and of the levels tried (0-2) it and 1.5 give
     /// the fit best calibrated on those pairs; renders without noise make a textured pixel look surer than it is
     /// in a photograph.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = parse_sensor_noise)]
     pub sensor_noise: f64,
     /// Write the fit and the reliability curves here as JSON.
     #[arg(short, long)]
@@ -59,12 +59,6 @@ pub struct CalibrateArgs {
 }
 
 pub fn run(args: CalibrateArgs) -> Result<()> {
-    if !(args.sensor_noise >= 0.0 && args.sensor_noise.is_finite()) {
-        return Err(msder::Error::Other(format!(
-            "--sensor-noise {}: need a finite standard deviation >= 0",
-            args.sensor_noise
-        )));
-    }
     let cfg = PipelineConfig::load_or_default(args.config.as_deref())?;
     let src = args
         .model

@@ -22,6 +22,16 @@ pub fn parse_size(s: &str) -> std::result::Result<(u32, u32), String> {
     Ok((w, h))
 }
 
+/// `--sensor-noise`: a standard deviation in grey levels, finite and not negative.
+pub fn parse_sensor_noise(s: &str) -> std::result::Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!(
+            "'{s}' is not a standard deviation in grey levels (a finite number >= 0)"
+        )),
+    }
+}
+
 pub fn tempdir_path(tag: &str) -> PathBuf {
     std::env::temp_dir().join(format!("msder-{tag}-{}", std::process::id()))
 }

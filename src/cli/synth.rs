@@ -1,6 +1,6 @@
 //! `msder synth`: Generate a synthetic scene with exact ground truth (MVSNet layout + gt_depth, masks, gt_points.ply).
 
-use super::common::parse_size;
+use super::common::{parse_sensor_noise, parse_size};
 use msder::synth::{write_scene, Preset, SynthOptions};
 use msder::Result;
 use std::path::PathBuf;
@@ -32,7 +32,7 @@ pub struct SynthArgs {
     pub photo_share: f64,
     /// Gaussian sensor noise in every image, standard deviation in grey levels; 0 = the preset's own (the
     /// dark ring's 1, none otherwise).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = parse_sensor_noise)]
     pub sensor_noise: f64,
 }
 
@@ -48,11 +48,6 @@ pub fn run(args: SynthArgs) -> Result<()> {
         photo_share,
         sensor_noise,
     } = args;
-    if !(sensor_noise >= 0.0 && sensor_noise.is_finite()) {
-        return Err(msder::Error::Other(format!(
-            "--sensor-noise {sensor_noise}: need a finite standard deviation >= 0"
-        )));
-    }
     let photos = msder::synth::PhotoBank::load_dirs(&texture_dirs)?;
     let options = SynthOptions {
         photos,

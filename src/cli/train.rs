@@ -1,6 +1,6 @@
 //! `msder train`: Train the MSDER network.
 
-use super::common::{parse_size, progress_bar};
+use super::common::{parse_sensor_noise, parse_size, progress_bar};
 use msder::config::PipelineConfig;
 use msder::mvs::train::unlabeled::PseudoLabelConfig;
 use msder::mvs::train::{train, LossWeights, TrainOptions};
@@ -23,7 +23,7 @@ pub struct TrainArgs {
     pub photo_share: f64,
     /// Gaussian sensor noise in the generated samples: a standard deviation drawn per sample from 0 to this
     /// many grey levels (renders have none, photographs do); 0 = none.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = parse_sensor_noise)]
     pub sensor_noise: f64,
     /// The model file to write (a checkpoint with optimizer state goes beside it).
     #[arg(long)]
@@ -113,11 +113,6 @@ pub fn run(args: TrainArgs) -> Result<()> {
         photometric_best,
         smoothness_weight,
     } = args;
-    if !(sensor_noise >= 0.0 && sensor_noise.is_finite()) {
-        return Err(msder::Error::Other(format!(
-            "--sensor-noise {sensor_noise}: need a finite standard deviation >= 0"
-        )));
-    }
     let cfg = PipelineConfig::load_or_default(config.as_deref())?;
     let opts = TrainOptions {
         texture_dirs,
