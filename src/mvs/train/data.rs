@@ -74,6 +74,11 @@ pub fn synthetic_sample_with(
     } else {
         views
     };
+    if !(sensor_noise_max >= 0.0 && sensor_noise_max.is_finite()) {
+        return Err(Error::Other(format!(
+            "sensor noise {sensor_noise_max}: need a finite standard deviation >= 0"
+        )));
+    }
     // Drawn from its own stream, so that the rest of the sample is the same at any noise level.
     let sensor_noise = if sensor_noise_max > 0.0 {
         let mut noise_rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6e6f_6973_7973_6d70);
@@ -390,5 +395,8 @@ mod tests {
         let (a, b) = (images(&plain), images(&noisy));
         let changed = a.iter().zip(&b).filter(|(x, y)| x != y).count();
         assert!(changed > a.len() / 4, "{changed} of {} values", a.len());
+        for bad in [-1.0, f64::NAN, f64::INFINITY] {
+            assert!(synthetic_sample_with(11, 64, 48, 3, None, 0.0, bad, &dev).is_err());
+        }
     }
 }
