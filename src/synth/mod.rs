@@ -771,30 +771,25 @@ mod tests {
         .unwrap()
         .render(0);
         assert_eq!(clean.depth.data, noisy.depth.data);
-        // Pixels away from the 8-bit clip, where the noise is not cut off.
-        let diff: Vec<f64> = clean
+        // Pixels away from the 8-bit clip, where the noise is not cut off: the change in each channel.
+        let changes: Vec<[f64; 3]> = clean
             .rgb
             .pixels()
             .zip(noisy.rgb.pixels())
             .filter(|(c, _)| c.0.iter().all(|&v| (12..=243).contains(&v)))
-            .map(|(c, n)| n[1] as f64 - c[1] as f64)
+            .map(|(c, n)| std::array::from_fn(|k| n[k] as f64 - c[k] as f64))
             .collect();
+        let diff: Vec<f64> = changes.iter().map(|d| d[1]).collect();
         assert!(diff.len() > 3000, "{} pixels", diff.len());
         let n = diff.len() as f64;
         let mean = diff.iter().sum::<f64>() / n;
         let sd = (diff.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
         // Rounding to 8 bits adds about 1/12 of a grey level squared.
         assert!(mean.abs() < 0.15 && (sd - 3.0).abs() < 0.2, "{mean} {sd}");
-        // The same noise in the three channels (one sample per pixel).
-        let same = clean
-            .rgb
-            .pixels()
-            .zip(noisy.rgb.pixels())
-            .filter(|(c, _)| c.0.iter().all(|&v| (12..=243).contains(&v)))
-            .filter(|(c, n)| {
-                let d = |k: usize| n[k] as i32 - c[k] as i32;
-                (d(0) - d(1)).abs() <= 1 && (d(1) - d(2)).abs() <= 1
-            })
+        // The same noise in the three channels (one sample per pixel), to the rounding.
+        let same = changes
+            .iter()
+            .filter(|d| (d[0] - d[1]).abs() <= 1.0 && (d[1] - d[2]).abs() <= 1.0)
             .count();
         assert_eq!(same, diff.len());
     }
